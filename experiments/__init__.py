@@ -1,0 +1,1 @@
+"""Scripts that compose the packages: the demo and the benchmarks."""

@@ -1,0 +1,33 @@
+"""Subcommands that compose the packages: demo and bench."""
+
+from jaxclip.arguments import positive_int
+
+
+def register(subparsers) -> None:
+    demo = subparsers.add_parser("demo", help="synthesise, train, evaluate and plot, end to end")
+    demo.add_argument("--out", default="demo_out", help="output directory")
+    demo.add_argument(
+        "--minutes", type=float, default=3.0, help="rough CPU time budget of the AV-CLIP training"
+    )
+    demo.set_defaults(handler=_run_demo)
+
+    bench = subparsers.add_parser("bench", help="benchmarks that print figures")
+    bench.add_argument("target", choices=["clip"])
+    bench.add_argument("--batch-size", type=positive_int, default=1024)
+    bench.add_argument(
+        "--rounds", type=positive_int, default=3, help="alternating rounds of each contender"
+    )
+    bench.add_argument("--steps", type=positive_int, default=5, help="timed steps per round")
+    bench.set_defaults(handler=_run_bench)
+
+
+def _run_demo(args) -> int:
+    from experiments.demo import run_demo
+
+    return run_demo(args)
+
+
+def _run_bench(args) -> int:
+    from experiments.bench_clip import run_bench_clip
+
+    return run_bench_clip(args)

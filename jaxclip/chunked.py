@@ -1,0 +1,24 @@
+"""Evaluation-mode forward passes over whole datasets, in fixed-size chunks."""
+
+import numpy as np
+
+
+def apply_in_chunks(jitted_fn, *arrays: np.ndarray, chunk_size: int = 4096) -> np.ndarray:
+    """``jitted_fn(*chunks) -> (chunk, ...)`` over row chunks, concatenated on the host.
+
+    The last chunk is zero-padded to ``chunk_size`` so ``jitted_fn`` compiles once; padded rows
+    are cut off. Fine for row-independent functions, such as eval-mode BatchNorm nets.
+    """
+    num_rows = arrays[0].shape[0]
+    chunk_size = min(chunk_size, num_rows)
+    outputs = []
+    for start in range(0, num_rows, chunk_size):
+        chunks = [array[start : start + chunk_size] for array in arrays]
+        valid = chunks[0].shape[0]
+        if valid < chunk_size:
+            chunks = [
+                np.pad(chunk, [(0, chunk_size - valid)] + [(0, 0)] * (chunk.ndim - 1))
+                for chunk in chunks
+            ]
+        outputs.append(np.asarray(jitted_fn(*chunks))[:valid])
+    return np.concatenate(outputs, axis=0)

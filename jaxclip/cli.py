@@ -1,0 +1,43 @@
+"""The ``steve-audio`` command line: subcommands registered by each package."""
+
+import argparse
+import os
+import sys
+
+from jaxclip.errors import TrainingDivergedError, UserInputError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from experiments import commands as experiment_commands
+    from jaxclip import commands as clip_commands
+
+    parser = argparse.ArgumentParser(
+        prog="steve-audio",
+        description="Train the STEVE-Audio Audio-Video CLIP and prior in pure JAX.",
+    )
+    subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for package in (clip_commands, experiment_commands):
+        package.register(subparsers)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    args = build_parser().parse_args(argv)
+    try:
+        return args.handler(args) or 0
+    except UserInputError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    except TrainingDivergedError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(
+            "interrupted; a run continues from its last checkpoint with --resume", file=sys.stderr
+        )
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,104 @@
+"""Creating, resuming and loading Audio-Video CLIP run directories."""
+
+import dataclasses
+from pathlib import Path
+
+import jax
+
+from jaxclip import __version__
+from jaxclip.checkpoint import load_checkpoint
+from jaxclip.clip_training import (
+    bind_clip_step,
+    init_clip_train_state,
+    validation_metrics,
+)
+from jaxclip.config import (
+    ClipConfig,
+    TrainConfig,
+    clip_config_from_dict,
+    config_to_dict,
+    train_config_from_dict,
+)
+from jaxclip.data import fingerprint
+from jaxclip.epoch import make_epoch_fn
+from jaxclip.rundir import checkpoint_path, load_finished_run
+from jaxclip.trainer import FitSpec, finish_run, fit, open_run
+
+KIND = "clip"
+
+
+def run_record(config: ClipConfig, train_config: TrainConfig, train_data: dict) -> dict:
+    return {
+        "kind": KIND,
+        "version": __version__,
+        "config": {"model": config_to_dict(config), "train": config_to_dict(train_config)},
+        "data_fingerprint": fingerprint(train_data),
+        "num_train": int(train_data["audio"].shape[0]),
+        "finished": False,
+    }
+
+
+def train_clip_run(
+    run_dir,
+    config: ClipConfig,
+    train_config: TrainConfig,
+    train_data: dict,
+    val_data: dict | None,
+    *,
+    epochs: int,
+    checkpoint_every: int,
+    resume: bool,
+    on_epoch_end=None,
+) -> dict:
+    """Trains (or resumes) a run in ``run_dir``; returns the final train state.
+
+    All inputs are validated before anything is written, so a bad invocation leaves no
+    half-made run directory behind.
+    """
+    record = run_record(config, train_config, train_data)
+    state, records, best = open_run(
+        run_dir,
+        record,
+        lambda: init_clip_train_state(config, train_config),
+        resume=resume,
+        epochs=epochs,
+    )
+    device_train = jax.device_put({"audio": train_data["audio"], "video": train_data["video"]})
+    batch_size = train_config.batch_size
+    samples_per_epoch = (train_data["audio"].shape[0] // batch_size) * batch_size
+    spec = FitSpec(
+        run_dir=Path(run_dir),
+        epochs=epochs,
+        checkpoint_every=checkpoint_every,
+        samples_per_epoch=samples_per_epoch,
+        learning_rate=train_config.optim.learning_rate,
+        evaluate=(lambda s: validation_metrics(s, val_data, config, batch_size))
+        if val_data is not None
+        else None,
+        describe=lambda s: {"logit_scale": float(s["params"]["logit_scale"])},
+        on_epoch_end=on_epoch_end,
+        progress_label="train-clip",
+    )
+    run_epoch = make_epoch_fn(bind_clip_step(config, train_config), batch_size)
+    state = fit(spec, run_epoch, state, device_train, records, best)
+    finish_run(run_dir, record, epochs)
+    return state
+
+
+def load_clip_run(run_dir) -> tuple[ClipConfig, TrainConfig, dict, dict]:
+    """(config, train_config, final train state, run record) of a finished CLIP run."""
+    record = load_finished_run(run_dir, KIND)
+    config = clip_config_from_dict(record["config"]["model"])
+    train_config = train_config_from_dict(record["config"]["train"])
+    template = jax.eval_shape(lambda: init_clip_train_state(config, train_config))
+    state, _ = load_checkpoint(checkpoint_path(run_dir), template)
+    return config, train_config, state, record
+
+
+def small_variant(config: ClipConfig, **mapping_fields) -> ClipConfig:
+    """The same config with both mapping nets changed alike (e.g. hidden_dim, num_layers)."""
+    return dataclasses.replace(
+        config,
+        audio=dataclasses.replace(config.audio, **mapping_fields),
+        video=dataclasses.replace(config.video, **mapping_fields),
+    )

@@ -1,0 +1,141 @@
+"""Subcommands of the Audio-Video CLIP: synth, train-clip, eval-clip, embed."""
+
+import json
+import sys
+
+from jaxclip.arguments import non_negative_float, positive_float, positive_int
+from jaxclip.config import ClipConfig, OptimConfig, TrainConfig
+from jaxclip.data import AST_LOGITS_DIM, load_pairs, require_min_rows
+from jaxclip.fileio import save_npz_atomic
+
+
+def register(subparsers) -> None:
+    synth = subparsers.add_parser("synth", help="write synthetic paired embeddings")
+    synth.add_argument("--n", type=positive_int, required=True, help="number of samples")
+    synth.add_argument("--seed", type=int, default=0, help="draws the episodes and the noise")
+    synth.add_argument(
+        "--world-seed",
+        type=int,
+        default=0,
+        help="fixes the tasks and the audio/video maps; keep it for a held-out split",
+    )
+    synth.add_argument("--out", required=True, help="output .npz")
+    synth.set_defaults(handler=run_synth)
+
+    train = subparsers.add_parser("train-clip", help="train the Audio-Video CLIP")
+    train.add_argument(
+        "--train", required=True, help=".npz or .pt with audio (N,527), video (N,512)"
+    )
+    train.add_argument("--val", help="validation set in the same format")
+    train.add_argument("--out", required=True, help="run directory")
+    train.add_argument("--epochs", type=positive_int, default=100)
+    train.add_argument("--batch-size", type=positive_int, default=1024)
+    train.add_argument("--lr", type=positive_float, default=1e-3)
+    train.add_argument("--weight-decay", type=non_negative_float, default=0.01)
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--checkpoint-every", type=positive_int, default=10)
+    train.add_argument("--resume", action="store_true", help="continue the run in --out")
+    train.add_argument("--drop-nonfinite", action="store_true", help="skip rows with NaN/Inf")
+    train.add_argument(
+        "--clamp-logit-scale",
+        action="store_true",
+        help="clamp the logit scale at ln(100) after each step (open_clip)",
+    )
+    train.add_argument(
+        "--hidden-dim", type=positive_int, default=1024, help="mapping-net width (the paper: 1024)"
+    )
+    train.add_argument(
+        "--num-layers",
+        type=positive_int,
+        default=10,
+        help="equalized-LR layers per mapping net (the paper: 10)",
+    )
+    train.set_defaults(handler=run_train_clip)
+
+    evaluate = subparsers.add_parser("eval-clip", help="retrieval metrics of a CLIP run, as JSON")
+    evaluate.add_argument("--run", required=True)
+    evaluate.add_argument("--data", required=True)
+    evaluate.add_argument("--drop-nonfinite", action="store_true")
+    evaluate.set_defaults(handler=run_eval_clip)
+
+    embed = subparsers.add_parser("embed", help="project a dataset with a CLIP run")
+    embed.add_argument("--run", required=True)
+    embed.add_argument("--data", required=True)
+    embed.add_argument("--out", required=True)
+    embed.add_argument("--drop-nonfinite", action="store_true")
+    embed.set_defaults(handler=run_embed)
+
+
+def run_synth(args) -> int:
+    from jaxclip.synth import synthesize
+
+    data = synthesize(args.n, args.seed, args.world_seed)
+    save_npz_atomic(args.out, data)
+    print(
+        f"wrote {args.out}: audio {data['audio'].shape}, video {data['video'].shape}, "
+        f"{len(set(data['task'].tolist()))} tasks, {data['episode'].max() + 1} episodes",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def clip_config_from_args(args) -> tuple[ClipConfig, TrainConfig]:
+    from jaxclip.clip_run import small_variant
+
+    config = small_variant(
+        ClipConfig(clamp_logit_scale=args.clamp_logit_scale),
+        hidden_dim=args.hidden_dim,
+        num_layers=args.num_layers,
+    )
+    optim = OptimConfig(learning_rate=args.lr, weight_decay=args.weight_decay)
+    return config, TrainConfig(batch_size=args.batch_size, seed=args.seed, optim=optim)
+
+
+def run_train_clip(args) -> int:
+    from jaxclip.clip_run import train_clip_run
+
+    config, train_config = clip_config_from_args(args)
+    train = load_pairs(args.train, audio_dim=AST_LOGITS_DIM, drop_nonfinite=args.drop_nonfinite)
+    require_min_rows(train, train_config.batch_size, args.train)
+    val = None
+    if args.val:
+        val = load_pairs(args.val, audio_dim=AST_LOGITS_DIM, drop_nonfinite=args.drop_nonfinite)
+    train_clip_run(
+        args.out,
+        config,
+        train_config,
+        train,
+        val,
+        epochs=args.epochs,
+        checkpoint_every=args.checkpoint_every,
+        resume=args.resume,
+    )
+    print(f"finished: {args.out}", file=sys.stderr)
+    return 0
+
+
+def _load_run_and_data(args):
+    from jaxclip.clip_run import load_clip_run
+
+    config, train_config, state, _ = load_clip_run(args.run)
+    data = load_pairs(args.data, audio_dim=config.audio.in_dim, drop_nonfinite=args.drop_nonfinite)
+    return config, train_config, state, data
+
+
+def run_eval_clip(args) -> int:
+    from jaxclip.clip_training import evaluate_clip
+
+    config, train_config, state, data = _load_run_and_data(args)
+    metrics = evaluate_clip(state, data, config, train_config.batch_size)
+    print(json.dumps(metrics, sort_keys=True))
+    return 0
+
+
+def run_embed(args) -> int:
+    from jaxclip.clip_training import embed_dataset
+
+    config, _, state, data = _load_run_and_data(args)
+    audio, video = embed_dataset(state, data, config)
+    save_npz_atomic(args.out, {"audio": audio, "video": video})
+    print(f"wrote {args.out}: audio {audio.shape}, video {video.shape}", file=sys.stderr)
+    return 0

@@ -1,0 +1,60 @@
+"""The StyleGAN-style mapping network of REFERENCE §1: BatchNorm, then equalized-LR layers."""
+
+import jax
+import jax.numpy as jnp
+
+from jaxclip.config import MappingConfig
+from jaxclip.layers import (
+    apply_batch_norm,
+    apply_equalized_linear,
+    init_batch_norm,
+    init_equalized_linear,
+    leaky_relu,
+)
+
+
+def init_mapping(key, config: MappingConfig) -> tuple[dict, dict]:
+    """Returns ``(params, state)`` for one mapping network.
+
+    params: ``{"bn": {...}, "layers": [{"weights", "bias"}, ...]}``; state: ``{"bn": {...}}``.
+    """
+    widths = config.widths()
+    layer_keys = jax.random.split(key, config.num_layers)
+    layers = [
+        init_equalized_linear(layer_keys[i], widths[i], widths[i + 1], config.lr_multiplier)
+        for i in range(config.num_layers)
+    ]
+    bn_params, bn_state = init_batch_norm(config.in_dim)
+    return {"bn": bn_params, "layers": layers}, {"bn": bn_state}
+
+
+def apply_mapping(
+    params: dict, state: dict, x: jax.Array, config: MappingConfig, *, train: bool
+) -> tuple[jax.Array, dict]:
+    """(B, in_dim) -> (B, out_dim), unnormalised.
+
+    Every layer, the last one included, is followed by LeakyReLU: the original passes its
+    activation flag into the bias slot, and the published checkpoints were trained that way.
+    """
+    h, bn_state = apply_batch_norm(
+        params["bn"],
+        state["bn"],
+        x,
+        train=train,
+        momentum=config.bn_momentum,
+        eps=config.bn_eps,
+    )
+    for layer in params["layers"]:
+        h = leaky_relu(apply_equalized_linear(layer, h, config.lr_multiplier), config.leaky_slope)
+    return h, {"bn": bn_state}
+
+
+def mapping_flops_per_sample(config: MappingConfig) -> int:
+    """Multiply-add FLOPs (x2) of one forward pass, for the benchmark's FLOP rate."""
+    widths = config.widths()
+    return sum(2 * widths[i] * widths[i + 1] for i in range(config.num_layers))
+
+
+def l2_normalize(x: jax.Array, eps: float = 1e-12) -> jax.Array:
+    """Row-wise L2 normalisation, guarded against all-zero rows (LeakyReLU outputs can be 0)."""
+    return x / jnp.maximum(jnp.linalg.norm(x, axis=-1, keepdims=True), eps)

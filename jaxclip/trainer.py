@@ -1,0 +1,157 @@
+"""The host side of training: epochs, metrics, checkpoints, progress. No math lives here.
+
+The device does whole epochs (see ``jaxclip.epoch``); this loop only reads back per-epoch
+means, writes ``metrics.jsonl`` and checkpoints, and draws the progress bar on stderr.
+"""
+
+import dataclasses
+import math
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from jaxclip.checkpoint import load_checkpoint, save_checkpoint
+from jaxclip.errors import TrainingDivergedError
+from jaxclip.rundir import (
+    checkpoint_path,
+    prepare_run_dir,
+    read_metrics,
+    write_metrics,
+    write_run_record,
+)
+
+
+@dataclasses.dataclass
+class FitSpec:
+    """What the host loop needs to know about one kind of training run."""
+
+    run_dir: Path
+    epochs: int
+    checkpoint_every: int
+    samples_per_epoch: int
+    learning_rate: float
+    # state -> dict of validation metrics (host floats); None when there is no validation set.
+    evaluate: Callable[[dict], dict] | None = None
+    # state -> extra per-epoch fields such as the logit scale.
+    describe: Callable[[dict], dict] = lambda state: {}
+    # Metric to minimise for the ``best`` checkpoint (e.g. "val_loss"); None keeps only ``last``.
+    select_best: str | None = None
+    # Called after each epoch's bookkeeping; tests use it to simulate an interruption.
+    on_epoch_end: Callable[[int], None] | None = None
+    progress_label: str = "train"
+
+
+def _epoch_means(metrics: dict) -> dict:
+    host = jax.device_get(metrics)
+    return {key: float(np.mean(value)) for key, value in host.items()}
+
+
+def resume_state(run_dir, template) -> tuple[dict, list[dict], dict]:
+    """Loads ``last`` and truncates metrics to its epoch; returns (state, records, best)."""
+    state, meta = load_checkpoint(checkpoint_path(run_dir), template)
+    records = [r for r in read_metrics(run_dir) if r["epoch"] <= meta["epoch"]]
+    return jax.device_put(state), records, meta.get("best", {})
+
+
+def open_run(run_dir, record: dict, init_state: Callable[[], dict], *, resume: bool, epochs: int):
+    """Starts a new run (epoch-0 checkpoint) or resumes one; returns (state, records, best).
+
+    Everything is validated before the first write, so a refused invocation writes nothing.
+    """
+    run_dir = Path(run_dir)
+    template = jax.eval_shape(init_state)
+    stored = prepare_run_dir(run_dir, record, resume=resume)
+    if stored is not None:
+        state, records, best = resume_state(run_dir, template)
+        write_run_record(run_dir, {**stored, "epochs": epochs, "finished": False})
+        return state, records, best
+    state = init_state()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_run_record(run_dir, {**record, "epochs": epochs, "finished": False})
+    save_checkpoint(checkpoint_path(run_dir), state, {"epoch": 0, "best": {}})
+    write_metrics(run_dir, [])
+    return state, [], {}
+
+
+def finish_run(run_dir, record: dict, epochs: int) -> None:
+    write_run_record(run_dir, {**record, "epochs": epochs, "finished": True})
+
+
+def fit(spec: FitSpec, run_epoch, state: dict, data: dict, records: list[dict], best: dict):
+    """Trains from ``state['epoch']`` to ``spec.epochs``; returns the final state.
+
+    The state is checkpointed as ``last`` every ``checkpoint_every`` epochs and at the end.
+    A non-finite training loss raises TrainingDivergedError before anything is written for
+    that epoch, so the last good checkpoint stays in place.
+    """
+    start = int(state["epoch"])
+    started = time.perf_counter()
+    compiled = run_epoch.lower(state, data).compile()
+    print(
+        f"{spec.progress_label}: compiled the epoch in {time.perf_counter() - started:.1f} s",
+        file=sys.stderr,
+    )
+    last_path = checkpoint_path(spec.run_dir, "last")
+    saved_epoch = start
+    bar = tqdm(
+        total=spec.epochs,
+        initial=start,
+        desc=spec.progress_label,
+        unit="epoch",
+        file=sys.stderr,
+        dynamic_ncols=True,
+    )
+    try:
+        for epoch in range(start + 1, spec.epochs + 1):
+            started = time.perf_counter()
+            # Any hidden host<->device copy inside the epoch would be a bug: make it raise.
+            with jax.transfer_guard("disallow"):
+                state, metrics = compiled(state, data)
+            train = _epoch_means(metrics)  # Reading the means back waits for the epoch.
+            seconds = time.perf_counter() - started
+            if not math.isfinite(train["loss"]):
+                raise TrainingDivergedError(
+                    f"epoch {epoch}: training loss is {train['loss']}; stopped, the last good "
+                    f"checkpoint {last_path} (epoch {saved_epoch}) is kept"
+                )
+            record = {
+                "epoch": epoch,
+                **{f"train_{key}": value for key, value in train.items()},
+                **(spec.evaluate(state) if spec.evaluate else {}),
+                **spec.describe(state),
+                "lr": spec.learning_rate,
+                "samples_per_s": spec.samples_per_epoch / seconds,
+                "epoch_seconds": seconds,
+            }
+            records.append(record)
+            if spec.select_best and record[spec.select_best] < best.get("value", math.inf):
+                best = {
+                    "value": record[spec.select_best],
+                    "epoch": epoch,
+                    "metric": spec.select_best,
+                }
+                save_checkpoint(checkpoint_path(spec.run_dir, "best"), state, {"epoch": epoch})
+            if epoch % spec.checkpoint_every == 0 or epoch == spec.epochs:
+                save_checkpoint(last_path, state, {"epoch": epoch, "best": best})
+                saved_epoch = epoch
+            write_metrics(spec.run_dir, records)
+            bar.update(1)
+            bar.set_postfix(_postfix(record, spec.select_best))
+            if spec.on_epoch_end:
+                spec.on_epoch_end(epoch)
+    finally:
+        bar.close()
+    return state
+
+
+def _postfix(record: dict, select_best: str | None) -> dict:
+    shown = {"loss": f"{record['train_loss']:.4f}", "samples/s": f"{record['samples_per_s']:.0f}"}
+    for key in (select_best, "val_a2v_r1"):
+        if key and key in record:
+            shown[key] = f"{record[key]:.4f}"
+    return shown

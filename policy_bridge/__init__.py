@@ -1,0 +1,1 @@
+"""Everything torch: modules in the original layouts, export, audio goals and rollouts."""

@@ -1,0 +1,72 @@
+"""Shared fixtures: small configs, synthetic datasets and an in-process CLI runner."""
+
+import os
+from pathlib import Path
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from jaxclip.cli import main  # noqa: E402
+from jaxclip.fileio import save_npz_atomic  # noqa: E402
+from jaxclip.synth import synthesize  # noqa: E402
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+SMALL_NET = ["--hidden-dim", "32", "--num-layers", "3"]
+
+
+class CliResult:
+    def __init__(self, code: int, out: str, err: str):
+        self.code, self.out, self.err = code, out, err
+
+    def error_lines(self) -> list[str]:
+        return [line for line in self.err.splitlines() if line.startswith("error:")]
+
+
+@pytest.fixture
+def cli(capsys):
+    """Runs ``steve-audio ARGS`` in process; returns code, stdout and stderr."""
+
+    def run(*args) -> CliResult:
+        capsys.readouterr()
+        try:
+            code = main([str(a) for a in args])
+        except SystemExit as exit_:  # argparse errors exit 2 by themselves.
+            code = exit_.code
+        captured = capsys.readouterr()
+        return CliResult(code, captured.out, captured.err)
+
+    return run
+
+
+@pytest.fixture(scope="session")
+def synthetic_files(tmp_path_factory) -> dict[str, Path]:
+    """Small train/val splits with disjoint episodes of one synthetic world."""
+    root = tmp_path_factory.mktemp("synthetic")
+    files = {}
+    for name, (n, seed) in {"train": (512, 1), "val": (256, 2)}.items():
+        files[name] = root / f"{name}.npz"
+        save_npz_atomic(files[name], synthesize(n, seed))
+    return files
+
+
+def assert_clean_failure(result: CliResult, *fragments: str) -> None:
+    """Exit code 2, one ``error:`` line naming the problem, and no traceback."""
+    assert result.code == 2, (result.code, result.err)
+    assert "Traceback" not in result.err
+    lines = result.error_lines()
+    assert len(lines) == 1, result.err
+    for fragment in fragments:
+        assert fragment in lines[0], lines[0]
+
+
+@pytest.fixture
+def write_npz(tmp_path):
+    def write(name: str, **arrays) -> Path:
+        path = tmp_path / name
+        with open(path, "wb") as handle:
+            np.savez(handle, **arrays)
+        return path
+
+    return write

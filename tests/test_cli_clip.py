@@ -1,0 +1,185 @@
+import json
+import pickle
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from tests.conftest import SMALL_NET, assert_clean_failure
+
+EVAL_KEYS = {
+    f"{d}_{m}" for d in ("a2v", "v2a") for m in ("r1", "r5", "r10", "median_rank", "mean_rank")
+} | {"top1_1200_a2v", "top1_1200_v2a", "loss", "n"}
+
+
+def train_args(train, out, *extra):
+    return [
+        "train-clip",
+        "--train",
+        train,
+        "--out",
+        out,
+        "--epochs",
+        "2",
+        "--batch-size",
+        "64",
+        *SMALL_NET,
+        *extra,
+    ]
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory, synthetic_files):
+    from jaxclip.cli import main
+
+    out = tmp_path_factory.mktemp("runs") / "clip"
+    args = train_args(synthetic_files["train"], out, "--val", synthetic_files["val"])
+    assert main([str(a) for a in args]) == 0
+    return out
+
+
+def test_end_to_end_train_eval_embed(cli, finished_run, synthetic_files, tmp_path):
+    records = [
+        json.loads(line) for line in (finished_run / "metrics.jsonl").read_text().splitlines()
+    ]
+    assert [r["epoch"] for r in records] == [1, 2]
+    for key in ("train_loss", "val_loss", "val_a2v_r1", "logit_scale", "lr", "samples_per_s"):
+        assert key in records[-1]
+
+    result = cli("eval-clip", "--run", finished_run, "--data", synthetic_files["val"])
+    assert result.code == 0, result.err
+    metrics = json.loads(result.out)
+    assert EVAL_KEYS <= metrics.keys()
+    assert metrics["n"] == 256 and 1 <= metrics["a2v_median_rank"] <= 256
+
+    out = tmp_path / "emb.npz"
+    result = cli("embed", "--run", finished_run, "--data", synthetic_files["val"], "--out", out)
+    assert result.code == 0, result.err
+    with np.load(out) as embedded:
+        assert embedded["audio"].shape == (256, 512) and embedded["video"].shape == (256, 512)
+
+
+def test_console_script_runs_as_a_program(tmp_path):
+    out = tmp_path / "d.npz"
+    subprocess.run(
+        [sys.executable, "-m", "jaxclip.cli", "synth", "--n", "50", "--out", out],
+        check=True,
+        capture_output=True,
+    )
+    with np.load(out) as data:
+        assert data["audio"].shape == (50, 527) and data["task"].shape == (50,)
+
+
+def test_synth_held_out_split_shares_world_not_episodes():
+    from jaxclip.synth import synthesize
+
+    first, second = synthesize(200, seed=1), synthesize(200, seed=2)
+    assert not np.allclose(first["audio"][:5], second["audio"][:5])
+    assert set(first["task"]) <= set(range(12))
+
+
+@pytest.mark.parametrize(
+    "arrays, fragments",
+    [
+        ({"audio": np.zeros((100, 527), np.float32)}, ["missing key", "video"]),
+        (
+            {"audio": np.zeros((100, 500), np.float32), "video": np.zeros((100, 512), np.float32)},
+            ["audio has shape (100, 500)", "(N, 527)"],
+        ),
+        (
+            {"audio": np.zeros((100, 527), np.float32), "video": np.zeros((90, 512), np.float32)},
+            ["100 rows", "90"],
+        ),
+        (
+            {"audio": np.zeros((10, 527), np.float32), "video": np.zeros((10, 512), np.float32)},
+            ["fewer than one batch"],
+        ),
+    ],
+)
+def test_bad_dataset_is_refused(cli, write_npz, tmp_path, arrays, fragments):
+    path = write_npz("bad.npz", **arrays)
+    result = cli(*train_args(path, tmp_path / "run"))
+    assert_clean_failure(result, *fragments)
+    assert not (tmp_path / "run").exists()
+
+
+def test_missing_file(cli, tmp_path):
+    assert_clean_failure(cli(*train_args(tmp_path / "nope.npz", tmp_path / "run")), "not found")
+
+
+def test_nonfinite_rows_are_counted_and_can_be_dropped(cli, write_npz, tmp_path):
+    rng = np.random.default_rng(0)
+    audio = rng.normal(size=(140, 527)).astype(np.float32)
+    video = rng.normal(size=(140, 512)).astype(np.float32)
+    audio[3, 7], video[9, 0] = np.nan, np.inf
+    path = write_npz("nan.npz", audio=audio, video=video)
+    assert_clean_failure(
+        cli(*train_args(path, tmp_path / "run")), "2 of 140 rows", "--drop-nonfinite"
+    )
+    assert not (tmp_path / "run").exists()
+    result = cli(*train_args(path, tmp_path / "run", "--drop-nonfinite"))
+    assert result.code == 0, result.err
+    assert "dropped 2 of 140" in result.err
+
+
+def test_truncated_file(cli, synthetic_files, tmp_path):
+    path = tmp_path / "cut.npz"
+    path.write_bytes(synthetic_files["train"].read_bytes()[:5000])
+    assert_clean_failure(cli(*train_args(path, tmp_path / "run")), "corrupt or truncated")
+
+
+class NotATensor:
+    """Any non-tensor class: weights_only=True must refuse to unpickle it."""
+
+
+def test_object_arrays_and_pickles_are_refused(cli, tmp_path):
+    objects = tmp_path / "objects.npz"
+    with open(objects, "wb") as handle:
+        np.savez(handle, audio=np.array([{"a": 1}] * 3, dtype=object), video=np.zeros((3, 512)))
+    assert_clean_failure(cli(*train_args(objects, tmp_path / "run")), "pickled")
+
+    raw_pickle = tmp_path / "raw.npz"
+    raw_pickle.write_bytes(pickle.dumps({"audio": [1, 2]}))
+    assert_clean_failure(cli(*train_args(raw_pickle, tmp_path / "run")), "pickled")
+
+    unsafe = tmp_path / "unsafe.pt"
+    torch.save({"audio": NotATensor(), "video": torch.zeros(3, 512)}, unsafe)
+    assert_clean_failure(cli(*train_args(unsafe, tmp_path / "run")), "weights_only")
+    assert not (tmp_path / "run").exists()
+
+
+def test_torch_tensor_files_are_accepted(cli, tmp_path, synthetic_files):
+    with np.load(synthetic_files["train"]) as data:
+        tensors = {
+            "audio": torch.from_numpy(data["audio"]),
+            "video": torch.from_numpy(data["video"]),
+        }
+    path = tmp_path / "pairs.pt"
+    torch.save(tensors, path)
+    result = cli(*train_args(path, tmp_path / "run", "--epochs", "1"))
+    assert result.code == 0, result.err
+
+
+def test_resume_with_other_config_or_data_is_refused(cli, finished_run, synthetic_files, tmp_path):
+    import shutil
+
+    run = tmp_path / "copy"
+    shutil.copytree(finished_run, run)
+    before = (run / "checkpoints" / "last.npz").read_bytes()
+    result = cli(*train_args(synthetic_files["train"], run, "--resume", "--lr", "5e-4"))
+    assert_clean_failure(result, "config differs", "learning_rate")
+    result = cli(*train_args(synthetic_files["val"], run, "--resume"))
+    assert_clean_failure(result, "data fingerprint")
+    assert (run / "checkpoints" / "last.npz").read_bytes() == before
+
+
+def test_existing_run_needs_resume(cli, finished_run, synthetic_files):
+    assert_clean_failure(cli(*train_args(synthetic_files["train"], finished_run)), "--resume")
+
+
+def test_eval_of_unfinished_or_missing_run(cli, tmp_path, synthetic_files):
+    assert_clean_failure(
+        cli("eval-clip", "--run", tmp_path, "--data", synthetic_files["val"]), "not a run directory"
+    )

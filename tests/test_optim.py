@@ -1,0 +1,124 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import torch
+
+from jaxclip.optim import adamw, add_decayed_weights, apply_updates, scale_by_adam
+
+
+def small_params(seed=0):
+    rng = np.random.default_rng(seed)
+    return {
+        "layer": {
+            "weights": rng.normal(size=(4, 3)).astype(np.float32),
+            "bias": rng.normal(size=(4,)).astype(np.float32),
+        },
+        "scale": np.float32(2.5),
+    }
+
+
+def quadratic_grads(params, step):
+    """Deterministic, step-dependent gradients so the moments see varied inputs."""
+    return jax.tree.map(lambda p: 2 * p + np.float32(np.sin(step)), params)
+
+
+def gradient_sequence(params, steps, seed=1):
+    """Pre-drawn gradients, the same for both optimizers. Param-dependent gradients would
+    turn float32 rounding into chaotic drift and test the dynamics instead of the optimizer."""
+    rng = np.random.default_rng(seed)
+    return [
+        jax.tree.map(lambda p: rng.normal(size=np.shape(p)).astype(np.float32), params)
+        for _ in range(steps)
+    ]
+
+
+def run_parity(dtype, torch_dtype, lr):
+    """Our AdamW and torch's over 100 steps on the same gradients; the worst relative error."""
+    params = jax.tree.map(lambda p: jnp.asarray(p, dtype), small_params())
+    torch_params = [
+        torch.nn.Parameter(torch.tensor(np.asarray(p), dtype=torch_dtype))
+        for p in jax.tree.leaves(params)
+    ]
+    torch_optimizer = torch.optim.AdamW(torch_params, lr=lr, weight_decay=0.01)
+    optimizer = adamw(lr)
+    state = optimizer.init(params)
+    update = jax.jit(optimizer.update)
+    for grads in gradient_sequence(params, 100):
+        grads = jax.tree.map(lambda g: jnp.asarray(g, dtype), grads)
+        updates, state = update(grads, state, params)
+        params = apply_updates(params, updates)
+        for tensor, grad in zip(torch_params, jax.tree.leaves(grads), strict=True):
+            tensor.grad = torch.tensor(np.asarray(grad), dtype=torch_dtype)
+        torch_optimizer.step()
+    errors = []
+    for ours, theirs in zip(jax.tree.leaves(params), torch_params, strict=True):
+        theirs = theirs.detach().numpy()
+        errors.append(np.linalg.norm(np.asarray(ours) - theirs) / np.linalg.norm(theirs))
+    return max(errors)
+
+
+def test_adamw_matches_torch_over_100_steps_in_float64():
+    with jax.enable_x64(True):
+        assert run_parity(jnp.float64, torch.float64, lr=1e-2) <= 1e-6
+
+
+def test_adamw_matches_torch_over_100_steps_in_float32():
+    # torch multiplies by its decay factor 1 - lr*wd = 0.99999 rounded to float32 (off by up to
+    # 3e-8) and rounds the parameter twice a step; we add -lr*wd*p once. Over 100 steps that
+    # float32 rounding alone drifts a few 1e-6 apart, so the exact bound is checked in float64
+    # above and float32 gets the rounding allowance.
+    assert run_parity(jnp.float32, torch.float32, lr=1e-3) <= 1e-5
+
+
+def test_first_adam_step_closed_form():
+    # With zero moments, step 1 gives m_hat = g and v_hat = g^2, so the direction is
+    # g / (|g| + eps), and AdamW adds lr * wd * p.
+    params = {"w": jnp.array([1.0, -2.0, 3.0])}
+    grads = {"w": jnp.array([0.5, 0.5, -4.0])}
+    lr, wd, eps = 0.1, 0.01, 1e-8
+    optimizer = adamw(lr, weight_decay=wd, eps=eps)
+    updates, _ = optimizer.update(grads, optimizer.init(params), params)
+    expected = -lr * (grads["w"] / (jnp.abs(grads["w"]) + eps) + wd * params["w"])
+    np.testing.assert_allclose(updates["w"], expected, rtol=1e-6)
+
+
+def test_update_keeps_state_structure():
+    params = small_params()
+    optimizer = adamw(1e-3)
+    state = optimizer.init(params)
+    _, new_state = optimizer.update(quadratic_grads(params, 0), state, params)
+    assert jax.tree.structure(state) == jax.tree.structure(new_state)
+    assert int(new_state[0].count) == 1
+
+
+def test_decay_mask_skips_masked_leaves():
+    params = {"decayed": jnp.ones(2), "kept": jnp.ones(2)}
+    zero = jax.tree.map(jnp.zeros_like, params)
+    transform = add_decayed_weights(0.5, mask={"decayed": True, "kept": False})
+    updates, _ = transform.update(zero, transform.init(params), params)
+    np.testing.assert_allclose(updates["decayed"], 0.5)
+    np.testing.assert_allclose(updates["kept"], 0.0)
+
+
+def test_scale_by_adam_alone_is_sign_like_on_first_step():
+    transform = scale_by_adam()
+    params = {"w": jnp.zeros(3)}
+    updates, _ = transform.update({"w": jnp.array([3.0, -0.1, 2.0])}, transform.init(params))
+    np.testing.assert_allclose(updates["w"], [1.0, -1.0, 1.0], rtol=1e-6)
+
+
+def test_adamw_converges_on_a_quadratic():
+    target = jnp.array([1.5, -0.5, 2.0])
+    params = {"x": jnp.zeros(3)}
+    optimizer = adamw(0.05, weight_decay=0.0)
+    state = optimizer.init(params)
+
+    @jax.jit
+    def step(params, state):
+        grads = jax.grad(lambda p: jnp.sum((p["x"] - target) ** 2))(params)
+        updates, state = optimizer.update(grads, state, params)
+        return apply_updates(params, updates), state
+
+    for _ in range(500):
+        params, state = step(params, state)
+    np.testing.assert_allclose(params["x"], target, atol=1e-3)
