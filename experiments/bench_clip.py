@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.timing import timed_jax_epochs
 from jaxclip.clip_training import bind_clip_step, init_clip_train_state
 from jaxclip.config import ClipConfig, TrainConfig
 from jaxclip.epoch import make_epoch_fn
@@ -28,17 +29,8 @@ def clip_step_flops(config: ClipConfig, batch_size: int) -> float:
 
 def _jax_trainer(config, train_config, data, steps):
     run_epoch = make_epoch_fn(bind_clip_step(config, train_config), train_config.batch_size)
-    state = init_clip_train_state(config, train_config)
-    compiled = run_epoch.lower(state, data).compile()
-    holder = {"state": state}
-
-    def one_round() -> float:
-        started = time.perf_counter()
-        holder["state"], metrics = compiled(holder["state"], data)
-        jax.block_until_ready(metrics)
-        return steps * train_config.batch_size / (time.perf_counter() - started)
-
-    return one_round
+    one_epoch = timed_jax_epochs(run_epoch, init_clip_train_state(config, train_config), data)
+    return lambda: steps * train_config.batch_size / one_epoch()
 
 
 def _torch_trainer(data_np, batch_size, steps, seed):

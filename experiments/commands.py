@@ -12,12 +12,22 @@ def register(subparsers) -> None:
     demo.set_defaults(handler=_run_demo)
 
     bench = subparsers.add_parser("bench", help="benchmarks that print figures")
-    bench.add_argument("target", choices=["clip"])
-    bench.add_argument("--batch-size", type=positive_int, default=1024)
+    bench.add_argument("target", choices=["clip", "prior"])
+    bench.add_argument(
+        "--batch-size",
+        type=positive_int,
+        default=1024,
+        help="clip only; the prior uses the original's 2048",
+    )
     bench.add_argument(
         "--rounds", type=positive_int, default=3, help="alternating rounds of each contender"
     )
-    bench.add_argument("--steps", type=positive_int, default=5, help="timed steps per round")
+    bench.add_argument(
+        "--steps",
+        type=positive_int,
+        default=None,
+        help="timed steps per round (default: clip 5, prior 20)",
+    )
     bench.set_defaults(handler=_run_bench)
 
 
@@ -28,6 +38,12 @@ def _run_demo(args) -> int:
 
 
 def _run_bench(args) -> int:
-    from experiments.bench_clip import run_bench_clip
+    if args.target == "clip":
+        from experiments.bench_clip import run_bench_clip
 
-    return run_bench_clip(args)
+        args.steps = args.steps or 5
+        return run_bench_clip(args)
+    from experiments.bench_prior import run_bench_prior
+
+    args.steps = args.steps or 20
+    return run_bench_prior(args)

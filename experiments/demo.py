@@ -9,15 +9,20 @@ from pathlib import Path
 
 from experiments.plots import plot_curves
 from jaxclip.clip_run import train_clip_run
-from jaxclip.clip_training import evaluate_clip
+from jaxclip.clip_training import embed_dataset, evaluate_clip
 from jaxclip.config import ClipConfig, TrainConfig
 from jaxclip.fileio import save_npz_atomic
 from jaxclip.rundir import read_metrics
 from jaxclip.synth import synthesize
+from prior.config import PriorConfig, PriorObjective, default_prior_train_config
+from prior.evaluate import evaluate_prior
+from prior.training import load_prior_run, train_prior_run
 
 TRAIN_ROWS, HELD_OUT_ROWS = 12_288, 3_072
-# Measured on a 2-core CPU: the paper architecture trains ~1,800 samples/s at batch 1024.
+# Measured on a 2-core CPU: the paper AV-CLIP trains ~1,800 samples/s at batch 1024, the
+# prior ~30,000 samples/s at batch 2048.
 SAMPLES_PER_SECOND_ESTIMATE = 1_800
+PRIOR_EPOCHS = 150  # About a minute of CPU at the demo's size.
 
 
 def _splits(out: Path) -> dict[str, dict]:
@@ -80,7 +85,9 @@ def run_demo(args) -> int:
             for d in ("a2v", "v2a")
         ],
     )
+    prior_dir, _ = _train_and_evaluate_prior(out, state, splits, config)
     records = read_metrics(clip_dir)
+    prior_records = read_metrics(prior_dir)
     plot_curves(
         [
             ("AV-CLIP loss", records, ["train_loss", "val_loss"]),
@@ -89,8 +96,48 @@ def run_demo(args) -> int:
                 records,
                 ["val_a2v_r1", "val_a2v_r5", "val_a2v_r10", "val_v2a_r1"],
             ),
+            ("prior loss (beta*KL + MSE)", prior_records, ["train_loss", "val_loss"]),
+            ("prior training terms", prior_records, ["train_mse", "train_kl"]),
         ],
         out / "curves.png",
     )
-    print(f"\nwrote {out / 'curves.png'} and the run in {clip_dir}")
+    print(f"\nwrote {out / 'curves.png'}, the runs {clip_dir} and {prior_dir}")
     return 0
+
+
+def _train_and_evaluate_prior(out: Path, clip_state, splits, config):
+    """prior-data for each split, the prior's training, and its table against the baseline."""
+    prior_splits = {}
+    for name, data in splits.items():
+        audio, _ = embed_dataset(clip_state, data, config)
+        prior_splits[name] = {"audio": audio, "video": data["video"], "task": data["task"]}
+        save_npz_atomic(out / f"prior_{name}.npz", prior_splits[name])
+    prior_config, objective = PriorConfig(), PriorObjective()
+    train_config = default_prior_train_config()
+    print(f"demo: prior 512/256/256, {PRIOR_EPOCHS} epochs", file=sys.stderr)
+    prior_dir = out / "prior_run"
+    train_prior_run(
+        prior_dir,
+        prior_config,
+        objective,
+        train_config,
+        prior_splits["train"],
+        prior_splits["val"],
+        epochs=PRIOR_EPOCHS,
+        checkpoint_every=50,
+        resume=(prior_dir / "run.json").is_file(),
+    )
+    _, _, best_params, record = load_prior_run(prior_dir)
+    metrics = evaluate_prior(
+        best_params, prior_splits["test"], prior_config, record["train_video_mean"]
+    )
+    print_table(
+        f"prior on {metrics['n']} held-out pairs, best epoch (reference: predict the training "
+        "mean)",
+        [
+            (key, f"{metrics[key]:.4f}", f"{metrics['baseline_' + key]:.4f}")
+            for key in ("mse", "cosine_mean", "r1", "r5", "r10")
+        ]
+        + [("task_accuracy", f"{metrics['task_accuracy']:.3f}", f"{1 / 12:.3f} (chance)")],
+    )
+    return prior_dir, metrics

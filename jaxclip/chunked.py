@@ -22,3 +22,18 @@ def apply_in_chunks(jitted_fn, *arrays: np.ndarray, chunk_size: int = 4096) -> n
             ]
         outputs.append(np.asarray(jitted_fn(*chunks))[:valid])
     return np.concatenate(outputs, axis=0)
+
+
+def mean_over_batches(batch_fn, arrays: dict, batch_size: int) -> float:
+    """Mean of ``batch_fn(batch) -> scalar`` over consecutive full batches, in order.
+
+    The original's test loops average per-batch losses; with fewer rows than one batch, the
+    whole set is one batch. A trailing partial batch is skipped, as in training.
+    """
+    num_rows = next(iter(arrays.values())).shape[0]
+    batch_size = min(batch_size, num_rows)
+    values = [
+        float(batch_fn({key: value[start : start + batch_size] for key, value in arrays.items()}))
+        for start in range(0, num_rows - batch_size + 1, batch_size)
+    ]
+    return float(np.mean(values))

@@ -10,13 +10,14 @@ from jaxclip.errors import TrainingDivergedError, UserInputError
 def build_parser() -> argparse.ArgumentParser:
     from experiments import commands as experiment_commands
     from jaxclip import commands as clip_commands
+    from prior import commands as prior_commands
 
     parser = argparse.ArgumentParser(
         prog="steve-audio",
         description="Train the STEVE-Audio Audio-Video CLIP and prior in pure JAX.",
     )
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for package in (clip_commands, experiment_commands):
+    for package in (clip_commands, prior_commands, experiment_commands):
         package.register(subparsers)
     return parser
 

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxclip.chunked import apply_in_chunks
+from jaxclip.chunked import apply_in_chunks, mean_over_batches
 from jaxclip.config import ClipConfig, OptimConfig, TrainConfig
 from jaxclip.loss import symmetric_infonce_loss
 from jaxclip.model import apply_clip, embed_audio, embed_video, init_clip
@@ -91,17 +91,12 @@ def _batch_loss(audio, video, logit_scale):
 
 
 def batched_loss(audio, video, logit_scale, batch_size: int) -> float:
-    """The original's test loss: the mean InfoNCE over consecutive full batches in order.
-
-    With fewer rows than one batch, the whole set is one batch.
-    """
-    num_rows = audio.shape[0]
-    batch_size = min(batch_size, num_rows)
-    losses = [
-        float(_batch_loss(audio[s : s + batch_size], video[s : s + batch_size], logit_scale)[0])
-        for s in range(0, num_rows - batch_size + 1, batch_size)
-    ]
-    return float(np.mean(losses))
+    """The original's test loss: the mean InfoNCE over consecutive full batches in order."""
+    return mean_over_batches(
+        lambda batch: _batch_loss(batch["audio"], batch["video"], logit_scale)[0],
+        {"audio": audio, "video": video},
+        batch_size,
+    )
 
 
 def top1_random_subsets(audio, video, logit_scale, *, size=1200, draws=10, seed=0) -> dict:

@@ -1,0 +1,99 @@
+"""``steve-audio bench prior``: the JAX prior trainer against the original-style torch loop.
+
+The torch loop is written like the original script: a DataLoader over a TensorDataset with
+``shuffle=True``, run with its default ``num_workers=2`` and with ``num_workers=0``, AdamW,
+and the CVAE of ``policy_bridge.torch_prior``. Contenders alternate epoch by epoch.
+"""
+
+import functools
+import statistics
+import time
+import warnings
+
+import jax
+import numpy as np
+
+from experiments.timing import timed_jax_epochs
+from jaxclip.clip_training import make_optimizer
+from jaxclip.epoch import make_epoch_fn
+from prior.config import PriorConfig, PriorObjective, default_prior_train_config
+from prior.training import init_prior_train_state, prior_train_step
+
+
+def _jax_epoch(data, train_config):
+    config, objective = PriorConfig(), PriorObjective()
+    step = functools.partial(
+        prior_train_step,
+        config=config,
+        objective=objective,
+        optimizer=make_optimizer(train_config.optim),
+    )
+    run_epoch = make_epoch_fn(step, train_config.batch_size)
+    return timed_jax_epochs(run_epoch, init_prior_train_state(config, train_config), data)
+
+
+def _torch_epoch(data, batch_size, num_workers):
+    import torch
+    import torch.nn.functional as F
+    from torch.utils.data import DataLoader, TensorDataset
+
+    from policy_bridge.torch_prior import CVAE
+
+    torch.manual_seed(0)
+    model = CVAE()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    dataset = TensorDataset(torch.from_numpy(data["audio"]), torch.from_numpy(data["video"]))
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=True, num_workers=num_workers)
+
+    def one_epoch() -> float:
+        started = time.perf_counter()
+        for audio, video in loader:
+            reconstruction, mu, logvar = model(video, audio)
+            kl = -0.5 * torch.sum(1 + logvar - mu.pow(2) - logvar.exp())
+            loss = kl + F.mse_loss(reconstruction, video)
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+        return time.perf_counter() - started
+
+    return one_epoch
+
+
+def run_bench_prior(args) -> int:
+    import torch
+
+    train_config = default_prior_train_config()
+    batch_size = train_config.batch_size
+    rows = args.steps * batch_size
+    rng = np.random.default_rng(0)
+    data = {
+        "audio": rng.standard_normal((rows, 512), np.float32),
+        "video": rng.standard_normal((rows, 512), np.float32),
+    }
+    print(
+        f"prior 512/256/256, batch {batch_size}, {rows} rows ({args.steps} steps) an epoch, "
+        f"{args.rounds} rounds; jax {jax.__version__}, torch {torch.__version__} "
+        f"({torch.get_num_threads()} threads)"
+    )
+    contenders = {
+        "jax (one jitted scan per epoch)": _jax_epoch(jax.device_put(data), train_config),
+        "torch DataLoader num_workers=2": _torch_epoch(data, batch_size, 2),
+        "torch DataLoader num_workers=0": _torch_epoch(data, batch_size, 0),
+    }
+    # The original's DataLoader forks its workers; they only touch torch tensors, never JAX,
+    # so JAX's warning about forking a multithreaded process does not apply here.
+    warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
+    for one_epoch in contenders.values():
+        one_epoch()  # Warm-up: compilation, allocator, worker start-up paths.
+    seconds = {name: [] for name in contenders}
+    for _ in range(args.rounds):
+        for name, one_epoch in contenders.items():
+            seconds[name].append(one_epoch())
+    rates = {name: rows / statistics.median(times) for name, times in seconds.items()}
+    jax_rate = next(iter(rates.values()))
+    for name, rate in rates.items():
+        print(f"{name:34s} {rate:10.0f} samples/s")
+    names = list(rates)
+    print(f"jax / num_workers=2: {jax_rate / rates[names[1]]:.2f}x  (target >= 2x)")
+    print(f"jax / num_workers=0: {jax_rate / rates[names[2]]:.2f}x  (target >= 1.2x)")
+    return 0

@@ -1,0 +1,1 @@
+"""The CVAE prior: from audio-CLIP embeddings to MineCLIP visual goals, in pure JAX."""

@@ -1,0 +1,164 @@
+"""Subcommands of the prior: prior-data, train-prior, eval-prior, predict-goal."""
+
+import json
+import sys
+
+import numpy as np
+
+from jaxclip.arguments import non_negative_float, positive_float, positive_int
+from jaxclip.config import OptimConfig, TrainConfig
+from jaxclip.data import AST_LOGITS_DIM, MINECLIP_DIM, load_pairs, require_min_rows
+from jaxclip.fileio import save_npz_atomic
+from prior.config import PriorConfig, PriorObjective
+from prior.evaluate import MODES
+from prior.loss import KL_REDUCTIONS
+
+PRIOR_AUDIO_HINT = (
+    "; the prior takes 512-d audio-CLIP embeddings, not 527-d AST logits: "
+    "build its data with `steve-audio prior-data`"
+)
+
+
+def register(subparsers) -> None:
+    data = subparsers.add_parser("prior-data", help="build the prior's dataset with a CLIP run")
+    data.add_argument("--clip", required=True, help="finished train-clip run directory")
+    data.add_argument("--data", required=True, help="AV-CLIP dataset: audio (N,527), video")
+    data.add_argument("--out", required=True, help="prior dataset: audio (N,512), video (N,512)")
+    data.add_argument("--drop-nonfinite", action="store_true")
+    data.set_defaults(handler=run_prior_data)
+
+    train = subparsers.add_parser("train-prior", help="train the CVAE prior")
+    train.add_argument("--train", required=True, help="prior dataset from prior-data")
+    train.add_argument("--val", help="held-out prior dataset; picks the best epoch")
+    train.add_argument("--out", required=True, help="run directory")
+    train.add_argument("--epochs", type=positive_int, default=500)
+    train.add_argument("--batch-size", type=positive_int, default=2048)
+    train.add_argument("--lr", type=positive_float, default=1e-4)
+    train.add_argument("--weight-decay", type=non_negative_float, default=0.01)
+    train.add_argument("--beta", type=float, default=1.0, help="weight of the KL term (>= 0)")
+    train.add_argument(
+        "--kl-reduction",
+        choices=KL_REDUCTIONS,
+        default="sum",
+        help="sum over batch and latent (the original) or mean per sample",
+    )
+    train.add_argument("--latent-dim", type=positive_int, default=256)
+    train.add_argument("--hidden-dim", type=positive_int, default=256)
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--checkpoint-every", type=positive_int, default=50)
+    train.add_argument("--resume", action="store_true")
+    train.add_argument("--drop-nonfinite", action="store_true")
+    train.set_defaults(handler=run_train_prior)
+
+    for name, helptext in (
+        ("eval-prior", "metrics of a prior run, as JSON"),
+        ("predict-goal", "visual goals for audio-CLIP embeddings"),
+    ):
+        command = subparsers.add_parser(name, help=helptext)
+        command.add_argument("--run", required=True, help="finished train-prior run directory")
+        command.add_argument("--data", required=True, help="prior dataset (audio (N,512))")
+        command.add_argument(
+            "--mode", choices=MODES, default="deterministic", help="z = 0, or z ~ N(0, I)"
+        )
+        command.add_argument(
+            "--samples",
+            type=positive_int,
+            default=1,
+            help="stochastic mode: average the decodings of K draws",
+        )
+        command.add_argument("--seed", type=int, default=0)
+        command.add_argument("--drop-nonfinite", action="store_true")
+        if name == "predict-goal":
+            command.add_argument("--out", required=True, help="G.npz with goal (N,512)")
+    subparsers.choices["eval-prior"].set_defaults(handler=run_eval_prior)
+    subparsers.choices["predict-goal"].set_defaults(handler=run_predict_goal)
+
+
+def run_prior_data(args) -> int:
+    from jaxclip.clip_run import load_clip_run
+    from jaxclip.clip_training import embed_dataset
+
+    config, _, state, _ = load_clip_run(args.clip)
+    data = load_pairs(args.data, audio_dim=AST_LOGITS_DIM, drop_nonfinite=args.drop_nonfinite)
+    audio, _ = embed_dataset(state, data, config)
+    extras = {key: value for key, value in data.items() if key not in ("audio", "video")}
+    save_npz_atomic(args.out, {"audio": audio, "video": data["video"], **extras})
+    print(
+        f"wrote {args.out}: audio {audio.shape} (audio-CLIP), video {data['video'].shape}"
+        + (f", carried {', '.join(sorted(extras))}" if extras else ""),
+        file=sys.stderr,
+    )
+    return 0
+
+
+def load_prior_pairs(path, drop_nonfinite: bool):
+    return load_pairs(
+        path, audio_dim=MINECLIP_DIM, drop_nonfinite=drop_nonfinite, audio_hint=PRIOR_AUDIO_HINT
+    )
+
+
+def run_train_prior(args) -> int:
+    from jaxclip.errors import UserInputError
+    from prior.training import train_prior_run
+
+    if not args.beta >= 0:
+        raise UserInputError(f"--beta must be >= 0, got {args.beta}")
+    config = PriorConfig(hidden_dim=args.hidden_dim, latent_dim=args.latent_dim)
+    objective = PriorObjective(beta=args.beta, kl_reduction=args.kl_reduction)
+    train_config = TrainConfig(
+        batch_size=args.batch_size,
+        seed=args.seed,
+        optim=OptimConfig(learning_rate=args.lr, weight_decay=args.weight_decay),
+    )
+    train = load_prior_pairs(args.train, args.drop_nonfinite)
+    require_min_rows(train, args.batch_size, args.train)
+    val = load_prior_pairs(args.val, args.drop_nonfinite) if args.val else None
+    train_prior_run(
+        args.out,
+        config,
+        objective,
+        train_config,
+        train,
+        val,
+        epochs=args.epochs,
+        checkpoint_every=args.checkpoint_every,
+        resume=args.resume,
+    )
+    print(f"finished: {args.out} (best epoch in checkpoints/best.npz)", file=sys.stderr)
+    return 0
+
+
+def _run_and_data(args):
+    from prior.training import load_prior_run
+
+    config, _, params, record = load_prior_run(args.run)
+    return config, params, record, load_prior_pairs(args.data, args.drop_nonfinite)
+
+
+def run_eval_prior(args) -> int:
+    from prior.evaluate import evaluate_prior
+
+    config, params, record, data = _run_and_data(args)
+    metrics = evaluate_prior(
+        params,
+        data,
+        config,
+        record["train_video_mean"],
+        mode=args.mode,
+        samples=args.samples,
+        seed=args.seed,
+    )
+    print(json.dumps(metrics, sort_keys=True))
+    return 0
+
+
+def run_predict_goal(args) -> int:
+    from prior.evaluate import predict_goals
+
+    config, params, _, data = _run_and_data(args)
+    goal = predict_goals(
+        params, data["audio"], config, mode=args.mode, samples=args.samples, seed=args.seed
+    )
+    save_npz_atomic(args.out, {"goal": goal.astype(np.float32)})
+    print(f"wrote {args.out}: goal {goal.shape}", file=sys.stderr)
+    return 0

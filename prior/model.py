@@ -1,0 +1,83 @@
+"""The CVAE of REFERENCE §2 as pure functions.
+
+Each MLP is Linear, LayerNorm, ReLU, Linear, LayerNorm, ReLU, Linear. Params use semantic
+names; ``policy_bridge`` maps them to the original ``encoder.{0,1,3,4,6}`` keys.
+"""
+
+import jax
+import jax.numpy as jnp
+
+from jaxclip.layers import (
+    apply_layer_norm,
+    apply_linear,
+    init_layer_norm,
+    init_linear,
+)
+from prior.config import PriorConfig
+
+
+def init_mlp(key, in_dim: int, hidden_dim: int, out_dim: int) -> dict:
+    """``{"input", "input_norm", "hidden", "hidden_norm", "output"}``, torch's default init."""
+    input_key, hidden_key, output_key = jax.random.split(key, 3)
+    return {
+        "input": init_linear(input_key, in_dim, hidden_dim),
+        "input_norm": init_layer_norm(hidden_dim),
+        "hidden": init_linear(hidden_key, hidden_dim, hidden_dim),
+        "hidden_norm": init_layer_norm(hidden_dim),
+        "output": init_linear(output_key, hidden_dim, out_dim),
+    }
+
+
+def apply_mlp(params: dict, x: jax.Array, eps: float) -> jax.Array:
+    """(B, in) -> (B, out)."""
+    h = jax.nn.relu(apply_layer_norm(params["input_norm"], apply_linear(params["input"], x), eps))
+    h = jax.nn.relu(apply_layer_norm(params["hidden_norm"], apply_linear(params["hidden"], h), eps))
+    return apply_linear(params["output"], h)
+
+
+def init_cvae(key, config: PriorConfig) -> dict:
+    """``{"encoder": mlp, "decoder": mlp}``."""
+    encoder_key, decoder_key = jax.random.split(key)
+    return {
+        "encoder": init_mlp(
+            encoder_key,
+            config.input_dim + config.condition_dim,
+            config.hidden_dim,
+            2 * config.latent_dim,
+        ),
+        "decoder": init_mlp(
+            decoder_key,
+            config.latent_dim + config.condition_dim,
+            config.hidden_dim,
+            config.input_dim,
+        ),
+    }
+
+
+def encode(params: dict, visual, condition, config: PriorConfig):
+    """[visual (B, 512) ‖ condition (B, 512)] -> mu (B, latent), logvar (B, latent)."""
+    stats = apply_mlp(
+        params["encoder"], jnp.concatenate([visual, condition], axis=-1), config.layer_norm_eps
+    )
+    return jnp.split(stats, 2, axis=-1)
+
+
+def decode(params: dict, z, condition, config: PriorConfig):
+    """[z (B, latent) ‖ condition (B, 512)] -> predicted visual embedding (B, 512)."""
+    return apply_mlp(
+        params["decoder"], jnp.concatenate([z, condition], axis=-1), config.layer_norm_eps
+    )
+
+
+def sample_goal(params: dict, condition, config: PriorConfig, *, key=None, samples: int = 1):
+    """Visual goals for conditions (B, 512) -> (B, 512).
+
+    With ``key=None`` the mode is deterministic (z = 0, STEVE-1's TranslatorVAE option);
+    otherwise z ~ N(0, I), and the decodings of ``samples`` draws are averaged.
+    """
+    if key is None:
+        z = jnp.zeros((condition.shape[0], config.latent_dim), condition.dtype)
+        return decode(params, z, condition, config)
+    z = jax.random.normal(key, (samples, condition.shape[0], config.latent_dim), condition.dtype)
+    decoded = jax.vmap(lambda one_z: decode(params, one_z, condition, config))(z)
+    return jnp.mean(decoded, axis=0)

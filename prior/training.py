@@ -1,0 +1,141 @@
+"""The prior's train step, validation loss and run directories, on jaxclip's training pieces."""
+
+import functools
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxclip import __version__
+from jaxclip.checkpoint import load_checkpoint
+from jaxclip.chunked import mean_over_batches
+from jaxclip.clip_training import make_optimizer
+from jaxclip.config import TrainConfig, config_to_dict, train_config_from_dict
+from jaxclip.data import fingerprint
+from jaxclip.epoch import make_epoch_fn
+from jaxclip.optim import apply_updates
+from jaxclip.rundir import checkpoint_path, load_finished_run
+from jaxclip.trainer import FitSpec, finish_run, fit, open_run
+from prior.config import PriorConfig, PriorObjective
+from prior.loss import cvae_loss
+from prior.model import init_cvae
+
+KIND = "prior"
+VALIDATION_KEY_SEED = 12345  # One fixed key, so validation losses compare across epochs.
+
+
+def init_prior_train_state(config: PriorConfig, train_config: TrainConfig) -> dict:
+    init_key, run_key = jax.random.split(jax.random.PRNGKey(train_config.seed))
+    params = init_cvae(init_key, config)
+    return {
+        "params": params,
+        "opt_state": make_optimizer(train_config.optim).init(params),
+        "key": run_key,
+        "epoch": jnp.zeros((), jnp.int32),
+    }
+
+
+def prior_train_step(state, batch, key, *, config, objective, optimizer):
+    """One AdamW step on ``beta * KL + MSE`` with a reparameterised z drawn from ``key``."""
+    grads, metrics = jax.grad(
+        lambda params: cvae_loss(params, batch, key, config, objective), has_aux=True
+    )(state["params"])
+    updates, opt_state = optimizer.update(grads, state["opt_state"], state["params"])
+    params = apply_updates(state["params"], updates)
+    return {**state, "params": params, "opt_state": opt_state}, metrics
+
+
+@functools.partial(jax.jit, static_argnames=("config", "objective"))
+def _batch_loss(params, batch, key, config, objective):
+    return cvae_loss(params, batch, key, config, objective)[0]
+
+
+def validation_loss(params, data: dict, config, objective, batch_size: int) -> float:
+    """The training objective on held-out pairs, averaged over batches, with a fixed key."""
+    key = jax.random.PRNGKey(VALIDATION_KEY_SEED)
+    arrays = {"audio": data["audio"], "video": data["video"]}
+    return mean_over_batches(
+        lambda batch: _batch_loss(params, batch, key, config, objective), arrays, batch_size
+    )
+
+
+def run_record(config, objective, train_config, train_data) -> dict:
+    return {
+        "kind": KIND,
+        "version": __version__,
+        "config": {
+            "model": config_to_dict(config),
+            "objective": config_to_dict(objective),
+            "train": config_to_dict(train_config),
+        },
+        "data_fingerprint": fingerprint(train_data),
+        "num_train": int(train_data["audio"].shape[0]),
+        # The "always predict the training mean" baseline of eval-prior needs it.
+        "train_video_mean": np.mean(train_data["video"], axis=0, dtype=np.float64).tolist(),
+        "finished": False,
+    }
+
+
+def train_prior_run(
+    run_dir,
+    config: PriorConfig,
+    objective: PriorObjective,
+    train_config: TrainConfig,
+    train_data: dict,
+    val_data: dict | None,
+    *,
+    epochs: int,
+    checkpoint_every: int,
+    resume: bool,
+    on_epoch_end=None,
+) -> dict:
+    """Trains (or resumes) a prior run. With validation data, ``best`` keeps the epoch of the
+    lowest validation loss; without it, ``best`` is the lowest training loss."""
+    record = run_record(config, objective, train_config, train_data)
+    state, records, best = open_run(
+        run_dir,
+        record,
+        lambda: init_prior_train_state(config, train_config),
+        resume=resume,
+        epochs=epochs,
+    )
+    batch_size = train_config.batch_size
+    optimizer = make_optimizer(train_config.optim)
+    step = functools.partial(
+        prior_train_step, config=config, objective=objective, optimizer=optimizer
+    )
+    evaluate = None
+    if val_data is not None:
+
+        def evaluate(s):
+            return {
+                "val_loss": validation_loss(s["params"], val_data, config, objective, batch_size)
+            }
+
+    spec = FitSpec(
+        run_dir=Path(run_dir),
+        epochs=epochs,
+        checkpoint_every=checkpoint_every,
+        samples_per_epoch=(train_data["audio"].shape[0] // batch_size) * batch_size,
+        learning_rate=train_config.optim.learning_rate,
+        evaluate=evaluate,
+        select_best="val_loss" if val_data is not None else "train_loss",
+        on_epoch_end=on_epoch_end,
+        progress_label="train-prior",
+    )
+    device_train = jax.device_put({"audio": train_data["audio"], "video": train_data["video"]})
+    state = fit(spec, make_epoch_fn(step, batch_size), state, device_train, records, best)
+    finish_run(run_dir, record, epochs)
+    return state
+
+
+def load_prior_run(run_dir, which: str = "best"):
+    """(config, objective, params, record) of a finished prior run's ``best`` (or ``last``)."""
+    record = load_finished_run(run_dir, KIND)
+    config = PriorConfig(**record["config"]["model"])
+    objective = PriorObjective(**record["config"]["objective"])
+    train_config = train_config_from_dict(record["config"]["train"])
+    template = jax.eval_shape(lambda: init_prior_train_state(config, train_config))
+    state, _ = load_checkpoint(checkpoint_path(run_dir, which), template)
+    return config, objective, state["params"], record

@@ -1,0 +1,209 @@
+import json
+
+import numpy as np
+import pytest
+
+from tests.conftest import SMALL_NET, assert_clean_failure
+
+PRIOR_KEYS = {
+    "mse",
+    "cosine_mean",
+    "cosine_median",
+    "r1",
+    "r5",
+    "r10",
+    "baseline_mse",
+    "baseline_cosine_mean",
+    "baseline_r1",
+    "baseline_r5",
+    "baseline_r10",
+    "task_accuracy",
+    "n",
+}
+SMALL_PRIOR = ["--hidden-dim", "32", "--latent-dim", "8", "--batch-size", "64"]
+
+
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory, synthetic_files):
+    """train-clip -> prior-data (train and val) -> train-prior, through the real CLI."""
+    from jaxclip.cli import main
+
+    root = tmp_path_factory.mktemp("pipeline")
+    clip, prior = root / "clip", root / "prior"
+    steps = [
+        [
+            "train-clip",
+            "--train",
+            synthetic_files["train"],
+            "--out",
+            clip,
+            "--epochs",
+            "2",
+            "--batch-size",
+            "64",
+            *SMALL_NET,
+        ],
+        [
+            "prior-data",
+            "--clip",
+            clip,
+            "--data",
+            synthetic_files["train"],
+            "--out",
+            root / "p_train.npz",
+        ],
+        [
+            "prior-data",
+            "--clip",
+            clip,
+            "--data",
+            synthetic_files["val"],
+            "--out",
+            root / "p_val.npz",
+        ],
+        [
+            "train-prior",
+            "--train",
+            root / "p_train.npz",
+            "--val",
+            root / "p_val.npz",
+            "--out",
+            prior,
+            "--epochs",
+            "3",
+            *SMALL_PRIOR,
+        ],
+    ]
+    for step in steps:
+        assert main([str(a) for a in step]) == 0, step
+    return {
+        "root": root,
+        "clip": clip,
+        "prior": prior,
+        "train": root / "p_train.npz",
+        "val": root / "p_val.npz",
+    }
+
+
+def test_prior_data_has_the_original_format_and_carries_extra_keys(pipeline):
+    with np.load(pipeline["val"]) as data:
+        assert data["audio"].shape == (256, 512) and data["video"].shape == (256, 512)
+        assert data["task"].shape == (256,)
+
+
+def test_eval_prior_prints_every_key(cli, pipeline):
+    result = cli("eval-prior", "--run", pipeline["prior"], "--data", pipeline["val"])
+    assert result.code == 0, result.err
+    metrics = json.loads(result.out)
+    assert PRIOR_KEYS <= metrics.keys()
+    assert metrics["n"] == 256 and 0 <= metrics["task_accuracy"] <= 1
+    stochastic = json.loads(
+        cli(
+            "eval-prior",
+            "--run",
+            pipeline["prior"],
+            "--data",
+            pipeline["val"],
+            "--mode",
+            "stochastic",
+            "--samples",
+            "3",
+        ).out
+    )
+    assert stochastic["mode"] == "stochastic" and stochastic["mse"] != metrics["mse"]
+
+
+def test_task_accuracy_is_null_without_task_key(cli, pipeline, write_npz):
+    with np.load(pipeline["val"]) as data:
+        bare = write_npz("bare.npz", audio=data["audio"], video=data["video"])
+    metrics = json.loads(cli("eval-prior", "--run", pipeline["prior"], "--data", bare).out)
+    assert metrics["task_accuracy"] is None
+
+
+def test_predict_goal_writes_float32_goals(cli, pipeline, tmp_path):
+    out = tmp_path / "g.npz"
+    result = cli(
+        "predict-goal",
+        "--run",
+        pipeline["prior"],
+        "--data",
+        pipeline["val"],
+        "--mode",
+        "stochastic",
+        "--samples",
+        "2",
+        "--seed",
+        "4",
+        "--out",
+        out,
+    )
+    assert result.code == 0, result.err
+    with np.load(out) as goals:
+        assert goals["goal"].shape == (256, 512) and goals["goal"].dtype == np.float32
+
+
+def test_prior_metrics_log_and_best_checkpoint(pipeline):
+    records = [
+        json.loads(x) for x in (pipeline["prior"] / "metrics.jsonl").read_text().splitlines()
+    ]
+    assert [r["epoch"] for r in records] == [1, 2, 3] and "val_loss" in records[0]
+    assert (pipeline["prior"] / "checkpoints" / "best.npz").is_file()
+
+
+def test_ast_logits_are_refused_with_a_hint(cli, synthetic_files, tmp_path):
+    result = cli(
+        "train-prior", "--train", synthetic_files["train"], "--out", tmp_path / "p", *SMALL_PRIOR
+    )
+    assert_clean_failure(result, "expected (N, 512)", "not 527-d AST logits")
+    assert not (tmp_path / "p").exists()
+
+
+def test_unfinished_clip_run_is_refused(cli, synthetic_files, tmp_path, pipeline):
+    import shutil
+
+    unfinished = tmp_path / "clip"
+    shutil.copytree(pipeline["clip"], unfinished)
+    record = json.loads((unfinished / "run.json").read_text())
+    (unfinished / "run.json").write_text(json.dumps({**record, "finished": False}))
+    result = cli(
+        "prior-data",
+        "--clip",
+        unfinished,
+        "--data",
+        synthetic_files["val"],
+        "--out",
+        tmp_path / "p.npz",
+    )
+    assert_clean_failure(result, "has not finished")
+    result = cli(
+        "prior-data",
+        "--clip",
+        pipeline["prior"],
+        "--data",
+        synthetic_files["val"],
+        "--out",
+        tmp_path / "p.npz",
+    )
+    assert_clean_failure(result, "expected a 'clip' run")
+    assert not (tmp_path / "p.npz").exists()
+
+
+def test_nan_rows_and_negative_beta(cli, pipeline, write_npz, tmp_path):
+    with np.load(pipeline["train"]) as data:
+        audio = data["audio"].copy()
+        audio[:4, 0] = np.nan
+        nan_file = write_npz("nan.npz", audio=audio, video=data["video"])
+    result = cli("train-prior", "--train", nan_file, "--out", tmp_path / "p", *SMALL_PRIOR)
+    assert_clean_failure(result, "4 of 512 rows")
+    result = cli(
+        "train-prior",
+        "--train",
+        pipeline["train"],
+        "--out",
+        tmp_path / "p",
+        "--beta",
+        "-1",
+        *SMALL_PRIOR,
+    )
+    assert_clean_failure(result, "--beta must be >= 0")
+    assert not (tmp_path / "p").exists()

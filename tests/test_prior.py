@@ -1,0 +1,184 @@
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import torch
+
+from jaxclip.checkpoint import read_checkpoint
+from jaxclip.config import OptimConfig, TrainConfig
+from jaxclip.rundir import checkpoint_path, read_metrics
+from policy_bridge.torch_prior import CVAE
+from prior.config import STEVE1_PRIOR, PriorConfig, PriorObjective
+from prior.loss import cvae_loss, gaussian_kl
+from prior.model import decode, encode, init_cvae, sample_goal
+from prior.training import train_prior_run
+
+CONFIG = PriorConfig(input_dim=12, condition_dim=10, hidden_dim=16, latent_dim=6)
+TORCH_INDEX = {"input": 0, "input_norm": 1, "hidden": 3, "hidden_norm": 4, "output": 6}
+
+
+def to_torch(params, config=CONFIG) -> CVAE:
+    module = CVAE(config.input_dim, config.condition_dim, config.hidden_dim, config.latent_dim)
+    state = {
+        f"{part}.{TORCH_INDEX[name]}.{leaf}": torch.tensor(np.asarray(value))
+        for part in ("encoder", "decoder")
+        for name, layer in params[part].items()
+        for leaf, value in layer.items()
+    }
+    module.load_state_dict(state, strict=True)
+    return module
+
+
+def random_inputs(seed=0, n=9):
+    rng = np.random.default_rng(seed)
+    return (
+        rng.normal(size=(n, CONFIG.input_dim)).astype(np.float32),
+        rng.normal(size=(n, CONFIG.condition_dim)).astype(np.float32),
+    )
+
+
+def relative_error(ours, theirs):
+    theirs = theirs.detach().numpy()
+    return np.linalg.norm(np.asarray(ours) - theirs) / np.linalg.norm(theirs)
+
+
+def test_kl_matches_closed_form_of_diagonal_gaussians():
+    rng = np.random.default_rng(0)
+    mu, logvar = rng.normal(size=(5, 4)), rng.normal(size=(5, 4)) * 0.5
+    var = np.exp(logvar)
+    closed = 0.5 * np.sum(var + mu**2 - 1 - np.log(var))
+    np.testing.assert_allclose(gaussian_kl(mu, logvar, "sum"), closed, rtol=1e-5)
+    np.testing.assert_allclose(gaussian_kl(mu, logvar, "mean"), closed / 5, rtol=1e-5)
+
+
+def test_kl_matches_monte_carlo_estimate():
+    mu, logvar = np.array([[0.7, -0.3]]), np.array([[-0.4, 0.5]])
+    std = np.exp(0.5 * logvar)
+    z = mu + std * np.random.default_rng(1).normal(size=(400_000, 2))
+    log_q = -0.5 * np.sum(((z - mu) / std) ** 2 + logvar + np.log(2 * np.pi), axis=1)
+    log_p = -0.5 * np.sum(z**2 + np.log(2 * np.pi), axis=1)
+    np.testing.assert_allclose(gaussian_kl(mu, logvar), np.mean(log_q - log_p), rtol=2e-2)
+
+
+def test_loss_matches_numpy_reference():
+    params = init_cvae(jax.random.PRNGKey(0), CONFIG)
+    visual, condition = random_inputs()
+    key = jax.random.PRNGKey(3)
+    objective = PriorObjective(beta=0.5)
+    loss, metrics = cvae_loss(params, {"video": visual, "audio": condition}, key, CONFIG, objective)
+    module = to_torch(params)
+    mu, logvar = (
+        t.detach().numpy() for t in module.encode(torch.tensor(visual), torch.tensor(condition))
+    )
+    eps = np.asarray(jax.random.normal(key, mu.shape))
+    z = mu + np.exp(0.5 * logvar) * eps
+    reconstruction = module.decode(torch.tensor(z), torch.tensor(condition)).detach().numpy()
+    mse = np.mean((reconstruction - visual) ** 2)
+    kl = -0.5 * np.sum(1 + logvar - mu**2 - np.exp(logvar))
+    np.testing.assert_allclose(metrics["mse"], mse, rtol=1e-5)
+    np.testing.assert_allclose(metrics["kl"], kl, rtol=1e-5)
+    np.testing.assert_allclose(loss, 0.5 * kl + mse, rtol=1e-5)
+
+
+def test_encoder_and_decoder_match_torch_layout():
+    params = init_cvae(jax.random.PRNGKey(1), CONFIG)
+    module = to_torch(params)
+    visual, condition = random_inputs(2)
+    mu, logvar = encode(params, visual, condition, CONFIG)
+    torch_mu, torch_logvar = module.encode(torch.tensor(visual), torch.tensor(condition))
+    assert relative_error(mu, torch_mu) <= 1e-5 and relative_error(logvar, torch_logvar) <= 1e-5
+    z = np.random.default_rng(3).normal(size=(9, CONFIG.latent_dim)).astype(np.float32)
+    ours = decode(params, z, condition, CONFIG)
+    assert relative_error(ours, module.decode(torch.tensor(z), torch.tensor(condition))) <= 1e-5
+    deterministic = sample_goal(params, condition, CONFIG)
+    assert relative_error(deterministic, module.sample(torch.tensor(condition), True)) <= 1e-5
+
+
+def test_init_follows_torch_default_and_steve1_sizes_are_a_config_away():
+    params = init_cvae(jax.random.PRNGKey(0), PriorConfig())
+    bound = 1 / np.sqrt(1024)
+    weight = np.asarray(params["encoder"]["input"]["weight"])
+    assert weight.shape == (256, 1024) and np.abs(weight).max() <= bound
+    assert np.abs(weight).max() > 0.9 * bound
+    steve1 = jax.eval_shape(lambda: init_cvae(jax.random.PRNGKey(0), STEVE1_PRIOR))
+    assert steve1["encoder"]["output"]["weight"].shape == (1024, 512)
+    assert steve1["decoder"]["input"]["weight"].shape == (512, 1024)
+
+
+def test_stochastic_sampling_averages_draws():
+    params = init_cvae(jax.random.PRNGKey(0), CONFIG)
+    _, condition = random_inputs()
+    one = sample_goal(params, condition, CONFIG, key=jax.random.PRNGKey(0))
+    many = sample_goal(params, condition, CONFIG, key=jax.random.PRNGKey(0), samples=64)
+    zero = sample_goal(params, condition, CONFIG)
+    assert one.shape == many.shape == (9, CONFIG.input_dim)
+    assert jnp.linalg.norm(many - zero) < jnp.linalg.norm(one - zero)
+
+
+def small_prior_data(seed, n=96):
+    rng = np.random.default_rng(seed)
+    condition = rng.normal(size=(n, CONFIG.condition_dim)).astype(np.float32)
+    mixing = np.random.default_rng(0).normal(size=(CONFIG.condition_dim, CONFIG.input_dim))
+    visual = np.tanh(condition @ mixing).astype(np.float32)
+    return {"audio": condition, "video": visual}
+
+
+TRAIN = TrainConfig(batch_size=32, optim=OptimConfig(learning_rate=3e-3))
+
+
+def test_best_checkpoint_is_the_epoch_of_lowest_validation_loss(tmp_path):
+    train, val = small_prior_data(1), small_prior_data(2)
+    # A high learning rate makes the validation loss go up and down, so "best" != "last".
+    noisy = dataclasses.replace(TRAIN, optim=OptimConfig(learning_rate=0.05))
+    train_prior_run(
+        tmp_path,
+        CONFIG,
+        PriorObjective(),
+        noisy,
+        train,
+        val,
+        epochs=12,
+        checkpoint_every=4,
+        resume=False,
+    )
+    records = read_metrics(tmp_path)
+    best_epoch = min(records, key=lambda r: r["val_loss"])["epoch"]
+    _, meta = read_checkpoint(checkpoint_path(tmp_path, "best"))
+    assert meta["epoch"] == best_epoch
+    _, last_meta = read_checkpoint(checkpoint_path(tmp_path, "last"))
+    assert last_meta["best"]["epoch"] == best_epoch
+
+
+def test_prior_resume_is_bitwise_identical(tmp_path):
+    train, val = small_prior_data(1), small_prior_data(2)
+    kwargs = dict(epochs=5, checkpoint_every=2)
+    train_prior_run(
+        tmp_path / "whole", CONFIG, PriorObjective(), TRAIN, train, val, resume=False, **kwargs
+    )
+
+    def interrupt(epoch):
+        if epoch == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train_prior_run(
+            tmp_path / "cut",
+            CONFIG,
+            PriorObjective(),
+            TRAIN,
+            train,
+            val,
+            resume=False,
+            on_epoch_end=interrupt,
+            **kwargs,
+        )
+    train_prior_run(
+        tmp_path / "cut", CONFIG, PriorObjective(), TRAIN, train, val, resume=True, **kwargs
+    )
+    for which in ("last", "best"):
+        whole = read_checkpoint(checkpoint_path(tmp_path / "whole", which))[0]
+        cut = read_checkpoint(checkpoint_path(tmp_path / "cut", which))[0]
+        for key in whole:
+            np.testing.assert_array_equal(whole[key], cut[key], err_msg=f"{which} {key}")
