@@ -10,6 +10,7 @@ from jaxclip.errors import TrainingDivergedError, UserInputError
 def build_parser() -> argparse.ArgumentParser:
     from experiments import commands as experiment_commands
     from jaxclip import commands as clip_commands
+    from policy_bridge import commands as bridge_commands
     from prior import commands as prior_commands
 
     parser = argparse.ArgumentParser(
@@ -17,7 +18,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Train the STEVE-Audio Audio-Video CLIP and prior in pure JAX.",
     )
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for package in (clip_commands, prior_commands, experiment_commands):
+    for package in (clip_commands, prior_commands, bridge_commands, experiment_commands):
         package.register(subparsers)
     return parser
 

@@ -14,6 +14,7 @@ from jaxclip.synth import synthesize  # noqa: E402
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 SMALL_NET = ["--hidden-dim", "32", "--num-layers", "3"]
+SMALL_PRIOR = ["--hidden-dim", "32", "--latent-dim", "8", "--batch-size", "64"]
 
 
 class CliResult:
@@ -70,3 +71,65 @@ def write_npz(tmp_path):
         return path
 
     return write
+
+
+@pytest.fixture(scope="session")
+def pipeline(tmp_path_factory, synthetic_files):
+    """train-clip -> prior-data (train and val) -> train-prior, through the real CLI."""
+    from jaxclip.cli import main
+
+    root = tmp_path_factory.mktemp("pipeline")
+    clip, prior = root / "clip", root / "prior"
+    steps = [
+        [
+            "train-clip",
+            "--train",
+            synthetic_files["train"],
+            "--out",
+            clip,
+            "--epochs",
+            "2",
+            "--batch-size",
+            "64",
+            *SMALL_NET,
+        ],
+        [
+            "prior-data",
+            "--clip",
+            clip,
+            "--data",
+            synthetic_files["train"],
+            "--out",
+            root / "p_train.npz",
+        ],
+        [
+            "prior-data",
+            "--clip",
+            clip,
+            "--data",
+            synthetic_files["val"],
+            "--out",
+            root / "p_val.npz",
+        ],
+        [
+            "train-prior",
+            "--train",
+            root / "p_train.npz",
+            "--val",
+            root / "p_val.npz",
+            "--out",
+            prior,
+            "--epochs",
+            "3",
+            *SMALL_PRIOR,
+        ],
+    ]
+    for step in steps:
+        assert main([str(a) for a in step]) == 0, step
+    return {
+        "root": root,
+        "clip": clip,
+        "prior": prior,
+        "train": root / "p_train.npz",
+        "val": root / "p_val.npz",
+    }

@@ -1,9 +1,8 @@
 import json
 
 import numpy as np
-import pytest
 
-from tests.conftest import SMALL_NET, assert_clean_failure
+from tests.conftest import SMALL_PRIOR, assert_clean_failure
 
 PRIOR_KEYS = {
     "mse",
@@ -20,69 +19,6 @@ PRIOR_KEYS = {
     "task_accuracy",
     "n",
 }
-SMALL_PRIOR = ["--hidden-dim", "32", "--latent-dim", "8", "--batch-size", "64"]
-
-
-@pytest.fixture(scope="module")
-def pipeline(tmp_path_factory, synthetic_files):
-    """train-clip -> prior-data (train and val) -> train-prior, through the real CLI."""
-    from jaxclip.cli import main
-
-    root = tmp_path_factory.mktemp("pipeline")
-    clip, prior = root / "clip", root / "prior"
-    steps = [
-        [
-            "train-clip",
-            "--train",
-            synthetic_files["train"],
-            "--out",
-            clip,
-            "--epochs",
-            "2",
-            "--batch-size",
-            "64",
-            *SMALL_NET,
-        ],
-        [
-            "prior-data",
-            "--clip",
-            clip,
-            "--data",
-            synthetic_files["train"],
-            "--out",
-            root / "p_train.npz",
-        ],
-        [
-            "prior-data",
-            "--clip",
-            clip,
-            "--data",
-            synthetic_files["val"],
-            "--out",
-            root / "p_val.npz",
-        ],
-        [
-            "train-prior",
-            "--train",
-            root / "p_train.npz",
-            "--val",
-            root / "p_val.npz",
-            "--out",
-            prior,
-            "--epochs",
-            "3",
-            *SMALL_PRIOR,
-        ],
-    ]
-    for step in steps:
-        assert main([str(a) for a in step]) == 0, step
-    return {
-        "root": root,
-        "clip": clip,
-        "prior": prior,
-        "train": root / "p_train.npz",
-        "val": root / "p_val.npz",
-    }
 
 
 def test_prior_data_has_the_original_format_and_carries_extra_keys(pipeline):

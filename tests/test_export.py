@@ -1,0 +1,160 @@
+import json
+
+import jax
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from jaxclip.clip_run import load_clip_run
+from jaxclip.model import apply_clip
+from policy_bridge.torch_mapping import AudioVideoProjections
+from policy_bridge.torch_prior import CVAE
+from prior.model import decode, sample_goal
+from prior.training import load_prior_run
+from tests.conftest import assert_clean_failure
+
+
+def export_args(pipeline, out, *extra):
+    return [
+        "export",
+        "--clip",
+        pipeline["clip"],
+        "--prior",
+        pipeline["prior"],
+        "--out",
+        out,
+        *extra,
+    ]
+
+
+def relative_error(ours, theirs) -> float:
+    ours, theirs = np.asarray(ours), theirs.detach().numpy()
+    return float(np.linalg.norm(ours - theirs) / np.linalg.norm(theirs))
+
+
+@pytest.fixture(scope="module")
+def exported(pipeline, tmp_path_factory):
+    from jaxclip.cli import main
+
+    out = tmp_path_factory.mktemp("export")
+    args = ["export", "--clip", pipeline["clip"], "--prior", pipeline["prior"], "--out", out]
+    assert main([str(a) for a in args]) == 0
+    return out
+
+
+def torch_projections(config) -> AudioVideoProjections:
+    return AudioVideoProjections(hidden=config.audio.hidden_dim, num_layers=config.audio.num_layers)
+
+
+@pytest.mark.parametrize("train", [False, True])
+def test_avclip_export_loads_strict_and_matches_jax(exported, pipeline, train):
+    config, _, state, _ = load_clip_run(pipeline["clip"])
+    module = torch_projections(config)
+    checkpoint = torch.load(exported / "avclip.pth", weights_only=True)
+    module.load_state_dict(checkpoint["state_dict"], strict=True)
+    assert checkpoint["state_dict"]["audio_projection.bn.num_batches_tracked"].dtype == torch.int64
+    rng = np.random.default_rng(0)
+    audio = rng.normal(-4, 2, size=(16, 527)).astype(np.float32)
+    video = rng.normal(size=(16, 512)).astype(np.float32)
+    ours_audio, ours_video, _ = apply_clip(
+        state["params"], state["model_state"], audio, video, config, train=train
+    )
+    module.train(train)
+    with torch.no_grad():
+        theirs_audio = module.audio_projection(torch.from_numpy(audio))
+        theirs_video = module.video_projection(torch.from_numpy(video))
+    assert relative_error(ours_audio, theirs_audio) <= 1e-5
+    assert relative_error(ours_video, theirs_video) <= 1e-5
+    np.testing.assert_allclose(
+        float(module.logit_scale.detach()), float(state["params"]["logit_scale"])
+    )
+
+
+def test_prior_export_matches_jax_deterministic_and_with_the_same_z(exported, pipeline):
+    config, _, params, _ = load_prior_run(pipeline["prior"])
+    module = CVAE(hidden_dim=config.hidden_dim, latent_dim=config.latent_dim)
+    module.load_state_dict(
+        torch.load(exported / "audio_prior.pth", weights_only=True)["state_dict"], strict=True
+    )
+    condition = np.random.default_rng(1).normal(size=(8, 512)).astype(np.float32)
+    ours = sample_goal(params, condition, config)
+    assert relative_error(ours, module.sample(torch.from_numpy(condition), True)) <= 1e-5
+    z = np.array(jax.random.normal(jax.random.PRNGKey(2), (8, config.latent_dim)))
+    with torch.no_grad():
+        theirs = module.decode(torch.from_numpy(z), torch.from_numpy(condition))
+    assert relative_error(decode(params, z, condition, config), theirs) <= 1e-5
+
+
+def test_safetensors_copies_and_manifest(exported, pipeline):
+    torch_sd = torch.load(exported / "avclip.pth", weights_only=True)["state_dict"]
+    safe_sd = load_file(str(exported / "avclip.safetensors"))
+    assert torch_sd.keys() == safe_sd.keys()
+    assert all(torch.equal(torch_sd[k], safe_sd[k]) for k in torch_sd)
+    manifest = json.loads((exported / "manifest.json").read_text())
+    assert manifest["avclip"]["shapes"]["audio_projection.linear_0.weights"] == [32, 527]
+    assert manifest["audio_prior"]["shapes"]["encoder.0.weight"] == [32, 1024]
+    assert manifest["version"] and manifest["avclip"]["data_fingerprint"]
+
+
+def fake_original_checkpoint(exported, path, **changes):
+    """A full original-layout AV-CLIP checkpoint: our projections plus random encoder keys."""
+    sd = dict(torch.load(exported / "avclip.pth", weights_only=True)["state_dict"])
+    sd["vision_encoder.conv1.weight"] = torch.randn(4, 3, 2, 2)
+    sd["audio_encoder.module.v.cls_token"] = torch.randn(1, 1, 8)
+    sd.update(changes)
+    torch.save({"state_dict": sd}, path)
+    return sd
+
+
+def test_base_checkpoint_gets_our_projections(cli, exported, pipeline, tmp_path):
+    base = tmp_path / "original.pth"
+    base_sd = fake_original_checkpoint(
+        exported, base, **{"audio_projection.linear_0.weights": torch.zeros(32, 527)}
+    )
+    out = tmp_path / "drop_in"
+    result = cli(*export_args(pipeline, out, "--base-checkpoint", base, "--bare-state-dict"))
+    assert result.code == 0, result.err
+    merged = torch.load(out / "avclip.pth", weights_only=True)["state_dict"]
+    assert torch.equal(
+        merged["vision_encoder.conv1.weight"], base_sd["vision_encoder.conv1.weight"]
+    )
+    ours = torch.load(exported / "avclip.pth", weights_only=True)["state_dict"]
+    assert torch.equal(
+        merged["audio_projection.linear_0.weights"], ours["audio_projection.linear_0.weights"]
+    )
+    bare = torch.load(out / "audio_prior.pth", weights_only=True)
+    assert "encoder.0.weight" in bare and "state_dict" not in bare
+
+
+def test_base_checkpoint_with_wrong_shape_or_unknown_key(cli, exported, pipeline, tmp_path):
+    export = ["export", "--clip", pipeline["clip"], "--prior", pipeline["prior"]]
+    wrong_shape = tmp_path / "shape.pth"
+    fake_original_checkpoint(
+        exported, wrong_shape, **{"video_projection.linear_3.weights": torch.zeros(5, 5)}
+    )
+    result = cli(*export, "--out", tmp_path / "a", "--base-checkpoint", wrong_shape)
+    assert_clean_failure(result, "video_projection.linear_3.weights", "shape")
+    unknown = tmp_path / "unknown.pth"
+    fake_original_checkpoint(
+        exported, unknown, **{"audio_projection.linear_10.weights": torch.zeros(5, 5)}
+    )
+    result = cli(*export, "--out", tmp_path / "b", "--base-checkpoint", unknown)
+    assert_clean_failure(result, "unknown in base", "linear_10")
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+class Payload:
+    """A non-tensor object: weights_only=True must refuse to unpickle it."""
+
+
+def test_pickle_as_base_checkpoint_and_wrong_run_kind(cli, pipeline, tmp_path):
+    evil = tmp_path / "evil.pth"
+    torch.save({"state_dict": Payload()}, evil)
+    result = cli(*export_args(pipeline, tmp_path / "o", "--base-checkpoint", evil))
+    assert_clean_failure(result, "weights_only")
+    result = cli(
+        "export", "--clip", pipeline["prior"], "--prior", pipeline["prior"], "--out", tmp_path / "o"
+    )
+    assert_clean_failure(result, "expected a 'clip' run")
+    assert not (tmp_path / "o").exists()
