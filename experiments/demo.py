@@ -1,12 +1,14 @@
 """``steve-audio demo``: the whole pipeline on synthetic data, in a few CPU minutes.
 
 Synthesises train/val/test splits with disjoint episodes, trains the paper-sized AV-CLIP,
-evaluates it on the held-out split, prints a table and writes ``curves.png``.
+evaluates it on the held-out split, trains the prior on its embeddings, exports both to
+torch, turns demo audio prompts into STEVE-1 goals, prints tables and writes ``curves.png``.
 """
 
 import sys
 from pathlib import Path
 
+from experiments.demo_bridge import run_bridge_demo
 from experiments.plots import plot_curves
 from jaxclip.clip_run import train_clip_run
 from jaxclip.clip_training import embed_dataset, evaluate_clip
@@ -86,6 +88,7 @@ def run_demo(args) -> int:
         ],
     )
     prior_dir, _ = _train_and_evaluate_prior(out, state, splits, config)
+    run_bridge_demo(out, clip_dir, prior_dir)
     records = read_metrics(clip_dir)
     prior_records = read_metrics(prior_dir)
     plot_curves(

@@ -15,15 +15,16 @@ TORCH_SUFFIXES = (".pt", ".pth")
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | os.PathLike):
+def atomic_path(path: str | os.PathLike, suffix: str = ".tmp"):
     """Yields a temporary path beside ``path``; renames it over ``path`` only on success.
 
     The rename is atomic on one filesystem, so readers see the old file or the new one, never
     a partial write. On error the temporary file is removed and ``path`` is untouched.
+    ``suffix`` lets writers that pick a format by extension (OpenCV) see the real one.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
     os.close(fd)
     try:
         yield Path(tmp)
@@ -42,9 +43,15 @@ def _current_umask() -> int:
 
 
 def save_npz_atomic(path, arrays: dict[str, np.ndarray]) -> None:
-    """np.savez under an atomic rename; a file object stops numpy from appending '.npz'."""
-    with atomic_path(path) as tmp, open(tmp, "wb") as handle:
-        np.savez(handle, **arrays)
+    """An .npz (a zip of .npy members, as np.savez writes) under an atomic rename.
+
+    Written member by member because np.savez cannot take an array named ``file``, and with
+    allow_pickle=False so an object array can never be written either.
+    """
+    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w", allowZip64=True) as archive:
+        for name, array in arrays.items():
+            with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
 
 
 def write_json_atomic(path, obj) -> None:

@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 from jaxclip import __version__
+from jaxclip.arguments import positive_int
 from jaxclip.fileio import write_json_atomic
 from jaxclip.rundir import checkpoint_path
 
@@ -23,6 +24,49 @@ def register(subparsers) -> None:
         help="write audio_prior.pth as a bare state_dict (STEVE-1's form)",
     )
     export.set_defaults(handler=run_export)
+
+    goal = subparsers.add_parser("goal", help="audio prompts (.wav) -> STEVE-1 goal embeddings")
+    goal.add_argument(
+        "--wav",
+        action="append",
+        required=True,
+        help="a .wav file or a directory laid out as <task>/*.wav; repeatable",
+    )
+    goal.add_argument("--bridge", required=True, help="directory written by `export`")
+    goal.add_argument(
+        "--ast",
+        required=True,
+        help="HF-format AST directory or the original audioset_10_10_0.4593.pth",
+    )
+    goal.add_argument("--mode", choices=("deterministic", "stochastic"), default="deterministic")
+    goal.add_argument("--seed", type=int, default=0)
+    goal.add_argument("--out", required=True, help="goals.npz: goal (M,512), file, task")
+    goal.set_defaults(handler=run_goal)
+
+    rollout = subparsers.add_parser("rollout", help="roll out STEVE-1 on goal embeddings")
+    rollout.add_argument("--goals", required=True, help="goals.npz from `goal` (or text/visual)")
+    rollout.add_argument("--steve1-weights", required=True, help="STEVE-1 policy .weights")
+    rollout.add_argument("--vpt-model", required=True, help="VPT .model file (e.g. 2x.model)")
+    rollout.add_argument(
+        "--seeds",
+        type=_seed_list,
+        default=None,
+        help="comma-separated; default: the paper's 10 seeds",
+    )
+    rollout.add_argument(
+        "--steps",
+        type=positive_int,
+        default=2400,
+        help="steps per episode (2400 = 2 min at 20 fps)",
+    )
+    rollout.add_argument(
+        "--cond-scale",
+        type=float,
+        default=6.0,
+        help="classifier-free guidance scale (audio 6.0 in the paper)",
+    )
+    rollout.add_argument("--out", required=True, help="output directory")
+    rollout.set_defaults(handler=run_rollout)
 
 
 def _file_digest(path) -> str:
@@ -89,6 +133,73 @@ def run_export(args) -> int:
     write_json_atomic(out / "manifest.json", manifest)
     print(
         f"wrote {out}: avclip.pth, audio_prior.pth, their .safetensors, manifest.json",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def run_goal(args) -> int:
+    import numpy as np
+    from tqdm import tqdm
+
+    from jaxclip.fileio import save_npz_atomic
+    from policy_bridge.audio_io import collect_wavs
+    from policy_bridge.goal_encoder import AudioGoalEncoder
+
+    wavs = collect_wavs(args.wav)
+    encoder = AudioGoalEncoder(args.bridge, args.ast, mode=args.mode, seed=args.seed)
+    goals = []
+    for path, _ in tqdm(wavs, desc="goal", unit="wav", file=sys.stderr):
+        goal, warnings = encoder.encode_file(path)
+        for warning in warnings:
+            print(f"warning: {warning}", file=sys.stderr)
+        goals.append(goal[0])
+    save_npz_atomic(
+        args.out,
+        {
+            "goal": np.stack(goals).astype(np.float32),
+            "file": np.array([str(path) for path, _ in wavs]),
+            "task": np.array([task for _, task in wavs]),
+            "modality": np.array(["audio"] * len(wavs)),
+        },
+    )
+    print(f"wrote {args.out}: {len(goals)} goals (M, 512)", file=sys.stderr)
+    return 0
+
+
+def _seed_list(text: str) -> list[int]:
+    import argparse
+
+    try:
+        seeds = [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"seeds must be comma-separated integers: {text}"
+        ) from None
+    if not seeds:
+        raise argparse.ArgumentTypeError("give at least one seed")
+    return seeds
+
+
+def run_rollout(args, env_and_agent=None) -> int:
+    """``env_and_agent`` replaces the STEVE-1 stack in tests; the CLI always loads the real one."""
+    from policy_bridge.rollout import PAPER_SEEDS, load_goals, load_steve1, run_rollouts
+    from policy_bridge.summary_plot import plot_summary
+
+    goals = load_goals(args.goals)
+    env, agent = env_and_agent or load_steve1(args.steve1_weights, args.vpt_model, args.cond_scale)
+    rows = run_rollouts(
+        goals,
+        env,
+        agent,
+        seeds=args.seeds or list(PAPER_SEEDS),
+        steps=args.steps,
+        cond_scale=args.cond_scale,
+        out=args.out,
+    )
+    plot_summary(rows, Path(args.out) / "summary.png")
+    print(
+        f"wrote {args.out}: results.csv ({len(rows)} episodes), videos/, mcap/, summary.png",
         file=sys.stderr,
     )
     return 0

@@ -133,3 +133,24 @@ def pipeline(tmp_path_factory, synthetic_files):
         "train": root / "p_train.npz",
         "val": root / "p_val.npz",
     }
+
+
+def export_args(pipeline, out, *extra) -> list:
+    return [
+        "export",
+        "--clip",
+        pipeline["clip"],
+        "--prior",
+        pipeline["prior"],
+        "--out",
+        out,
+        *extra,
+    ]
+
+
+@pytest.fixture(scope="session")
+def exported(pipeline, tmp_path_factory) -> Path:
+    """``steve-audio export`` of the pipeline's runs."""
+    out = tmp_path_factory.mktemp("export")
+    assert main([str(a) for a in export_args(pipeline, out)]) == 0
+    return out

@@ -12,35 +12,12 @@ from policy_bridge.torch_mapping import AudioVideoProjections
 from policy_bridge.torch_prior import CVAE
 from prior.model import decode, sample_goal
 from prior.training import load_prior_run
-from tests.conftest import assert_clean_failure
-
-
-def export_args(pipeline, out, *extra):
-    return [
-        "export",
-        "--clip",
-        pipeline["clip"],
-        "--prior",
-        pipeline["prior"],
-        "--out",
-        out,
-        *extra,
-    ]
+from tests.conftest import assert_clean_failure, export_args
 
 
 def relative_error(ours, theirs) -> float:
     ours, theirs = np.asarray(ours), theirs.detach().numpy()
     return float(np.linalg.norm(ours - theirs) / np.linalg.norm(theirs))
-
-
-@pytest.fixture(scope="module")
-def exported(pipeline, tmp_path_factory):
-    from jaxclip.cli import main
-
-    out = tmp_path_factory.mktemp("export")
-    args = ["export", "--clip", pipeline["clip"], "--prior", pipeline["prior"], "--out", out]
-    assert main([str(a) for a in args]) == 0
-    return out
 
 
 def torch_projections(config) -> AudioVideoProjections:

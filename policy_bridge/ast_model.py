@@ -1,0 +1,163 @@
+"""The AST audio encoder through HF transformers' ``ASTForAudioClassification``.
+
+Loads an HF-format directory, or the original ``audioset_10_10_0.4593.pth`` (a DataParallel
+state_dict, ``module.``-prefixed, with a timm DeiT body) through ``convert_original_ast``.
+"""
+
+from pathlib import Path
+
+import numpy as np
+
+from jaxclip.errors import UserInputError
+
+FREQUENCY_BINS = 128
+STRIDE = 10  # audioset_10_10: frequency and time strides of 10.
+PATCH = 16
+TIMM_LAYER_NORM_EPS = 1e-6  # timm's DeiT body; the AST head's LayerNorm keeps torch's 1e-5.
+HEAD_LAYER_NORM_EPS = 1e-5
+UNUSED_ORIGINAL_KEYS = ("v.head.weight", "v.head.bias", "v.head_dist.weight", "v.head_dist.bias")
+
+# Our target names for each original block part, with the names older transformers releases
+# used, so the conversion fits whichever ASTForAudioClassification is installed.
+BLOCK_TARGETS = {
+    "query": ("layers.{i}.attention.q_proj", "encoder.layer.{i}.attention.attention.query"),
+    "key": ("layers.{i}.attention.k_proj", "encoder.layer.{i}.attention.attention.key"),
+    "value": ("layers.{i}.attention.v_proj", "encoder.layer.{i}.attention.attention.value"),
+    "attn.proj": ("layers.{i}.attention.o_proj", "encoder.layer.{i}.attention.output.dense"),
+    "norm1": ("layers.{i}.layernorm_before", "encoder.layer.{i}.layernorm_before"),
+    "norm2": ("layers.{i}.layernorm_after", "encoder.layer.{i}.layernorm_after"),
+    "mlp.fc1": ("layers.{i}.mlp.fc1", "encoder.layer.{i}.intermediate.dense"),
+    "mlp.fc2": ("layers.{i}.mlp.fc2", "encoder.layer.{i}.output.dense"),
+}
+
+
+def original_ast_config(state_dict: dict):
+    """An ASTConfig for an original-layout state_dict, sizes read off its tensors."""
+    from transformers import ASTConfig
+
+    hidden = state_dict["v.cls_token"].shape[-1]
+    layers = 1 + max(int(k.split(".")[2]) for k in state_dict if k.startswith("v.blocks."))
+    num_patches = state_dict["v.pos_embed"].shape[1] - 2
+    frequency_patches = (FREQUENCY_BINS - PATCH) // STRIDE + 1
+    time_patches = num_patches // frequency_patches
+    return ASTConfig(
+        hidden_size=hidden,
+        num_hidden_layers=layers,
+        num_attention_heads=max(1, hidden // 64),
+        intermediate_size=state_dict["v.blocks.0.mlp.fc1.weight"].shape[0],
+        patch_size=PATCH,
+        frequency_stride=STRIDE,
+        time_stride=STRIDE,
+        num_mel_bins=FREQUENCY_BINS,
+        max_length=(time_patches - 1) * STRIDE + PATCH,
+        num_labels=state_dict["mlp_head.1.weight"].shape[0],
+        layer_norm_eps=TIMM_LAYER_NORM_EPS,
+        hidden_act="gelu",
+    )
+
+
+def convert_original_ast(state_dict: dict, target_keys: set[str]) -> dict:
+    """Original AST keys (``module.`` stripped) -> the installed HF model's keys.
+
+    The fused timm ``qkv`` projection is split into query, key and value in that order.
+    Raises UserInputError on any key that maps nowhere.
+    """
+    prefix = "audio_spectrogram_transformer."
+    pick = _first_present(target_keys)
+    converted = {
+        prefix + "embeddings.cls_token": state_dict["v.cls_token"],
+        prefix + "embeddings.distillation_token": state_dict["v.dist_token"],
+        prefix + "embeddings.position_embeddings": state_dict["v.pos_embed"],
+        prefix + "embeddings.patch_embeddings.projection.weight": state_dict[
+            "v.patch_embed.proj.weight"
+        ],
+        prefix + "embeddings.patch_embeddings.projection.bias": state_dict[
+            "v.patch_embed.proj.bias"
+        ],
+        prefix + "layernorm.weight": state_dict["v.norm.weight"],
+        prefix + "layernorm.bias": state_dict["v.norm.bias"],
+        "classifier.layernorm.weight": state_dict["mlp_head.0.weight"],
+        "classifier.layernorm.bias": state_dict["mlp_head.0.bias"],
+        "classifier.dense.weight": state_dict["mlp_head.1.weight"],
+        "classifier.dense.bias": state_dict["mlp_head.1.bias"],
+    }
+    consumed = {
+        "v.cls_token",
+        "v.dist_token",
+        "v.pos_embed",
+        "v.patch_embed.proj.weight",
+        "v.patch_embed.proj.bias",
+        "v.norm.weight",
+        "v.norm.bias",
+        "mlp_head.0.weight",
+        "mlp_head.0.bias",
+        "mlp_head.1.weight",
+        "mlp_head.1.bias",
+        *UNUSED_ORIGINAL_KEYS,
+    }
+    layers = {int(k.split(".")[2]) for k in state_dict if k.startswith("v.blocks.")}
+    for i in sorted(layers):
+        block = f"v.blocks.{i}."
+        for leaf in ("weight", "bias"):
+            qkv = state_dict[f"{block}attn.qkv.{leaf}"]
+            for part, chunk in zip(("query", "key", "value"), qkv.chunk(3, dim=0), strict=True):
+                converted[f"{prefix}{pick(BLOCK_TARGETS[part], i)}.{leaf}"] = chunk
+            consumed.add(f"{block}attn.qkv.{leaf}")
+            for part in ("attn.proj", "norm1", "norm2", "mlp.fc1", "mlp.fc2"):
+                converted[f"{prefix}{pick(BLOCK_TARGETS[part], i)}.{leaf}"] = state_dict[
+                    f"{block}{part}.{leaf}"
+                ]
+                consumed.add(f"{block}{part}.{leaf}")
+    unknown = sorted(set(state_dict) - consumed)
+    if unknown:
+        raise UserInputError(f"AST checkpoint: unexpected keys {unknown[:3]}")
+    return converted
+
+
+def _first_present(target_keys: set[str]):
+    def pick(candidates: tuple[str, ...], i: int) -> str:
+        for candidate in candidates:
+            name = candidate.format(i=i)
+            if f"audio_spectrogram_transformer.{name}.weight" in target_keys:
+                return name
+        return candidates[0].format(i=i)
+
+    return pick
+
+
+def load_ast(path):
+    """An eval-mode ASTForAudioClassification from an HF directory or the original .pth."""
+    import torch
+    from transformers import ASTForAudioClassification
+
+    from policy_bridge.torch_files import load_state_dict_file
+
+    path = Path(path)
+    if path.is_dir():
+        try:
+            return ASTForAudioClassification.from_pretrained(path, local_files_only=True).eval()
+        except (OSError, ValueError) as error:
+            first_line = (str(error).strip().splitlines() or [type(error).__name__])[0]
+            raise UserInputError(f"{path}: not an HF AST directory ({first_line})") from None
+    raw = load_state_dict_file(path)
+    state_dict = {key.removeprefix("module."): value for key, value in raw.items()}
+    try:
+        config = original_ast_config(state_dict)
+    except KeyError as error:
+        raise UserInputError(f"{path}: not an original AST checkpoint (no {error})") from None
+    model = ASTForAudioClassification(config)
+    model.classifier.layernorm.eps = HEAD_LAYER_NORM_EPS
+    converted = convert_original_ast(state_dict, set(model.state_dict()))
+    try:
+        model.load_state_dict(converted, strict=True)
+    except RuntimeError as error:
+        raise UserInputError(f"{path}: AST weights do not fit ({str(error)[:200]})") from None
+    return model.eval().to(torch.float32)
+
+
+def ast_logits(model, features: np.ndarray) -> np.ndarray:
+    """(B, frames, 128) normalised features -> (B, 527) logits, no sigmoid."""
+    import torch
+
+    with torch.no_grad():
+        return model(input_values=torch.from_numpy(features)).logits.numpy()
