@@ -22,7 +22,7 @@ from jaxclip.config import (
 from jaxclip.data import fingerprint
 from jaxclip.epoch import make_epoch_fn
 from jaxclip.rundir import checkpoint_path, load_finished_run
-from jaxclip.trainer import FitSpec, finish_run, fit, open_run
+from jaxclip.trainer import FitSpec, finish_run, fit, open_run, run_identity
 
 KIND = "clip"
 
@@ -77,6 +77,7 @@ def train_clip_run(
         else None,
         describe=lambda s: {"logit_scale": float(s["params"]["logit_scale"])},
         on_epoch_end=on_epoch_end,
+        identity=run_identity(record),
         progress_label="train-clip",
     )
     run_epoch = make_epoch_fn(bind_clip_step(config, train_config), batch_size)

@@ -44,6 +44,17 @@ class FitSpec:
     # Called after each epoch's bookkeeping; tests use it to simulate an interruption.
     on_epoch_end: Callable[[int], None] | None = None
     progress_label: str = "train"
+    # Stored in every checkpoint beside the epoch: the run's config and data fingerprint.
+    identity: dict = dataclasses.field(default_factory=dict)
+
+
+def run_identity(record: dict) -> dict:
+    """What a checkpoint records about its run, so a lone file still says what made it."""
+    return {
+        "kind": record["kind"],
+        "config": record["config"],
+        "data_fingerprint": record["data_fingerprint"],
+    }
 
 
 def _epoch_means(metrics: dict) -> dict:
@@ -73,7 +84,9 @@ def open_run(run_dir, record: dict, init_state: Callable[[], dict], *, resume: b
     state = init_state()
     run_dir.mkdir(parents=True, exist_ok=True)
     write_run_record(run_dir, {**record, "epochs": epochs, "finished": False})
-    save_checkpoint(checkpoint_path(run_dir), state, {"epoch": 0, "best": {}})
+    save_checkpoint(
+        checkpoint_path(run_dir), state, {**run_identity(record), "epoch": 0, "best": {}}
+    )
     write_metrics(run_dir, [])
     return state, [], {}
 
@@ -135,9 +148,11 @@ def fit(spec: FitSpec, run_epoch, state: dict, data: dict, records: list[dict], 
                     "epoch": epoch,
                     "metric": spec.select_best,
                 }
-                save_checkpoint(checkpoint_path(spec.run_dir, "best"), state, {"epoch": epoch})
+                save_checkpoint(
+                    checkpoint_path(spec.run_dir, "best"), state, {**spec.identity, "epoch": epoch}
+                )
             if epoch % spec.checkpoint_every == 0 or epoch == spec.epochs:
-                save_checkpoint(last_path, state, {"epoch": epoch, "best": best})
+                save_checkpoint(last_path, state, {**spec.identity, "epoch": epoch, "best": best})
                 saved_epoch = epoch
             write_metrics(spec.run_dir, records)
             bar.update(1)

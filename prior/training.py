@@ -16,7 +16,7 @@ from jaxclip.data import fingerprint
 from jaxclip.epoch import make_epoch_fn
 from jaxclip.optim import apply_updates
 from jaxclip.rundir import checkpoint_path, load_finished_run
-from jaxclip.trainer import FitSpec, finish_run, fit, open_run
+from jaxclip.trainer import FitSpec, finish_run, fit, open_run, run_identity
 from prior.config import PriorConfig, PriorObjective
 from prior.loss import cvae_loss
 from prior.model import init_cvae
@@ -122,6 +122,7 @@ def train_prior_run(
         evaluate=evaluate,
         select_best="val_loss" if val_data is not None else "train_loss",
         on_epoch_end=on_epoch_end,
+        identity=run_identity(record),
         progress_label="train-prior",
     )
     device_train = jax.device_put({"audio": train_data["audio"], "video": train_data["video"]})

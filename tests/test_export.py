@@ -1,4 +1,5 @@
 import json
+import shutil
 
 import jax
 import numpy as np
@@ -118,7 +119,14 @@ def test_base_checkpoint_with_wrong_shape_or_unknown_key(cli, exported, pipeline
     )
     result = cli(*export, "--out", tmp_path / "b", "--base-checkpoint", unknown)
     assert_clean_failure(result, "unknown in base", "linear_10")
-    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+    missing = tmp_path / "missing.pth"
+    sd = fake_original_checkpoint(exported, missing)
+    del sd["video_projection.w_avg"]
+    torch.save({"state_dict": sd}, missing)
+    result = cli(*export, "--out", tmp_path / "c", "--base-checkpoint", missing)
+    assert_clean_failure(result, "missing in base", "video_projection.w_avg")
+    for name in "abc":
+        assert not (tmp_path / name).exists()
 
 
 class Payload:
@@ -134,4 +142,12 @@ def test_pickle_as_base_checkpoint_and_wrong_run_kind(cli, pipeline, tmp_path):
         "export", "--clip", pipeline["prior"], "--prior", pipeline["prior"], "--out", tmp_path / "o"
     )
     assert_clean_failure(result, "expected a 'clip' run")
+    unfinished = tmp_path / "unfinished"
+    shutil.copytree(pipeline["prior"], unfinished)
+    record = json.loads((unfinished / "run.json").read_text())
+    (unfinished / "run.json").write_text(json.dumps({**record, "finished": False}))
+    result = cli(
+        "export", "--clip", pipeline["clip"], "--prior", unfinished, "--out", tmp_path / "o"
+    )
+    assert_clean_failure(result, "has not finished")
     assert not (tmp_path / "o").exists()

@@ -73,7 +73,9 @@ def test_resume_after_interruption_is_bitwise_identical(tmp_path, data):
             on_epoch_end=interrupt,
             **kwargs,
         )
-    assert read_checkpoint(checkpoint_path(tmp_path / "cut"))[1]["epoch"] == 2
+    meta = read_checkpoint(checkpoint_path(tmp_path / "cut"))[1]
+    assert meta["epoch"] == 2 and meta["config"]["train"]["batch_size"] == 64
+    assert len(meta["data_fingerprint"]) == 32
     train_clip_run(tmp_path / "cut", CONFIG, TRAIN, data, data, resume=True, **kwargs)
 
     whole, cut = final_arrays(tmp_path / "whole"), final_arrays(tmp_path / "cut")
