@@ -99,8 +99,8 @@ def run_demo(args) -> int:
                 records,
                 ["val_a2v_r1", "val_a2v_r5", "val_a2v_r10", "val_v2a_r1"],
             ),
-            ("prior loss (beta*KL + MSE)", prior_records, ["train_loss", "val_loss"]),
-            ("prior training terms", prior_records, ["train_mse", "train_kl"]),
+            ("prior loss (beta*KL + MSE)", prior_records, ["train_loss", "val_loss"], True),
+            ("prior training terms", prior_records, ["train_mse", "train_kl"], True),
         ],
         out / "curves.png",
     )
