@@ -6,6 +6,7 @@ from pathlib import Path
 
 from jaxclip import __version__
 from jaxclip.arguments import positive_int
+from jaxclip.errors import UserInputError
 from jaxclip.fileio import write_json_atomic
 from jaxclip.rundir import checkpoint_path
 
@@ -92,8 +93,6 @@ def run_export(args) -> int:
     clip_config, _, clip_state, clip_record = load_clip_run(args.clip)
     prior_config, _, prior_params, prior_record = load_prior_run(args.prior)
     if prior_config.condition_dim != clip_config.audio.out_dim:
-        from jaxclip.errors import UserInputError
-
         raise UserInputError(
             f"{args.prior}: conditions on {prior_config.condition_dim}-d embeddings but the CLIP "
             f"run outputs {clip_config.audio.out_dim}-d"

@@ -1,6 +1,7 @@
 """Metrics of a prior's predicted goals against the true MineCLIP visual embeddings."""
 
 import functools
+import itertools
 
 import jax
 import numpy as np
@@ -33,10 +34,9 @@ def predict_goals(
     if mode == "deterministic":
         return apply_in_chunks(lambda c: _deterministic_goals(params, c, config), condition)
     base_key = jax.random.PRNGKey(seed)
-    counter = iter(range(1 << 30))
+    chunk_keys = (jax.random.fold_in(base_key, index) for index in itertools.count())
     return apply_in_chunks(
-        lambda c: _goals(params, c, jax.random.fold_in(base_key, next(counter)), config, samples),
-        condition,
+        lambda c: _goals(params, c, next(chunk_keys), config, samples), condition
     )
 
 
