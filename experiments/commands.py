@@ -1,13 +1,16 @@
 """Subcommands that compose the packages: demo and bench."""
 
-from jaxclip.arguments import positive_int
+from jaxclip.arguments import positive_float, positive_int
 
 
 def register(subparsers) -> None:
     demo = subparsers.add_parser("demo", help="synthesise, train, evaluate and plot, end to end")
     demo.add_argument("--out", default="demo_out", help="output directory")
     demo.add_argument(
-        "--minutes", type=float, default=3.0, help="rough CPU time budget of the AV-CLIP training"
+        "--minutes",
+        type=positive_float,
+        default=3.0,
+        help="rough CPU time budget of the AV-CLIP training",
     )
     demo.set_defaults(handler=_run_demo)
 

@@ -15,7 +15,7 @@ import numpy as np
 from tqdm import tqdm
 
 from jaxclip.errors import UserInputError
-from jaxclip.fileio import load_npz, write_json_atomic, write_text_atomic
+from jaxclip.fileio import load_arrays, write_json_atomic, write_text_atomic
 from policy_bridge.metrics import ITEM_WORDS, EpisodeMetrics, task_metric
 from policy_bridge.recording import EpisodeRecorder
 
@@ -50,9 +50,7 @@ CSV_FIELDS = [
 
 def load_goals(path) -> dict:
     """``goal`` (M, 512) plus ``task``/``file``/``modality`` (M,) if present, with defaults."""
-    arrays = load_npz(Path(path)) if Path(path).is_file() else None
-    if arrays is None:
-        raise UserInputError(f"{path}: file not found")
+    arrays = load_arrays(path)
     goal = arrays.get("goal")
     if goal is None or goal.ndim != 2 or goal.shape[1] != 512:
         shape = None if goal is None else goal.shape
