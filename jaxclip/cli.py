@@ -31,6 +31,10 @@ def main(argv: list[str] | None = None) -> int:
     except UserInputError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    except OSError as error:  # An output path we cannot write: a file in the way, no space...
+        where = f"{error.filename}: " if error.filename else ""
+        print(f"error: {where}{error.strerror or error}", file=sys.stderr)
+        return 2
     except TrainingDivergedError as error:
         print(f"error: {error}", file=sys.stderr)
         return 1

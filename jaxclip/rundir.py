@@ -24,6 +24,8 @@ def prepare_run_dir(run_dir, record: dict, *, resume: bool) -> dict | None:
     """
     run_dir = Path(run_dir)
     run_file = run_dir / RUN_FILE
+    if run_dir.exists() and not run_dir.is_dir():
+        raise UserInputError(f"{run_dir}: exists and is not a directory")
     if not resume:
         if run_dir.exists() and any(run_dir.iterdir()):
             raise UserInputError(

@@ -175,8 +175,12 @@ def test_resume_with_other_config_or_data_is_refused(cli, finished_run, syntheti
     assert (run / "checkpoints" / "last.npz").read_bytes() == before
 
 
-def test_existing_run_needs_resume(cli, finished_run, synthetic_files):
+def test_existing_run_needs_resume(cli, finished_run, synthetic_files, tmp_path):
     assert_clean_failure(cli(*train_args(synthetic_files["train"], finished_run)), "--resume")
+    a_file = tmp_path / "taken"
+    a_file.write_text("keep me")
+    assert_clean_failure(cli(*train_args(synthetic_files["train"], a_file)), "not a directory")
+    assert a_file.read_text() == "keep me"
 
 
 def test_eval_of_unfinished_or_missing_run(cli, tmp_path, synthetic_files):

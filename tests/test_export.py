@@ -133,6 +133,14 @@ class Payload:
     """A non-tensor object: weights_only=True must refuse to unpickle it."""
 
 
+def test_output_path_blocked_by_a_file(cli, pipeline, tmp_path):
+    blocker = tmp_path / "bridge"
+    blocker.write_text("not a directory")
+    result = cli(*export_args(pipeline, blocker))
+    assert_clean_failure(result, "bridge")
+    assert blocker.read_text() == "not a directory"
+
+
 def test_pickle_as_base_checkpoint_and_wrong_run_kind(cli, pipeline, tmp_path):
     evil = tmp_path / "evil.pth"
     torch.save({"state_dict": Payload()}, evil)
