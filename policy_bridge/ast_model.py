@@ -43,7 +43,7 @@ def original_ast_config(state_dict: dict):
     return ASTConfig(
         hidden_size=hidden,
         num_hidden_layers=layers,
-        num_attention_heads=max(1, hidden // 64),
+        num_attention_heads=max(1, hidden // 64),  # DeiT keeps 64-wide heads at every size.
         intermediate_size=state_dict["v.blocks.0.mlp.fc1.weight"].shape[0],
         patch_size=PATCH,
         frequency_stride=STRIDE,

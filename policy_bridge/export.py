@@ -12,24 +12,31 @@ PROJECTIONS = {"audio": "audio_projection", "video": "video_projection"}
 PRIOR_INDEX = {"input": 0, "input_norm": 1, "hidden": 3, "hidden_norm": 4, "output": 6}
 
 
+def mapping_key_table(params: dict, state: dict) -> dict[str, np.ndarray]:
+    """One mapping net's keys (``bn.*``, ``linear_{i}.weights/bias``, ``w_avg``) -> arrays, in
+    the stored equalized-LR layout (not the effective weights)."""
+    table = {
+        "bn.weight": params["bn"]["weight"],
+        "bn.bias": params["bn"]["bias"],
+        "bn.running_mean": state["bn"]["running_mean"],
+        "bn.running_var": state["bn"]["running_var"],
+        "bn.num_batches_tracked": np.asarray(state["bn"]["num_batches_tracked"], np.int64),
+    }
+    for i, layer in enumerate(params["layers"]):
+        table[f"linear_{i}.weights"] = layer["weights"]
+        table[f"linear_{i}.bias"] = layer["bias"]
+    out_dim = params["layers"][-1]["bias"].shape[0]
+    table["w_avg"] = np.zeros((out_dim,), np.float32)  # Unused, kept for the layout.
+    return {key: np.asarray(value) for key, value in table.items()}
+
+
 def clip_key_table(params: dict, model_state: dict) -> dict[str, np.ndarray]:
-    """Original AV-CLIP projection keys -> arrays, stored weights (not effective ones)."""
+    """Original AV-CLIP projection keys -> arrays: both towers and ``logit_scale``."""
     table = {"logit_scale": np.asarray(params["logit_scale"], np.float32).reshape(())}
     for tower, prefix in PROJECTIONS.items():
-        bn_params, bn_state = params[tower]["bn"], model_state[tower]["bn"]
-        table[f"{prefix}.bn.weight"] = bn_params["weight"]
-        table[f"{prefix}.bn.bias"] = bn_params["bias"]
-        table[f"{prefix}.bn.running_mean"] = bn_state["running_mean"]
-        table[f"{prefix}.bn.running_var"] = bn_state["running_var"]
-        table[f"{prefix}.bn.num_batches_tracked"] = np.asarray(
-            bn_state["num_batches_tracked"], np.int64
-        ).reshape(())
-        for i, layer in enumerate(params[tower]["layers"]):
-            table[f"{prefix}.linear_{i}.weights"] = layer["weights"]
-            table[f"{prefix}.linear_{i}.bias"] = layer["bias"]
-        out_dim = params[tower]["layers"][-1]["bias"].shape[0]
-        table[f"{prefix}.w_avg"] = np.zeros((out_dim,), np.float32)  # Unused, kept for layout.
-    return {key: np.asarray(value) for key, value in table.items()}
+        for key, value in mapping_key_table(params[tower], model_state[tower]).items():
+            table[f"{prefix}.{key}"] = value
+    return table
 
 
 def prior_key_table(params: dict) -> dict[str, np.ndarray]:

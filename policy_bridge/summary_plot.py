@@ -3,10 +3,13 @@ score over seeds, one bar per prompt modality (audio, text, visual)."""
 
 from collections import defaultdict
 
+import matplotlib
 import numpy as np
 
-from experiments.plots import plt
-from jaxclip.fileio import atomic_path
+matplotlib.use("Agg")  # No display where rollouts run.
+import matplotlib.pyplot as plt  # noqa: E402
+
+from jaxclip.fileio import atomic_path  # noqa: E402
 
 
 def plot_summary(rows: list[dict], path) -> None:

@@ -6,8 +6,8 @@ import torch
 
 from jaxclip.config import MappingConfig
 from jaxclip.mapping import apply_mapping, init_mapping
+from policy_bridge.export import mapping_key_table, to_torch_state_dict
 from policy_bridge.torch_mapping import MappingNetwork
-from tests.torch_reference import load_mapping_into_torch
 
 CONFIG = MappingConfig(in_dim=20, out_dim=12, hidden_dim=16, num_layers=4)
 
@@ -28,7 +28,7 @@ def make_pair(seed=0):
     state["bn"]["running_mean"] = rng.normal(size=CONFIG.in_dim).astype(np.float32)
     state["bn"]["running_var"] = rng.uniform(0.5, 2, CONFIG.in_dim).astype(np.float32)
     module = MappingNetwork(CONFIG.in_dim, CONFIG.out_dim, CONFIG.hidden_dim, CONFIG.num_layers)
-    load_mapping_into_torch(module, params, state)
+    module.load_state_dict(to_torch_state_dict(mapping_key_table(params, state)), strict=True)
     return params, state, module
 
 

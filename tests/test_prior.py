@@ -9,6 +9,7 @@ import torch
 from jaxclip.checkpoint import read_checkpoint
 from jaxclip.config import OptimConfig, TrainConfig
 from jaxclip.rundir import checkpoint_path, read_metrics
+from policy_bridge.export import prior_key_table, to_torch_state_dict
 from policy_bridge.torch_prior import CVAE
 from prior.config import STEVE1_PRIOR, PriorConfig, PriorObjective
 from prior.loss import cvae_loss, gaussian_kl
@@ -16,18 +17,11 @@ from prior.model import decode, encode, init_cvae, sample_goal
 from prior.training import train_prior_run
 
 CONFIG = PriorConfig(input_dim=12, condition_dim=10, hidden_dim=16, latent_dim=6)
-TORCH_INDEX = {"input": 0, "input_norm": 1, "hidden": 3, "hidden_norm": 4, "output": 6}
 
 
 def to_torch(params, config=CONFIG) -> CVAE:
     module = CVAE(config.input_dim, config.condition_dim, config.hidden_dim, config.latent_dim)
-    state = {
-        f"{part}.{TORCH_INDEX[name]}.{leaf}": torch.tensor(np.asarray(value))
-        for part in ("encoder", "decoder")
-        for name, layer in params[part].items()
-        for leaf, value in layer.items()
-    }
-    module.load_state_dict(state, strict=True)
+    module.load_state_dict(to_torch_state_dict(prior_key_table(params)), strict=True)
     return module
 
 
