@@ -14,9 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.timing import timed_jax_epochs
-from jaxclip.clip_training import bind_clip_step, init_clip_train_state
+from jaxclip.clip_training import init_clip_train_state, make_clip_epoch_fn
 from jaxclip.config import ClipConfig, TrainConfig
-from jaxclip.epoch import make_epoch_fn
 from jaxclip.mapping import mapping_flops_per_sample
 
 
@@ -28,7 +27,7 @@ def clip_step_flops(config: ClipConfig, batch_size: int) -> float:
 
 
 def _jax_trainer(config, train_config, data, steps):
-    run_epoch = make_epoch_fn(bind_clip_step(config, train_config), train_config.batch_size)
+    run_epoch = make_clip_epoch_fn(config, train_config)
     one_epoch = timed_jax_epochs(run_epoch, init_clip_train_state(config, train_config), data)
     return lambda: steps * train_config.batch_size / one_epoch()
 

@@ -5,7 +5,6 @@ The torch loop is written like the original script: a DataLoader over a TensorDa
 and the CVAE of ``policy_bridge.torch_prior``. Contenders alternate epoch by epoch.
 """
 
-import functools
 import statistics
 import time
 import warnings
@@ -14,21 +13,13 @@ import jax
 import numpy as np
 
 from experiments.timing import timed_jax_epochs
-from jaxclip.clip_training import make_optimizer
-from jaxclip.epoch import make_epoch_fn
 from prior.config import PriorConfig, PriorObjective, default_prior_train_config
-from prior.training import init_prior_train_state, prior_train_step
+from prior.training import init_prior_train_state, make_prior_epoch_fn
 
 
 def _jax_epoch(data, train_config):
     config, objective = PriorConfig(), PriorObjective()
-    step = functools.partial(
-        prior_train_step,
-        config=config,
-        objective=objective,
-        optimizer=make_optimizer(train_config.optim),
-    )
-    run_epoch = make_epoch_fn(step, train_config.batch_size)
+    run_epoch = make_prior_epoch_fn(config, objective, train_config)
     return timed_jax_epochs(run_epoch, init_prior_train_state(config, train_config), data)
 
 

@@ -22,3 +22,14 @@ def non_negative_float(text: str) -> float:
     if not value >= 0:
         raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
     return value
+
+
+def add_recipe_argument(parser) -> None:
+    from jaxclip.config import RECIPES
+
+    parser.add_argument(
+        "--recipe",
+        choices=RECIPES,
+        default="default",
+        help="default: ours (see README); original: what the released training code did",
+    )

@@ -25,15 +25,20 @@ def apply_in_chunks(jitted_fn, *arrays: np.ndarray, chunk_size: int = 4096) -> n
 
 
 def mean_over_batches(batch_fn, arrays: dict, batch_size: int) -> float:
-    """Mean of ``batch_fn(batch) -> scalar`` over consecutive full batches, in order.
+    """Mean of ``batch_fn(batch, index) -> scalar`` over consecutive batches, in order.
 
-    The original's test loops average per-batch losses; with fewer rows than one batch, the
-    whole set is one batch. A trailing partial batch is skipped, as in training.
+    Every row counts: the trailing partial batch is a batch of its own, as the original's
+    DataLoader (drop_last=False) makes it, and the mean is over batches, as its test loops
+    average per-batch losses. It costs one more compile, for the partial batch's shape.
     """
     num_rows = next(iter(arrays.values())).shape[0]
-    batch_size = min(batch_size, num_rows)
     values = [
-        float(batch_fn({key: value[start : start + batch_size] for key, value in arrays.items()}))
-        for start in range(0, num_rows - batch_size + 1, batch_size)
+        float(
+            batch_fn(
+                {key: value[start : start + batch_size] for key, value in arrays.items()},
+                index,
+            )
+        )
+        for index, start in enumerate(range(0, num_rows, batch_size))
     ]
     return float(np.mean(values))

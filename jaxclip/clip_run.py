@@ -1,6 +1,7 @@
 """Creating, resuming and loading Audio-Video CLIP run directories."""
 
 import dataclasses
+import sys
 from pathlib import Path
 
 import jax
@@ -8,8 +9,10 @@ import jax
 from jaxclip import __version__
 from jaxclip.checkpoint import load_checkpoint
 from jaxclip.clip_training import (
-    bind_clip_step,
+    MIN_PARTIAL_CLIP_ROWS,
     init_clip_train_state,
+    make_clip_epoch_fn,
+    samples_per_epoch,
     validation_metrics,
 )
 from jaxclip.config import (
@@ -20,7 +23,6 @@ from jaxclip.config import (
     train_config_from_dict,
 )
 from jaxclip.data import fingerprint
-from jaxclip.epoch import make_epoch_fn
 from jaxclip.rundir import checkpoint_path, load_finished_run
 from jaxclip.trainer import FitSpec, finish_run, fit, open_run, run_identity
 
@@ -65,14 +67,24 @@ def train_clip_run(
     )
     device_train = jax.device_put({"audio": train_data["audio"], "video": train_data["video"]})
     batch_size = train_config.batch_size
-    samples_per_epoch = (train_data["audio"].shape[0] // batch_size) * batch_size
+    num_rows = train_data["audio"].shape[0]
+    if train_config.rules().train_partial_batch and num_rows % batch_size == 1:
+        print(
+            "warning: the last batch of each epoch would hold 1 row; it is skipped, as torch's "
+            "BatchNorm1d cannot train on one row",
+            file=sys.stderr,
+        )
     spec = FitSpec(
         run_dir=Path(run_dir),
         epochs=epochs,
         checkpoint_every=checkpoint_every,
-        samples_per_epoch=samples_per_epoch,
+        samples_per_epoch=samples_per_epoch(num_rows, train_config, MIN_PARTIAL_CLIP_ROWS),
         learning_rate=train_config.optim.learning_rate,
-        evaluate=(lambda s: validation_metrics(s, val_data, config, batch_size))
+        evaluate=(
+            lambda s: validation_metrics(
+                s, val_data, config, batch_size, seed=(train_config.seed, int(s["epoch"]))
+            )
+        )
         if val_data is not None
         else None,
         describe=lambda s: {"logit_scale": float(s["params"]["logit_scale"])},
@@ -80,7 +92,7 @@ def train_clip_run(
         identity=run_identity(record),
         progress_label="train-clip",
     )
-    run_epoch = make_epoch_fn(bind_clip_step(config, train_config), batch_size)
+    run_epoch = make_clip_epoch_fn(config, train_config)
     state = fit(spec, run_epoch, state, device_train, records, best)
     finish_run(run_dir, record, epochs)
     return state

@@ -8,6 +8,7 @@ import numpy as np
 
 from jaxclip.chunked import apply_in_chunks, mean_over_batches
 from jaxclip.config import ClipConfig, OptimConfig, TrainConfig
+from jaxclip.epoch import make_epoch_fn, partial_batch_rows
 from jaxclip.loss import symmetric_infonce_loss
 from jaxclip.model import apply_clip, embed_audio, embed_video, init_clip
 from jaxclip.optim import adamw, apply_updates
@@ -31,23 +32,43 @@ def init_clip_train_state(config: ClipConfig, train_config: TrainConfig) -> dict
     }
 
 
-def clip_train_step(state: dict, batch: dict, key, *, config: ClipConfig, optimizer) -> tuple:
-    """One AdamW step on the symmetric InfoNCE loss; BatchNorm uses batch statistics.
+def clip_train_step(
+    state: dict,
+    batch: dict,
+    key,
+    *,
+    config: ClipConfig,
+    optimizer,
+    optimizer_steps: int = 1,
+    mask=None,
+) -> tuple:
+    """AdamW on the symmetric InfoNCE loss; BatchNorm uses batch statistics.
 
+    ``optimizer_steps`` > 1 applies the optimizer that many times to the same gradients, as
+    the released training script does (``--recipe original``). ``mask`` (B,) marks the real
+    rows of a padded partial batch; None (every full batch) leaves the step as it always was.
     ``key`` is unused (the CLIP step is deterministic) but keeps the generic step signature.
     """
     del key
 
     def loss_fn(params):
         audio, video, model_state = apply_clip(
-            params, state["model_state"], batch["audio"], batch["video"], config, train=True
+            params,
+            state["model_state"],
+            batch["audio"],
+            batch["video"],
+            config,
+            train=True,
+            mask=mask,
         )
-        loss, metrics = symmetric_infonce_loss(audio, video, params["logit_scale"])
+        loss, metrics = symmetric_infonce_loss(audio, video, params["logit_scale"], mask)
         return loss, (metrics, model_state)
 
     grads, (metrics, model_state) = jax.grad(loss_fn, has_aux=True)(state["params"])
-    updates, opt_state = optimizer.update(grads, state["opt_state"], state["params"])
-    params = apply_updates(state["params"], updates)
+    params, opt_state = state["params"], state["opt_state"]
+    for _ in range(optimizer_steps):
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        params = apply_updates(params, updates)
     if config.clamp_logit_scale:
         params = {
             **params,
@@ -58,9 +79,42 @@ def clip_train_step(state: dict, batch: dict, key, *, config: ClipConfig, optimi
 
 
 def bind_clip_step(config: ClipConfig, train_config: TrainConfig):
+    """The run's train step, with its config, optimizer and recipe bound."""
     return functools.partial(
-        clip_train_step, config=config, optimizer=make_optimizer(train_config.optim)
+        clip_train_step,
+        config=config,
+        optimizer=make_optimizer(train_config.optim),
+        optimizer_steps=train_config.rules().clip_steps_per_batch,
     )
+
+
+# torch's BatchNorm1d refuses to train on one row, so the original would stop on a 1-row tail.
+MIN_PARTIAL_CLIP_ROWS = 2
+
+
+def make_clip_epoch_fn(config: ClipConfig, train_config: TrainConfig):
+    """The jitted epoch; under a recipe that trains the partial batch, a masked step ends it."""
+    step = bind_clip_step(config, train_config)
+    partial_step = None
+    if train_config.rules().train_partial_batch:
+
+        def partial_step(state, batch, mask, key):
+            return step(state, batch, key, mask=mask)
+
+    return make_epoch_fn(
+        step,
+        train_config.batch_size,
+        partial_step_fn=partial_step,
+        min_partial_rows=MIN_PARTIAL_CLIP_ROWS,
+    )
+
+
+def samples_per_epoch(num_rows: int, train_config: TrainConfig, min_partial_rows: int = 1) -> int:
+    """Rows trained per epoch: full batches, plus the partial one if the recipe trains it."""
+    full = (num_rows // train_config.batch_size) * train_config.batch_size
+    if not train_config.rules().train_partial_batch:
+        return full
+    return full + partial_batch_rows(num_rows, train_config.batch_size, min_partial_rows)
 
 
 @functools.partial(jax.jit, static_argnames="config")
@@ -91,45 +145,63 @@ def _batch_loss(audio, video, logit_scale):
 
 
 def batched_loss(audio, video, logit_scale, batch_size: int) -> float:
-    """The original's test loss: the mean InfoNCE over consecutive full batches in order."""
+    """Mean InfoNCE over consecutive batches in order, the trailing partial one included."""
     return mean_over_batches(
-        lambda batch: _batch_loss(batch["audio"], batch["video"], logit_scale)[0],
+        lambda batch, _: _batch_loss(batch["audio"], batch["video"], logit_scale)[0],
         {"audio": audio, "video": video},
         batch_size,
     )
 
 
-def top1_random_subsets(audio, video, logit_scale, *, size=1200, draws=10, seed=0) -> dict:
-    """The original's metric: top-1 accuracy on ``size`` rows drawn with replacement, averaged
-    over ``draws`` draws. Duplicate draws make a copy of the match count as a miss, as there."""
+ORIGINAL_TEST_SIZE, ORIGINAL_TEST_DRAWS = 1200, 10
+
+
+def original_test_metrics(audio, video, logit_scale, *, seed=0) -> dict:
+    """The original's evaluation (train_avclip.py ``evaluate``): 10 draws of 1200 rows *with
+    replacement*; the mean symmetric InfoNCE (``loss_1200``) and top-1 accuracies
+    (``top1_1200_a2v`` / ``_v2a``) over the draws. A duplicate drawn before the match takes
+    the argmax, so duplicates count as misses, as there.
+
+    ``seed``: anything ``np.random.default_rng`` takes; the original drew from the global RNG.
+    """
     rng = np.random.default_rng(seed)
-    results = {"a2v": [], "v2a": []}
-    for _ in range(draws):
-        rows = rng.integers(0, audio.shape[0], size)
-        _, metrics = _batch_loss(audio[rows], video[rows], logit_scale)
+    results = {"loss": [], "a2v": [], "v2a": []}
+    for _ in range(ORIGINAL_TEST_DRAWS):
+        rows = rng.integers(0, audio.shape[0], ORIGINAL_TEST_SIZE)
+        loss, metrics = _batch_loss(audio[rows], video[rows], logit_scale)
+        results["loss"].append(float(loss))
         results["a2v"].append(float(metrics["acc_a2v"]))
         results["v2a"].append(float(metrics["acc_v2a"]))
-    return {f"top1_{size}_{d}": float(np.mean(v)) for d, v in results.items()}
+    size = ORIGINAL_TEST_SIZE
+    return {
+        f"loss_{size}": float(np.mean(results["loss"])),
+        f"top1_{size}_a2v": float(np.mean(results["a2v"])),
+        f"top1_{size}_v2a": float(np.mean(results["v2a"])),
+    }
 
 
 def evaluate_clip(state: dict, data: dict, config: ClipConfig, batch_size: int) -> dict:
-    """Every eval-clip metric: full-set retrieval, the original's top-1@1200, loss and n."""
+    """Every eval-clip metric: full-set retrieval, the original's 1200-row test, loss and n."""
     audio, video = embed_dataset(state, data, config)
     logit_scale = state["params"]["logit_scale"]
     return {
         **bidirectional_retrieval(audio, video),
-        **top1_random_subsets(audio, video, logit_scale),
+        **original_test_metrics(audio, video, logit_scale),
         "loss": batched_loss(audio, video, logit_scale, batch_size),
         "n": int(audio.shape[0]),
     }
 
 
-def validation_metrics(state: dict, data: dict, config: ClipConfig, batch_size: int) -> dict:
-    """Per-epoch validation: retrieval and loss, prefixed ``val_``."""
+def validation_metrics(
+    state: dict, data: dict, config: ClipConfig, batch_size: int, seed=0
+) -> dict:
+    """Per-epoch validation, prefixed ``val_``: full-set retrieval and loss, and the
+    original's 1200-row test (``seed`` draws its rows; runs pass their seed and the epoch)."""
     audio, video = embed_dataset(state, data, config)
     logit_scale = state["params"]["logit_scale"]
     metrics = {
         **bidirectional_retrieval(audio, video),
+        **original_test_metrics(audio, video, logit_scale, seed=seed),
         "loss": batched_loss(audio, video, logit_scale, batch_size),
     }
     return {f"val_{key}": value for key, value in metrics.items()}

@@ -3,7 +3,12 @@
 import json
 import sys
 
-from jaxclip.arguments import non_negative_float, positive_float, positive_int
+from jaxclip.arguments import (
+    add_recipe_argument,
+    non_negative_float,
+    positive_float,
+    positive_int,
+)
 from jaxclip.config import ClipConfig, OptimConfig, TrainConfig
 from jaxclip.data import AST_LOGITS_DIM, load_pairs, require_min_rows
 from jaxclip.fileio import save_npz_atomic
@@ -33,6 +38,7 @@ def register(subparsers) -> None:
     train.add_argument("--lr", type=positive_float, default=1e-3)
     train.add_argument("--weight-decay", type=non_negative_float, default=0.01)
     train.add_argument("--seed", type=int, default=0)
+    add_recipe_argument(train)
     train.add_argument("--checkpoint-every", type=positive_int, default=10)
     train.add_argument("--resume", action="store_true", help="continue the run in --out")
     train.add_argument("--drop-nonfinite", action="store_true", help="skip rows with NaN/Inf")
@@ -88,7 +94,9 @@ def clip_config_from_args(args) -> tuple[ClipConfig, TrainConfig]:
         num_layers=args.num_layers,
     )
     optim = OptimConfig(learning_rate=args.lr, weight_decay=args.weight_decay)
-    return config, TrainConfig(batch_size=args.batch_size, seed=args.seed, optim=optim)
+    return config, TrainConfig(
+        batch_size=args.batch_size, seed=args.seed, optim=optim, recipe=args.recipe
+    )
 
 
 def run_train_clip(args) -> int:

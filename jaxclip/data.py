@@ -33,8 +33,12 @@ def validate_pairs(
     checked = {}
     for key, dim in (("audio", audio_dim), ("video", video_dim)):
         array = arrays[key]
-        if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
-            raise UserInputError(f"{source}: {key} has dtype {array.dtype}, expected float32")
+        if not np.issubdtype(array.dtype, np.floating):
+            # An int array is not an embedding (labels or indices saved under the wrong key);
+            # casting it silently would train on nonsense.
+            raise UserInputError(
+                f"{source}: {key} has dtype {array.dtype}; embeddings must be floats (float32)"
+            )
         if array.ndim != 2 or array.shape[1] != dim:
             hint = audio_hint if key == "audio" else ""
             raise UserInputError(

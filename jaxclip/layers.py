@@ -57,21 +57,39 @@ def init_batch_norm(num_features: int) -> tuple[dict, dict]:
 
 
 def apply_batch_norm(
-    params: dict, state: dict, x: jax.Array, *, train: bool, momentum: float, eps: float
+    params: dict,
+    state: dict,
+    x: jax.Array,
+    *,
+    train: bool,
+    momentum: float,
+    eps: float,
+    mask: jax.Array | None = None,
 ) -> tuple[jax.Array, dict]:
     """(B, F) -> (B, F), with torch BatchNorm1d semantics.
 
     Training normalises with the biased batch variance and folds the *unbiased* variance into
     the running estimate, as torch does; evaluation uses the running statistics.
 
+    Args:
+        mask: optional (B,) bools; in training only the rows it marks enter the batch
+            statistics, so a zero-padded partial batch normalises as the unpadded one would.
+
     Returns:
         ``(y, new_state)``; in evaluation ``new_state is state``.
     """
     if train:
-        mean = jnp.mean(x, axis=0)
-        var = jnp.mean(jnp.square(x - mean), axis=0)
-        n = x.shape[0]
-        unbiased_var = var * (n / max(n - 1, 1))
+        if mask is None:
+            mean = jnp.mean(x, axis=0)
+            var = jnp.mean(jnp.square(x - mean), axis=0)
+            n = x.shape[0]
+            unbiased_var = var * (n / max(n - 1, 1))
+        else:
+            weights = mask.astype(x.dtype)[:, None]
+            n = jnp.sum(weights)
+            mean = jnp.sum(x * weights, axis=0) / n
+            var = jnp.sum(jnp.square(x - mean) * weights, axis=0) / n
+            unbiased_var = var * (n / jnp.maximum(n - 1, 1))
         new_state = {
             "running_mean": (1 - momentum) * state["running_mean"] + momentum * mean,
             "running_var": (1 - momentum) * state["running_var"] + momentum * unbiased_var,

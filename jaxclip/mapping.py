@@ -29,12 +29,19 @@ def init_mapping(key, config: MappingConfig) -> tuple[dict, dict]:
 
 
 def apply_mapping(
-    params: dict, state: dict, x: jax.Array, config: MappingConfig, *, train: bool
+    params: dict,
+    state: dict,
+    x: jax.Array,
+    config: MappingConfig,
+    *,
+    train: bool,
+    mask: jax.Array | None = None,
 ) -> tuple[jax.Array, dict]:
     """(B, in_dim) -> (B, out_dim), unnormalised.
 
     Every layer, the last one included, is followed by LeakyReLU: the original passes its
     activation flag into the bias slot, and the published checkpoints were trained that way.
+    ``mask`` (B,) limits the training-mode BatchNorm statistics to the rows it marks.
     """
     h, bn_state = apply_batch_norm(
         params["bn"],
@@ -43,6 +50,7 @@ def apply_mapping(
         train=train,
         momentum=config.bn_momentum,
         eps=config.bn_eps,
+        mask=mask,
     )
     for layer in params["layers"]:
         h = leaky_relu(apply_equalized_linear(layer, h, config.lr_multiplier), config.leaky_slope)

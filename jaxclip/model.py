@@ -25,14 +25,24 @@ def init_clip(key, config: ClipConfig) -> tuple[dict, dict]:
 
 
 def apply_clip(
-    params: dict, state: dict, audio: jax.Array, video: jax.Array, config: ClipConfig, *, train
+    params: dict,
+    state: dict,
+    audio: jax.Array,
+    video: jax.Array,
+    config: ClipConfig,
+    *,
+    train,
+    mask: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array, dict]:
-    """(B, 527), (B, 512) -> audio (B, 512), video (B, 512) unnormalised, and the new state."""
+    """(B, 527), (B, 512) -> audio (B, 512), video (B, 512) unnormalised, and the new state.
+
+    ``mask`` (B,) marks the real rows of a padded batch for the BatchNorm statistics.
+    """
     audio_out, audio_state = apply_mapping(
-        params["audio"], state["audio"], audio, config.audio, train=train
+        params["audio"], state["audio"], audio, config.audio, train=train, mask=mask
     )
     video_out, video_state = apply_mapping(
-        params["video"], state["video"], video, config.video, train=train
+        params["video"], state["video"], video, config.video, train=train, mask=mask
     )
     return audio_out, video_out, {"audio": audio_state, "video": video_state}
 

@@ -15,6 +15,7 @@ STRIDE = 10  # audioset_10_10: frequency and time strides of 10.
 PATCH = 16
 TIMM_LAYER_NORM_EPS = 1e-6  # timm's DeiT body; the AST head's LayerNorm keeps torch's 1e-5.
 HEAD_LAYER_NORM_EPS = 1e-5
+AVCLIP_AST_PREFIX = "audio_encoder."  # Where the original full avclip.pth keeps its AST.
 UNUSED_ORIGINAL_KEYS = ("v.head.weight", "v.head.bias", "v.head_dist.weight", "v.head_dist.bias")
 
 # Our target names for each original block part, with the names older transformers releases
@@ -125,8 +126,25 @@ def _first_present(target_keys: set[str]):
     return pick
 
 
+def original_ast_state_dict(raw: dict) -> dict:
+    """The AST's own keys (``v.*``, ``mlp_head.*``) from either original file.
+
+    ``audioset_10_10_0.4593.pth`` is a DataParallel state_dict (``module.`` prefix); the
+    original full ``avclip.pth`` holds the same AST under ``audio_encoder.``, beside the
+    vision and temporal encoders and the projections, which are left out here.
+    """
+    if any(key.startswith(AVCLIP_AST_PREFIX) for key in raw):
+        return {
+            key.removeprefix(AVCLIP_AST_PREFIX): value
+            for key, value in raw.items()
+            if key.startswith(AVCLIP_AST_PREFIX)
+        }
+    return {key.removeprefix("module."): value for key, value in raw.items()}
+
+
 def load_ast(path):
-    """An eval-mode ASTForAudioClassification from an HF directory or the original .pth."""
+    """An eval-mode ASTForAudioClassification from an HF directory, the original AST .pth, or
+    the original full ``avclip.pth`` (its ``audio_encoder.*`` keys)."""
     import torch
     from transformers import ASTForAudioClassification
 
@@ -139,8 +157,7 @@ def load_ast(path):
         except (OSError, ValueError) as error:
             first_line = (str(error).strip().splitlines() or [type(error).__name__])[0]
             raise UserInputError(f"{path}: not an HF AST directory ({first_line})") from None
-    raw = load_state_dict_file(path)
-    state_dict = {key.removeprefix("module."): value for key, value in raw.items()}
+    state_dict = original_ast_state_dict(load_state_dict_file(path))
     try:
         config = original_ast_config(state_dict)
     except KeyError as error:

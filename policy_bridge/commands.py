@@ -39,8 +39,14 @@ def register(subparsers) -> None:
         required=True,
         help="HF-format AST directory or the original audioset_10_10_0.4593.pth",
     )
-    goal.add_argument("--mode", choices=("deterministic", "stochastic"), default="deterministic")
-    goal.add_argument("--seed", type=int, default=0)
+    goal.add_argument(
+        "--mode",
+        choices=("deterministic", "stochastic"),
+        default="stochastic",
+        help="stochastic: one z ~ N(0, I) per prompt, as both originals; deterministic: z = 0, "
+        "the same goal on every run",
+    )
+    goal.add_argument("--seed", type=int, default=0, help="seeds the stochastic draws")
     goal.add_argument("--out", required=True, help="goals.npz: goal (M,512), file, task")
     goal.set_defaults(handler=run_goal)
 

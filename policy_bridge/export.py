@@ -9,6 +9,14 @@ import numpy as np
 from jaxclip.errors import UserInputError
 
 PROJECTIONS = {"audio": "audio_projection", "video": "video_projection"}
+# Top-level modules of the original's full ``ClipModel`` state_dict; the encoders are frozen.
+ORIGINAL_ENCODER_PARTS = ("vision_encoder", "audio_encoder")
+ORIGINAL_CLIP_PARTS = (
+    *ORIGINAL_ENCODER_PARTS,
+    "temporal_encoder",
+    *PROJECTIONS.values(),
+    "logit_scale",
+)
 PRIOR_INDEX = {"input": 0, "input_norm": 1, "hidden": 3, "hidden_norm": 4, "output": 6}
 
 
@@ -50,19 +58,41 @@ def prior_key_table(params: dict) -> dict[str, np.ndarray]:
 
 
 def to_torch_state_dict(table: dict[str, np.ndarray]) -> dict:
+    """Arrays -> tensors of exactly the same shape and dtype.
+
+    ``np.array(copy=True)`` rather than ``np.ascontiguousarray``: the latter turns a 0-dim
+    array into shape (1,), and the original's ``logit_scale`` and ``num_batches_tracked`` are
+    0-dim. ``strict=True`` loading would hide that; a merge into a real checkpoint would not.
+    """
     import torch
 
     return {
-        key: torch.from_numpy(np.ascontiguousarray(value).copy()) for key, value in table.items()
+        key: torch.from_numpy(np.array(value, copy=True, order="C")) for key, value in table.items()
     }
 
 
 def merge_into_base(base: dict, projections: dict, source: str) -> dict:
-    """Replaces the projection keys of a full original AV-CLIP state_dict.
+    """Replaces the projection keys of a full original ``ClipModel`` state_dict.
 
-    Every key of ours must exist in ``base`` with the same shape, and ``base`` may hold no
-    projection key we do not write (it would be a different architecture).
+    The base must be laid out like the original's full checkpoint: its frozen encoders under
+    ``vision_encoder.*``, ``audio_encoder.*`` (and ``temporal_encoder.*`` with pooling) are
+    carried through untouched. Every key of ours must exist in ``base`` with the same shape and
+    dtype, and ``base`` may hold no projection key we do not write (it would be a different
+    architecture).
     """
+    top_level = {key.split(".", 1)[0] for key in base}
+    unknown_parts = sorted(top_level - set(ORIGINAL_CLIP_PARTS))
+    if unknown_parts:
+        raise UserInputError(
+            f"{source}: not an original AV-CLIP checkpoint (unexpected top-level key "
+            f"{unknown_parts[0]!r}; expected only {', '.join(ORIGINAL_CLIP_PARTS)})"
+        )
+    absent_encoders = [part for part in ORIGINAL_ENCODER_PARTS if part not in top_level]
+    if absent_encoders:
+        raise UserInputError(
+            f"{source}: has no {absent_encoders[0]}.* keys; --base-checkpoint takes the "
+            "original's full checkpoint, encoders included"
+        )
     prefixes = tuple(f"{p}." for p in PROJECTIONS.values()) + ("logit_scale",)
     base_projection_keys = {key for key in base if key.startswith(prefixes)}
     missing = sorted(set(projections) - set(base))
@@ -77,5 +107,9 @@ def merge_into_base(base: dict, projections: dict, source: str) -> dict:
             raise UserInputError(
                 f"{source}: {key} has shape {tuple(base[key].shape)}, "
                 f"the export has {tuple(tensor.shape)}"
+            )
+        if base[key].dtype != tensor.dtype:
+            raise UserInputError(
+                f"{source}: {key} has dtype {base[key].dtype}, the export has {tensor.dtype}"
             )
     return {**base, **projections}

@@ -63,8 +63,10 @@ def kaldi_fbank(waveform: np.ndarray, num_mel_bins: int = 128) -> np.ndarray:
 def ast_features(waveform: np.ndarray, num_frames: int = AST_FRAMES) -> np.ndarray:
     """(samples,) 16 kHz waveform -> (num_frames, 128) normalised AST input.
 
-    As the original AST loader: the waveform mean is removed, the fbank is zero-padded or
-    truncated to ``num_frames``, then ``(x - mean) / (2 * std)``.
+    As the AST repository's training loader (``_wav2fbank``), which the AudioSet checkpoint was
+    trained with: the waveform mean is removed (its inference helper ``make_features`` skips
+    this), the fbank is zero-padded or truncated to ``num_frames``, then
+    ``(x - mean) / (2 * std)``.
     """
     waveform = np.asarray(waveform, np.float64)
     fbank = kaldi_fbank(waveform - waveform.mean() if waveform.size else waveform)

@@ -69,11 +69,12 @@ class AudioGoalEncoder:
     Args:
         bridge_dir: a directory written by ``steve-audio export`` (avclip.pth, audio_prior.pth).
         ast: an HF-format AST directory or the original ``audioset_10_10_0.4593.pth``.
-        mode: ``deterministic`` (z = 0) or ``stochastic`` (z ~ N(0, I)).
+        mode: ``stochastic`` (one z ~ N(0, I) per prompt, as the originals; the default) or
+            ``deterministic`` (z = 0: the same goal on every run).
         seed: seeds the stochastic draws.
     """
 
-    def __init__(self, bridge_dir, ast, mode: str = "deterministic", seed: int = 0):
+    def __init__(self, bridge_dir, ast, mode: str = "stochastic", seed: int = 0):
         import torch
 
         bridge_dir = Path(bridge_dir)

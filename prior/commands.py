@@ -5,7 +5,12 @@ import sys
 
 import numpy as np
 
-from jaxclip.arguments import non_negative_float, positive_float, positive_int
+from jaxclip.arguments import (
+    add_recipe_argument,
+    non_negative_float,
+    positive_float,
+    positive_int,
+)
 from jaxclip.config import OptimConfig, TrainConfig
 from jaxclip.data import AST_LOGITS_DIM, MINECLIP_DIM, load_pairs, require_min_rows
 from jaxclip.fileio import save_npz_atomic
@@ -45,6 +50,7 @@ def register(subparsers) -> None:
     train.add_argument("--latent-dim", type=positive_int, default=256)
     train.add_argument("--hidden-dim", type=positive_int, default=256)
     train.add_argument("--seed", type=int, default=0)
+    add_recipe_argument(train)
     train.add_argument("--checkpoint-every", type=positive_int, default=50)
     train.add_argument("--resume", action="store_true")
     train.add_argument("--drop-nonfinite", action="store_true")
@@ -58,7 +64,10 @@ def register(subparsers) -> None:
         command.add_argument("--run", required=True, help="finished train-prior run directory")
         command.add_argument("--data", required=True, help="prior dataset (audio (N,512))")
         command.add_argument(
-            "--mode", choices=MODES, default="deterministic", help="z = 0, or z ~ N(0, I)"
+            "--mode",
+            choices=MODES,
+            default="stochastic" if name == "predict-goal" else "deterministic",
+            help="z = 0, or z ~ N(0, I) (seeded by --seed), as the originals sample it",
         )
         command.add_argument(
             "--samples",
@@ -109,6 +118,7 @@ def run_train_prior(args) -> int:
         batch_size=args.batch_size,
         seed=args.seed,
         optim=OptimConfig(learning_rate=args.lr, weight_decay=args.weight_decay),
+        recipe=args.recipe,
     )
     train = load_prior_pairs(args.train, args.drop_nonfinite)
     require_min_rows(train, args.batch_size, args.train)

@@ -10,7 +10,7 @@ import numpy as np
 from jaxclip import __version__
 from jaxclip.checkpoint import load_checkpoint
 from jaxclip.chunked import mean_over_batches
-from jaxclip.clip_training import make_optimizer
+from jaxclip.clip_training import make_optimizer, samples_per_epoch
 from jaxclip.config import TrainConfig, config_to_dict, train_config_from_dict
 from jaxclip.data import fingerprint
 from jaxclip.epoch import make_epoch_fn
@@ -36,14 +36,35 @@ def init_prior_train_state(config: PriorConfig, train_config: TrainConfig) -> di
     }
 
 
-def prior_train_step(state, batch, key, *, config, objective, optimizer):
-    """One AdamW step on ``beta * KL + MSE`` with a reparameterised z drawn from ``key``."""
+def prior_train_step(state, batch, key, *, config, objective, optimizer, mask=None):
+    """One AdamW step on ``beta * KL + MSE`` with a reparameterised z drawn from ``key``.
+
+    ``mask`` (B,) marks the real rows of a padded partial batch (``--recipe original``).
+    """
     grads, metrics = jax.grad(
-        lambda params: cvae_loss(params, batch, key, config, objective), has_aux=True
+        lambda params: cvae_loss(params, batch, key, config, objective, mask), has_aux=True
     )(state["params"])
     updates, opt_state = optimizer.update(grads, state["opt_state"], state["params"])
     params = apply_updates(state["params"], updates)
     return {**state, "params": params, "opt_state": opt_state}, metrics
+
+
+def make_prior_epoch_fn(config, objective, train_config: TrainConfig):
+    """The jitted epoch; under ``--recipe original`` a masked step trains the partial batch,
+    as the original's DataLoader (drop_last=False) does."""
+    step = functools.partial(
+        prior_train_step,
+        config=config,
+        objective=objective,
+        optimizer=make_optimizer(train_config.optim),
+    )
+    partial_step = None
+    if train_config.rules().train_partial_batch:
+
+        def partial_step(state, batch, mask, key):
+            return step(state, batch, key, mask=mask)
+
+    return make_epoch_fn(step, train_config.batch_size, partial_step_fn=partial_step)
 
 
 @functools.partial(jax.jit, static_argnames=("config", "objective"))
@@ -51,12 +72,28 @@ def _batch_loss(params, batch, key, config, objective):
     return cvae_loss(params, batch, key, config, objective)[0]
 
 
-def validation_loss(params, data: dict, config, objective, batch_size: int) -> float:
-    """The training objective on held-out pairs, averaged over batches, with a fixed key."""
+def validation_loss(
+    params, data: dict, config, objective, batch_size: int, epoch: int | None = None
+) -> float:
+    """The training objective on held-out pairs, averaged over batches (all rows).
+
+    ``epoch=None``: one fixed key for every batch, so validation losses compare across epochs.
+    With an epoch, each batch of each epoch draws its own z, as train_audio_prior.py's
+    validation does (``--recipe original``).
+    """
     key = jax.random.PRNGKey(VALIDATION_KEY_SEED)
     arrays = {"audio": data["audio"], "video": data["video"]}
+    if epoch is None:
+        return mean_over_batches(
+            lambda batch, _: _batch_loss(params, batch, key, config, objective), arrays, batch_size
+        )
+    epoch_key = jax.random.fold_in(key, epoch)
     return mean_over_batches(
-        lambda batch: _batch_loss(params, batch, key, config, objective), arrays, batch_size
+        lambda batch, index: _batch_loss(
+            params, batch, jax.random.fold_in(epoch_key, index), config, objective
+        ),
+        arrays,
+        batch_size,
     )
 
 
@@ -101,23 +138,23 @@ def train_prior_run(
         epochs=epochs,
     )
     batch_size = train_config.batch_size
-    optimizer = make_optimizer(train_config.optim)
-    step = functools.partial(
-        prior_train_step, config=config, objective=objective, optimizer=optimizer
-    )
+    fresh_z = train_config.rules().prior_fresh_validation_z
     evaluate = None
     if val_data is not None:
 
         def evaluate(s):
+            epoch = int(s["epoch"]) if fresh_z else None
             return {
-                "val_loss": validation_loss(s["params"], val_data, config, objective, batch_size)
+                "val_loss": validation_loss(
+                    s["params"], val_data, config, objective, batch_size, epoch
+                )
             }
 
     spec = FitSpec(
         run_dir=Path(run_dir),
         epochs=epochs,
         checkpoint_every=checkpoint_every,
-        samples_per_epoch=(train_data["audio"].shape[0] // batch_size) * batch_size,
+        samples_per_epoch=samples_per_epoch(train_data["audio"].shape[0], train_config),
         learning_rate=train_config.optim.learning_rate,
         evaluate=evaluate,
         select_best="val_loss" if val_data is not None else "train_loss",
@@ -126,7 +163,8 @@ def train_prior_run(
         progress_label="train-prior",
     )
     device_train = jax.device_put({"audio": train_data["audio"], "video": train_data["video"]})
-    state = fit(spec, make_epoch_fn(step, batch_size), state, device_train, records, best)
+    run_epoch = make_prior_epoch_fn(config, objective, train_config)
+    state = fit(spec, run_epoch, state, device_train, records, best)
     finish_run(run_dir, record, epochs)
     return state
 

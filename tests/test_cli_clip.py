@@ -11,7 +11,7 @@ from tests.conftest import SMALL_NET, assert_clean_failure
 
 EVAL_KEYS = {
     f"{d}_{m}" for d in ("a2v", "v2a") for m in ("r1", "r5", "r10", "median_rank", "mean_rank")
-} | {"top1_1200_a2v", "top1_1200_v2a", "loss", "n"}
+} | {"top1_1200_a2v", "top1_1200_v2a", "loss_1200", "loss", "n"}
 
 
 def train_args(train, out, *extra):
@@ -95,6 +95,10 @@ def test_synth_held_out_split_shares_world_not_episodes():
         (
             {"audio": np.zeros((10, 527), np.float32), "video": np.zeros((10, 512), np.float32)},
             ["fewer than one batch"],
+        ),
+        (
+            {"audio": np.zeros((100, 527), np.int64), "video": np.zeros((100, 512), np.float32)},
+            ["audio has dtype int64", "floats"],
         ),
     ],
 )
@@ -187,3 +191,20 @@ def test_eval_of_unfinished_or_missing_run(cli, tmp_path, synthetic_files):
     assert_clean_failure(
         cli("eval-clip", "--run", tmp_path, "--data", synthetic_files["val"]), "not a run directory"
     )
+
+
+def test_original_recipe_trains_every_row_and_records_itself(cli, synthetic_files, tmp_path):
+    # 512 training rows at batch 96: 5 full batches and a partial one of 32 rows.
+    out = tmp_path / "original"
+    args = train_args(synthetic_files["train"], out, "--val", synthetic_files["val"])
+    args[args.index("--batch-size") + 1] = "96"
+    result = cli(*args, "--recipe", "original")
+    assert result.code == 0, result.err
+    record = json.loads((out / "run.json").read_text())
+    assert record["config"]["train"]["recipe"] == "original"
+    metrics = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert {"val_loss_1200", "val_top1_1200_a2v", "val_top1_1200_v2a", "val_a2v_r1"} <= set(
+        metrics[-1]
+    )
+    seconds = metrics[-1]["epoch_seconds"]
+    assert metrics[-1]["samples_per_s"] * seconds == pytest.approx(512, rel=1e-6)

@@ -1,7 +1,11 @@
 import json
 
 import numpy as np
+import torch
 
+from jaxclip.clip_run import load_clip_run
+from policy_bridge.export import clip_key_table, to_torch_state_dict
+from policy_bridge.torch_mapping import AudioVideoProjections
 from tests.conftest import SMALL_PRIOR, assert_clean_failure
 
 PRIOR_KEYS = {
@@ -25,6 +29,27 @@ def test_prior_data_has_the_original_format_and_carries_extra_keys(pipeline):
     with np.load(pipeline["val"]) as data:
         assert data["audio"].shape == (256, 512) and data["video"].shape == (256, 512)
         assert data["task"].shape == (256,)
+
+
+def test_prior_data_writes_the_eval_mode_audio_embeddings(cli, pipeline, synthetic_files, tmp_path):
+    out = tmp_path / "embedded.npz"
+    args = ["--run", pipeline["clip"], "--data", synthetic_files["val"], "--out", out]
+    assert cli("embed", *args).code == 0
+    with np.load(out) as embedded, np.load(pipeline["val"]) as prior_data:
+        np.testing.assert_array_equal(prior_data["audio"], embedded["audio"])
+        audio = prior_data["audio"]
+    # Independently: torch's own BatchNorm1d in eval mode, through the exported weights.
+    config, _, state, _ = load_clip_run(pipeline["clip"])
+    module = AudioVideoProjections(
+        hidden=config.audio.hidden_dim, num_layers=config.audio.num_layers
+    )
+    table = clip_key_table(state["params"], state["model_state"])
+    module.load_state_dict(to_torch_state_dict(table), strict=True)
+    with np.load(synthetic_files["val"]) as raw, torch.no_grad():
+        expected = module.eval().audio_projection(torch.from_numpy(raw["audio"])).numpy()
+        train_mode = module.train().audio_projection(torch.from_numpy(raw["audio"])).numpy()
+    np.testing.assert_allclose(audio, expected, rtol=1e-4, atol=1e-5)
+    assert not np.allclose(audio, train_mode, rtol=1e-4, atol=1e-5)
 
 
 def test_eval_prior_prints_every_key(cli, pipeline):

@@ -9,11 +9,16 @@ from safetensors.torch import load_file
 
 from jaxclip.clip_run import load_clip_run
 from jaxclip.model import apply_clip
+from policy_bridge.ast_model import load_ast
 from policy_bridge.torch_mapping import AudioVideoProjections
 from policy_bridge.torch_prior import CVAE
 from prior.model import decode, sample_goal
 from prior.training import load_prior_run
+from tests.ast_fixtures import small_hf_ast
 from tests.conftest import assert_clean_failure, export_args
+from tests.original_layout import original_full_avclip
+
+ENCODER_PREFIXES = ("vision_encoder.", "temporal_encoder.", "audio_encoder.")
 
 
 def relative_error(ours, theirs) -> float:
@@ -75,57 +80,91 @@ def test_safetensors_copies_and_manifest(exported, pipeline):
     assert manifest["version"] and manifest["avclip"]["data_fingerprint"]
 
 
-def fake_original_checkpoint(exported, path, **changes):
-    """A full original-layout AV-CLIP checkpoint: our projections plus random encoder keys."""
-    sd = dict(torch.load(exported / "avclip.pth", weights_only=True)["state_dict"])
-    sd["vision_encoder.conv1.weight"] = torch.randn(4, 3, 2, 2)
-    sd["audio_encoder.module.v.cls_token"] = torch.randn(1, 1, 8)
+def fake_original_checkpoint(path, hidden=32, num_layers=3, **changes):
+    """A full original-layout AV-CLIP checkpoint (tests/original_layout.py), saved to ``path``."""
+    sd = original_full_avclip(hidden, num_layers)
     sd.update(changes)
     torch.save({"state_dict": sd}, path)
     return sd
 
 
+def test_exported_tensors_have_the_original_shapes_and_dtypes(exported):
+    ours = torch.load(exported / "avclip.pth", weights_only=True)["state_dict"]
+    original = original_full_avclip(hidden=32, num_layers=3)
+    projection_keys = {k for k in original if not k.startswith(ENCODER_PREFIXES)}
+    assert set(ours) == projection_keys
+    for key in projection_keys:
+        assert ours[key].shape == original[key].shape, key
+        assert ours[key].dtype == original[key].dtype, key
+    assert ours["logit_scale"].dim() == 0
+    assert ours["audio_projection.bn.num_batches_tracked"].dim() == 0
+    assert ours["video_projection.bn.num_batches_tracked"].dtype == torch.int64
+
+
 def test_base_checkpoint_gets_our_projections(cli, exported, pipeline, tmp_path):
     base = tmp_path / "original.pth"
-    base_sd = fake_original_checkpoint(
-        exported, base, **{"audio_projection.linear_0.weights": torch.zeros(32, 527)}
-    )
+    base_sd = fake_original_checkpoint(base)
     out = tmp_path / "drop_in"
     result = cli(*export_args(pipeline, out, "--base-checkpoint", base, "--bare-state-dict"))
     assert result.code == 0, result.err
     merged = torch.load(out / "avclip.pth", weights_only=True)["state_dict"]
-    assert torch.equal(
-        merged["vision_encoder.conv1.weight"], base_sd["vision_encoder.conv1.weight"]
-    )
+    assert set(merged) == set(base_sd)
     ours = torch.load(exported / "avclip.pth", weights_only=True)["state_dict"]
-    assert torch.equal(
-        merged["audio_projection.linear_0.weights"], ours["audio_projection.linear_0.weights"]
-    )
+    for key, tensor in merged.items():
+        expected = base_sd[key] if key.startswith(ENCODER_PREFIXES) else ours[key]
+        assert torch.equal(tensor, expected), key
+        assert tensor.shape == base_sd[key].shape and tensor.dtype == base_sd[key].dtype, key
+    assert any(key.startswith("audio_encoder.v.blocks.") for key in merged)
     bare = torch.load(out / "audio_prior.pth", weights_only=True)
     assert "encoder.0.weight" in bare and "state_dict" not in bare
 
 
+def test_goal_takes_the_ast_from_a_full_original_avclip(tmp_path):
+    reference = small_hf_ast(max_length=128, seed=4)
+    path = tmp_path / "avclip.pth"
+    torch.save({"state_dict": original_full_avclip(32, 3, ast=reference)}, path)
+    converted = load_ast(path)
+    features = torch.randn(2, 128, 128)
+    with torch.no_grad():
+        torch.testing.assert_close(
+            converted(input_values=features).logits,
+            reference(input_values=features).logits,
+            rtol=1e-5,
+            atol=1e-5,
+        )
+
+
 def test_base_checkpoint_with_wrong_shape_or_unknown_key(cli, exported, pipeline, tmp_path):
     export = ["export", "--clip", pipeline["clip"], "--prior", pipeline["prior"]]
-    wrong_shape = tmp_path / "shape.pth"
-    fake_original_checkpoint(
-        exported, wrong_shape, **{"video_projection.linear_3.weights": torch.zeros(5, 5)}
-    )
-    result = cli(*export, "--out", tmp_path / "a", "--base-checkpoint", wrong_shape)
-    assert_clean_failure(result, "video_projection.linear_3.weights", "shape")
-    unknown = tmp_path / "unknown.pth"
-    fake_original_checkpoint(
-        exported, unknown, **{"audio_projection.linear_10.weights": torch.zeros(5, 5)}
-    )
-    result = cli(*export, "--out", tmp_path / "b", "--base-checkpoint", unknown)
-    assert_clean_failure(result, "unknown in base", "linear_10")
+    cases = {
+        "shape": ({"video_projection.linear_2.weights": torch.zeros(5, 5)}, ["linear_2", "shape"]),
+        "unknown": (
+            {"audio_projection.linear_10.weights": torch.zeros(5, 5)},
+            ["unknown in base", "linear_10"],
+        ),
+        "scalar": ({"logit_scale": torch.zeros(1)}, ["logit_scale", "shape"]),
+        "dtype": (
+            {"audio_projection.bn.num_batches_tracked": torch.tensor(3, dtype=torch.int32)},
+            ["num_batches_tracked", "dtype"],
+        ),
+        "stranger": ({"decoder.0.weight": torch.zeros(2)}, ["not an original AV-CLIP", "decoder"]),
+    }
+    for name, (changes, fragments) in cases.items():
+        base = tmp_path / f"{name}.pth"
+        fake_original_checkpoint(base, **changes)
+        result = cli(*export, "--out", tmp_path / name, "--base-checkpoint", base)
+        assert_clean_failure(result, *fragments)
     missing = tmp_path / "missing.pth"
-    sd = fake_original_checkpoint(exported, missing)
+    sd = fake_original_checkpoint(missing)
     del sd["video_projection.w_avg"]
     torch.save({"state_dict": sd}, missing)
-    result = cli(*export, "--out", tmp_path / "c", "--base-checkpoint", missing)
+    result = cli(*export, "--out", tmp_path / "missing", "--base-checkpoint", missing)
     assert_clean_failure(result, "missing in base", "video_projection.w_avg")
-    for name in "abc":
+    projection_only = tmp_path / "projection_only.pth"
+    torch.save(torch.load(exported / "avclip.pth", weights_only=True), projection_only)
+    result = cli(*export, "--out", tmp_path / "p", "--base-checkpoint", projection_only)
+    assert_clean_failure(result, "no vision_encoder")
+    for name in [*cases, "missing", "p"]:
         assert not (tmp_path / name).exists()
 
 

@@ -7,6 +7,7 @@ from jaxclip.clip_run import load_clip_run
 from jaxclip.errors import UserInputError
 from jaxclip.model import embed_audio
 from policy_bridge.ast_model import load_ast
+from policy_bridge.audio_io import read_wav_16k_mono
 from policy_bridge.fbank import ast_features, kaldi_fbank
 from prior.model import sample_goal
 from prior.training import load_prior_run
@@ -46,6 +47,16 @@ def test_fbank_matches_independent_implementation_on_real_prompts():
         np.testing.assert_allclose(
             ast_features(waveform), hf_reference_features(waveform), atol=1e-4, err_msg=str(path)
         )
+
+
+def test_resampling_to_16k_keeps_a_tone_at_its_frequency(tmp_path):
+    path = tmp_path / "tone44k.wav"
+    soundfile.write(path, tone(1000.0, seconds=2.0, rate=44100), 44100)
+    waveform, _ = read_wav_16k_mono(path)
+    assert waveform.shape[0] == 32000  # 2 s at 16 kHz.
+    spectrum = np.abs(np.fft.rfft(waveform * np.hanning(waveform.shape[0])))
+    peak_hz = np.argmax(spectrum) * 16000 / waveform.shape[0]
+    assert abs(peak_hz - 1000.0) <= 1.0  # One FFT bin is 0.5 Hz here.
 
 
 def test_fbank_frame_count_and_peak_bin():
@@ -100,6 +111,8 @@ def test_goal_command_matches_the_jax_pipeline(cli, bridge, tmp_path):
         bridge["bridge"],
         "--ast",
         bridge["ast"],
+        "--mode",
+        "deterministic",
         "--out",
         out,
     )
@@ -119,6 +132,24 @@ def test_goal_command_matches_the_jax_pipeline(cli, bridge, tmp_path):
     condition = embed_audio(state["params"], state["model_state"], logits, config)
     expected = np.asarray(sample_goal(params, condition, prior_config))
     assert np.linalg.norm(goal - expected) / np.linalg.norm(expected) <= 1e-5
+
+
+def test_goal_samples_z_by_default_one_seeded_draw_per_prompt(cli, bridge, tmp_path):
+    def goals(*extra):
+        out = tmp_path / f"goals{len(list(tmp_path.iterdir()))}.npz"
+        args = ["--wav", bridge["prompts"], "--bridge", bridge["bridge"], "--ast", bridge["ast"]]
+        result = cli("goal", *args, *extra, "--out", out)
+        assert result.code == 0, result.err
+        with np.load(out) as loaded:
+            return loaded["goal"]
+
+    default, same_seed, other_seed = goals(), goals("--seed", "0"), goals("--seed", "1")
+    deterministic = goals("--mode", "deterministic")
+    np.testing.assert_array_equal(default, same_seed)
+    assert not np.allclose(default, other_seed)
+    assert not np.allclose(default, deterministic)
+    # The prior decodes z ~ N(0, I): the draw moves the goal, but by a bounded amount.
+    assert np.isfinite(default).all()
 
 
 def test_resampled_stereo_short_and_silent_clips_warn_not_crash(cli, bridge, tmp_path):

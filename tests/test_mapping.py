@@ -76,3 +76,74 @@ def test_init_shapes_agree_with_apply():
     params, state = init_mapping(jax.random.PRNGKey(0), CONFIG)
     out, _ = apply_mapping(params, state, np.zeros((3, 20), np.float32), CONFIG, train=False)
     assert out.shape == (3, CONFIG.out_dim)
+
+
+def hand_set_mapping():
+    """3 layers, 5 -> 8 -> 8 -> 4, with hand-set stored weights (~100x, as the
+    lr-multiplier layout stores them), biases, BatchNorm affine and running statistics."""
+    config = MappingConfig(in_dim=5, out_dim=4, hidden_dim=8, num_layers=3)
+    widths = [5, 8, 8, 4]
+    layers = []
+    for i in range(3):
+        out_dim, in_dim = widths[i + 1], widths[i]
+        pattern = (np.arange(out_dim * in_dim).reshape(out_dim, in_dim) * (i + 2)) % 7 - 3
+        layers.append(
+            {
+                "weights": (pattern * 50.0).astype(np.float32),
+                "bias": ((np.arange(out_dim) - 2.0) * 10).astype(np.float32),
+            }
+        )
+    index = np.arange(5, dtype=np.float32)
+    params = {"bn": {"weight": 1 + 0.1 * index, "bias": 0.05 * index}, "layers": layers}
+    state = {
+        "bn": {
+            "running_mean": 0.1 * index,
+            "running_var": 1 + 0.2 * index,
+            "num_batches_tracked": np.zeros((), np.int32),
+        }
+    }
+    x = np.array(
+        [[0.5, -1.0, 2.0, 0.0, 1.5], [-0.5, 0.25, -2.0, 1.0, 0.75], [1.0, 1.0, -1.0, -1.0, 0.5]],
+        np.float32,
+    )
+    return config, params, state, x
+
+
+def test_mapping_output_matches_numbers_from_the_reference_formula():
+    # Expected values computed once, in float64 NumPy, from REFERENCE §1 alone: BatchNorm, then
+    # per layer y = x @ (weights * 0.01 / sqrt(fan_in)).T + bias * 0.01, LeakyReLU(0.2) after
+    # every layer including the last, no extra gain. A dropped gain or slope breaks them.
+    config, params, state, x = hand_set_mapping()
+    eval_out, _ = apply_mapping(params, state, x, config, train=False)
+    np.testing.assert_allclose(
+        eval_out,
+        [
+            [-0.00654892, -0.11091550, -0.10922709, -0.01369034],
+            [0.14664493, 0.23650856, -0.17187955, 1.09958138],
+            [0.38127150, -0.01377691, -0.13082205, 1.13088288],
+        ],
+        rtol=1e-5,
+        atol=1e-7,
+    )
+    train_out, new_state = apply_mapping(params, state, x, config, train=True)
+    np.testing.assert_allclose(
+        train_out,
+        [
+            [-0.03448750, -0.03409295, -0.23843424, 0.46958313],
+            [-0.20002513, 1.07533326, 0.01452289, 0.01647706],
+            [0.29478042, -0.07969779, 0.18311235, 0.28511147],
+        ],
+        rtol=1e-5,
+        atol=1e-7,
+    )
+    # Running statistics: momentum 0.1, the unbiased batch variance.
+    np.testing.assert_allclose(
+        new_state["bn"]["running_mean"],
+        [0.03333333, 0.09833333, 0.14666667, 0.27, 0.45166667],
+        rtol=1e-5,
+    )
+    np.testing.assert_allclose(
+        new_state["bn"]["running_var"],
+        [0.95833333, 1.18208333, 1.69333333, 1.54, 1.64708333],
+        rtol=1e-5,
+    )

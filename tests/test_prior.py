@@ -76,8 +76,21 @@ def test_loss_matches_numpy_reference():
     np.testing.assert_allclose(loss, 0.5 * kl + mse, rtol=1e-5)
 
 
+def with_nontrivial_layer_norms(params, seed=0):
+    """torch's LayerNorm init (ones, zeros) would hide a swapped or dropped weight or bias."""
+    rng = np.random.default_rng(seed)
+    for part in ("encoder", "decoder"):
+        for norm in ("input_norm", "hidden_norm"):
+            size = params[part][norm]["weight"].shape
+            params[part][norm] = {
+                "weight": rng.uniform(0.5, 1.5, size).astype(np.float32),
+                "bias": rng.normal(0, 0.5, size).astype(np.float32),
+            }
+    return params
+
+
 def test_encoder_and_decoder_match_torch_layout():
-    params = init_cvae(jax.random.PRNGKey(1), CONFIG)
+    params = with_nontrivial_layer_norms(init_cvae(jax.random.PRNGKey(1), CONFIG))
     module = to_torch(params)
     visual, condition = random_inputs(2)
     mu, logvar = encode(params, visual, condition, CONFIG)

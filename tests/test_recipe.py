@@ -1,0 +1,244 @@
+"""The training recipes against independent oracles: torch's own AdamW and BatchNorm1d driven
+the way the released train_avclip.py drives them, closed-form answers, and hand arithmetic."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from jaxclip.chunked import mean_over_batches
+from jaxclip.cli import build_parser
+from jaxclip.clip_training import (
+    init_clip_train_state,
+    make_clip_epoch_fn,
+    original_test_metrics,
+)
+from jaxclip.commands import clip_config_from_args
+from jaxclip.epoch import epoch_order, make_epoch_fn
+from jaxclip.layers import apply_batch_norm, init_batch_norm
+from jaxclip.loss import symmetric_infonce_loss
+from policy_bridge.export import clip_key_table, to_torch_state_dict
+from policy_bridge.torch_mapping import AudioVideoProjections
+from prior.config import PriorConfig, PriorObjective
+from prior.loss import cvae_loss
+from prior.model import decode, encode, init_cvae
+from prior.training import validation_loss
+
+HIDDEN, LAYERS, BATCH = 16, 3, 16
+
+
+def cli_configs(*extra):
+    """The configs exactly as ``steve-audio train-clip`` builds them from its flags."""
+    args = build_parser().parse_args(
+        ["train-clip", "--train", "t.npz", "--out", "o", "--batch-size", str(BATCH)]
+        + ["--hidden-dim", str(HIDDEN), "--num-layers", str(LAYERS), *extra]
+    )
+    return clip_config_from_args(args)
+
+
+def random_pairs(n, seed=0):
+    rng = np.random.default_rng(seed)
+    return {
+        "audio": rng.normal(-4, 2, (n, 527)).astype(np.float32),
+        "video": rng.normal(0, 1, (n, 512)).astype(np.float32),
+    }
+
+
+def torch_model_like(state) -> AudioVideoProjections:
+    model = AudioVideoProjections(hidden=HIDDEN, num_layers=LAYERS).train()
+    table = clip_key_table(state["params"], state["model_state"])
+    model.load_state_dict(to_torch_state_dict(table), strict=True)
+    return model
+
+
+def torch_original_epoch(model, optimizer, data, order, batch_size, steps_per_batch):
+    """train_avclip.py's epoch: batches [i*B, (i+1)*B) of the permuted arrays, the last one
+    partial, ``optimizer.step()`` in train_batch and again in the loop."""
+    audio = torch.from_numpy(data["audio"][order])
+    video = torch.from_numpy(data["video"][order])
+    for start in range(0, len(order), batch_size):
+        optimizer.zero_grad()
+        loss = model(audio[start : start + batch_size], video[start : start + batch_size])
+        loss.backward()
+        for _ in range(steps_per_batch):
+            optimizer.step()
+
+
+def assert_same_params(state, model, *, rtol, atol):
+    ours = clip_key_table(state["params"], state["model_state"])
+    theirs = model.state_dict()
+    assert set(ours) == set(theirs)
+    for key, value in ours.items():
+        expected = theirs[key].detach().numpy()
+        if key.endswith("num_batches_tracked"):
+            assert int(value) == int(expected), key
+            continue
+        np.testing.assert_allclose(value, expected, rtol=rtol, atol=atol, err_msg=key)
+
+
+@pytest.mark.parametrize(
+    "recipe, rows, steps_per_batch",
+    [("default", BATCH, 1), ("original", BATCH, 2), ("original", BATCH + 6, 2)],
+)
+def test_cli_step_matches_torch_adamw_on_every_parameter(recipe, rows, steps_per_batch):
+    # A large decay, so decoupled weight decay on any parameter (BatchNorm and the logit scale
+    # included) is far above float noise, and would show if a parameter were skipped.
+    config, train_config = cli_configs("--lr", "0.01", "--weight-decay", "0.5", "--recipe", recipe)
+    data = random_pairs(rows)
+    state = init_clip_train_state(config, train_config)
+    model = torch_model_like(state)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=0.01, weight_decay=0.5)
+    order = np.asarray(epoch_order(state, rows)[0])
+
+    state, metrics = make_clip_epoch_fn(config, train_config)(state, jax.device_put(data))
+    torch_original_epoch(model, optimizer, data, order, BATCH, steps_per_batch)
+
+    assert metrics["loss"].shape == (-(-rows // BATCH),)  # The partial batch trained last.
+    # Adam's first steps divide by |g| + eps: where a gradient is near eps (1e-8), float32
+    # noise in it reaches the update almost undamped, up to ~1e-3 of the step (lr = 0.01). The
+    # decay this test is about moves each weight by lr * wd * |p| = 0.005 |p|: far above atol.
+    assert_same_params(state, model, rtol=1e-5, atol=1e-5)
+
+
+def test_default_recipe_drops_the_partial_batch():
+    config, train_config = cli_configs()
+    state = init_clip_train_state(config, train_config)
+    _, metrics = make_clip_epoch_fn(config, train_config)(state, jax.device_put(random_pairs(22)))
+    assert metrics["loss"].shape == (1,)
+
+
+def test_logit_scale_is_unclamped_by_default():
+    config, train_config = cli_configs("--lr", "0.01")
+    start = math.log(200.0)  # Above open_clip's clamp at ln(100).
+    state = init_clip_train_state(config, train_config)
+    state["params"]["logit_scale"] = jnp.asarray(start, jnp.float32)
+    state, _ = make_clip_epoch_fn(config, train_config)(state, jax.device_put(random_pairs(BATCH)))
+    assert float(state["params"]["logit_scale"]) > math.log(100.0)
+
+    clamped_config, _ = cli_configs("--lr", "0.01", "--clamp-logit-scale")
+    state = init_clip_train_state(clamped_config, train_config)
+    state["params"]["logit_scale"] = jnp.asarray(start, jnp.float32)
+    state, _ = make_clip_epoch_fn(clamped_config, train_config)(
+        state, jax.device_put(random_pairs(BATCH))
+    )
+    assert float(state["params"]["logit_scale"]) <= math.log(100.0) + 1e-6
+
+
+def test_masked_infonce_equals_the_unmasked_loss_on_the_real_rows():
+    data = random_pairs(10, seed=3)
+    audio, video = data["video"][:, :8], data["video"][:, 8:16]
+    mask = np.arange(10) < 7
+    masked = symmetric_infonce_loss(audio, video, 2.0, jnp.asarray(mask))[1]
+    # torch's cross-entropy on the 7 real rows alone.
+    a = F.normalize(torch.from_numpy(audio[:7]), dim=-1)
+    v = F.normalize(torch.from_numpy(video[:7]), dim=-1)
+    logits = math.exp(2.0) * v @ a.T
+    labels = torch.arange(7)
+    assert float(masked["loss_v2a"]) == pytest.approx(float(F.cross_entropy(logits, labels)), 1e-5)
+    assert float(masked["loss_a2v"]) == pytest.approx(
+        float(F.cross_entropy(logits.T, labels)), 1e-5
+    )
+    accuracy = float((logits.argmax(dim=1) == labels).float().mean())
+    assert float(masked["acc_v2a"]) == pytest.approx(accuracy)
+    grads = jax.grad(lambda a: symmetric_infonce_loss(a, video, 2.0, jnp.asarray(mask))[0])(audio)
+    assert np.isfinite(grads).all() and np.all(np.asarray(grads)[7:] == 0)
+
+
+def test_masked_batch_norm_uses_only_the_real_rows():
+    x = np.random.default_rng(0).normal(size=(8, 3)).astype(np.float32)
+    x[5:] = 1e3  # Padding far from the data: it would dominate the statistics if counted.
+    params, state = init_batch_norm(3)
+    y, new_state = apply_batch_norm(
+        params, state, x, train=True, momentum=0.1, eps=1e-5, mask=jnp.arange(8) < 5
+    )
+    bn = torch.nn.BatchNorm1d(3).train()
+    expected = bn(torch.from_numpy(x[:5])).detach().numpy()
+    np.testing.assert_allclose(np.asarray(y)[:5], expected, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(new_state["running_mean"], bn.running_mean.numpy(), rtol=1e-5)
+    np.testing.assert_allclose(new_state["running_var"], bn.running_var.numpy(), rtol=1e-5)
+
+
+def test_masked_prior_loss_equals_the_loss_on_the_real_rows():
+    config = PriorConfig(input_dim=6, condition_dim=5, hidden_dim=8, latent_dim=3)
+    params = init_cvae(jax.random.PRNGKey(0), config)
+    rng = np.random.default_rng(1)
+    audio = rng.normal(size=(8, 5)).astype(np.float32)
+    video = rng.normal(size=(8, 6)).astype(np.float32)
+    key = jax.random.PRNGKey(2)
+    # The real rows alone, by hand: the padded batch draws eps for all 8 rows.
+    mu, logvar = (np.asarray(t) for t in encode(params, video[:5], audio[:5], config))
+    eps = np.asarray(jax.random.normal(key, (8, config.latent_dim)))[:5]
+    reconstruction = decode(params, mu + np.exp(0.5 * logvar) * eps, audio[:5], config)
+    mse = np.mean((np.asarray(reconstruction) - video[:5]) ** 2)
+    kl = -0.5 * np.sum(1 + logvar - mu**2 - np.exp(logvar))
+    for reduction, expected_kl in (("sum", kl), ("mean", kl / 5)):
+        objective = PriorObjective(beta=0.5, kl_reduction=reduction)
+        batch = {"audio": audio, "video": video}
+        loss, metrics = cvae_loss(params, batch, key, config, objective, jnp.arange(8) < 5)
+        np.testing.assert_allclose(metrics["mse"], mse, rtol=1e-5)
+        np.testing.assert_allclose(metrics["kl"], expected_kl, rtol=1e-5)
+        np.testing.assert_allclose(loss, 0.5 * expected_kl + mse, rtol=1e-5)
+
+
+def test_every_epoch_draws_a_different_permutation():
+    rows, batch_size = 12, 4
+
+    def recording_step(state, batch, key):
+        return state, {"rows": batch["row"]}
+
+    run_epoch = make_epoch_fn(recording_step, batch_size)
+    state = {"key": jax.random.PRNGKey(0), "epoch": jnp.zeros((), jnp.int32)}
+    data = jax.device_put({"row": jnp.arange(rows)})
+    orders = []
+    for _ in range(3):
+        state, metrics = run_epoch(state, data)
+        orders.append(np.asarray(metrics["rows"]).reshape(-1))
+    for order in orders:
+        assert sorted(order.tolist()) == list(range(rows))  # Each epoch covers every row once.
+    assert not np.array_equal(orders[0], orders[1])
+    assert not np.array_equal(orders[1], orders[2])
+    assert not np.array_equal(orders[0], np.arange(rows))
+
+
+def test_original_test_draws_with_replacement():
+    # One pair: every draw is 1200 copies of it, so all logits tie. Closed form: the loss is
+    # log(1200), and only the first copy is its own argmax: top-1 = 1/1200.
+    one = np.ones((1, 4), np.float32)
+    metrics = original_test_metrics(one, one, jnp.asarray(0.0), seed=7)
+    assert metrics["loss_1200"] == pytest.approx(math.log(1200), rel=1e-5)
+    assert metrics["top1_1200_a2v"] == pytest.approx(1 / 1200)
+    # Two orthogonal pairs: 1200 draws from 2 rows; only each row's first copy hits.
+    two = np.eye(2, dtype=np.float32)
+    assert original_test_metrics(two, two, jnp.asarray(0.0), seed=7)["top1_1200_v2a"] == (
+        pytest.approx(2 / 1200)
+    )
+    # 1200 orthogonal pairs: with replacement about 1 - 1/e of the draws are first copies;
+    # without replacement the answer would be 1.0.
+    many = np.eye(1200, dtype=np.float32)
+    top1 = original_test_metrics(many, many, jnp.asarray(0.0), seed=7)["top1_1200_a2v"]
+    assert 0.60 < top1 < 0.66
+
+
+def test_batch_means_count_every_row():
+    rows = {"x": np.arange(5.0)}
+    # Batches [0, 1], [2, 3], [4]: the partial one is a batch of its own.
+    assert mean_over_batches(lambda batch, _: batch["x"].shape[0], rows, 2) == pytest.approx(5 / 3)
+    assert mean_over_batches(lambda batch, _: batch["x"].sum(), rows, 2) == pytest.approx(
+        (1 + 5 + 4) / 3
+    )
+
+
+def test_prior_validation_z_is_fixed_by_default_and_fresh_per_epoch_in_the_original():
+    config = PriorConfig(input_dim=512, condition_dim=512, hidden_dim=8, latent_dim=4)
+    params = init_cvae(jax.random.PRNGKey(0), config)
+    rng = np.random.default_rng(0)
+    data = {k: rng.normal(size=(10, 512)).astype(np.float32) for k in ("audio", "video")}
+    objective = PriorObjective()
+    fixed = [validation_loss(params, data, config, objective, 4) for _ in range(2)]
+    fresh = [validation_loss(params, data, config, objective, 4, epoch=e) for e in (1, 2)]
+    assert fixed[0] == fixed[1]
+    assert fresh[0] != fresh[1]
