@@ -9,6 +9,7 @@ import json
 import jax
 import numpy as np
 
+from jaxclip.crash_hook import crash_point
 from jaxclip.errors import UserInputError
 from jaxclip.fileio import load_npz, save_npz_atomic
 
@@ -25,7 +26,9 @@ def save_checkpoint(path, tree, meta: dict) -> None:
     """Writes ``tree`` and ``meta`` atomically: a crash leaves the previous checkpoint whole."""
     arrays = flatten_tree(jax.device_get(tree))
     arrays[META_KEY] = np.frombuffer(json.dumps(meta, sort_keys=True).encode(), dtype=np.uint8)
-    save_npz_atomic(path, arrays)
+    save_npz_atomic(
+        path, arrays, before_rename=lambda: crash_point("checkpoint-unrenamed", meta.get("epoch"))
+    )
 
 
 def read_checkpoint(path) -> tuple[dict[str, np.ndarray], dict]:
@@ -33,7 +36,14 @@ def read_checkpoint(path) -> tuple[dict[str, np.ndarray], dict]:
     arrays = load_npz(path)
     if META_KEY not in arrays:
         raise UserInputError(f"{path}: not a checkpoint of this project (no metadata)")
-    meta = json.loads(arrays.pop(META_KEY).tobytes().decode())
+    try:
+        meta = json.loads(arrays.pop(META_KEY).tobytes().decode())
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise UserInputError(
+            f"{path}: its metadata is not UTF-8 JSON; corrupt checkpoint"
+        ) from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("epoch"), int):
+        raise UserInputError(f"{path}: its metadata is not a JSON object with an epoch")
     return arrays, meta
 
 

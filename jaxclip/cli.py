@@ -3,8 +3,16 @@
 import argparse
 import os
 import sys
+import warnings
 
 from jaxclip.errors import TrainingDivergedError, UserInputError
+
+
+class OneLineErrorParser(argparse.ArgumentParser):
+    """argparse's errors as one ``error:`` line (exit code 2), like every other bad input."""
+
+    def error(self, message):
+        self.exit(2, f"error: {self.prog}: {message} (see {self.prog} --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -13,7 +21,7 @@ def build_parser() -> argparse.ArgumentParser:
     from policy_bridge import commands as bridge_commands
     from prior import commands as prior_commands
 
-    parser = argparse.ArgumentParser(
+    parser = OneLineErrorParser(
         prog="steve-audio",
         description="Train the STEVE-Audio Audio-Video CLIP and prior in pure JAX.",
     )
@@ -26,6 +34,19 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     args = build_parser().parse_args(argv)
+    # Library warnings (torch, numpy overflow) are held back: shown after a success, dropped
+    # when the command fails, so a failure prints its one error line and nothing else.
+    with warnings.catch_warnings(record=True) as caught:
+        code = _run(args)
+    if code == 0:
+        for warning in caught:
+            warnings.showwarning(
+                warning.message, warning.category, warning.filename, warning.lineno
+            )
+    return code
+
+
+def _run(args) -> int:
     try:
         return args.handler(args) or 0
     except UserInputError as error:

@@ -1,13 +1,11 @@
 """Creating, resuming and loading Audio-Video CLIP run directories."""
 
 import dataclasses
-import sys
 from pathlib import Path
 
 import jax
 
 from jaxclip import __version__
-from jaxclip.checkpoint import load_checkpoint
 from jaxclip.clip_training import (
     MIN_PARTIAL_CLIP_ROWS,
     init_clip_train_state,
@@ -23,8 +21,8 @@ from jaxclip.config import (
     train_config_from_dict,
 )
 from jaxclip.data import fingerprint
-from jaxclip.rundir import checkpoint_path, load_finished_run
-from jaxclip.trainer import FitSpec, finish_run, fit, open_run, run_identity
+from jaxclip.rundir import configs_of, load_finished_run, load_run_checkpoint
+from jaxclip.trainer import FitSpec, run_identity, train_run
 
 KIND = "clip"
 
@@ -58,22 +56,8 @@ def train_clip_run(
     half-made run directory behind.
     """
     record = run_record(config, train_config, train_data)
-    state, records, best = open_run(
-        run_dir,
-        record,
-        lambda: init_clip_train_state(config, train_config),
-        resume=resume,
-        epochs=epochs,
-    )
-    device_train = jax.device_put({"audio": train_data["audio"], "video": train_data["video"]})
     batch_size = train_config.batch_size
     num_rows = train_data["audio"].shape[0]
-    if train_config.rules().train_partial_batch and num_rows % batch_size == 1:
-        print(
-            "warning: the last batch of each epoch would hold 1 row; it is skipped, as torch's "
-            "BatchNorm1d cannot train on one row",
-            file=sys.stderr,
-        )
     spec = FitSpec(
         run_dir=Path(run_dir),
         epochs=epochs,
@@ -92,19 +76,34 @@ def train_clip_run(
         identity=run_identity(record),
         progress_label="train-clip",
     )
-    run_epoch = make_clip_epoch_fn(config, train_config)
-    state = fit(spec, run_epoch, state, device_train, records, best)
-    finish_run(run_dir, record, epochs)
-    return state
+    one_row_tail = train_config.rules().train_partial_batch and num_rows % batch_size == 1
+    notes = (
+        (
+            "the last batch of each epoch would hold 1 row; it is skipped, as torch's BatchNorm1d "
+            "cannot train on one row",
+        )
+        if one_row_tail
+        else ()
+    )
+    return train_run(
+        spec,
+        record,
+        lambda: init_clip_train_state(config, train_config),
+        make_clip_epoch_fn(config, train_config),
+        train_data,
+        resume=resume,
+        notes=notes,
+    )
 
 
 def load_clip_run(run_dir) -> tuple[ClipConfig, TrainConfig, dict, dict]:
     """(config, train_config, final train state, run record) of a finished CLIP run."""
     record = load_finished_run(run_dir, KIND)
-    config = clip_config_from_dict(record["config"]["model"])
-    train_config = train_config_from_dict(record["config"]["train"])
+    with configs_of(run_dir):
+        config = clip_config_from_dict(record["config"]["model"])
+        train_config = train_config_from_dict(record["config"]["train"])
     template = jax.eval_shape(lambda: init_clip_train_state(config, train_config))
-    state, _ = load_checkpoint(checkpoint_path(run_dir), template)
+    state = load_run_checkpoint(run_dir, record, template)
     return config, train_config, state, record
 
 

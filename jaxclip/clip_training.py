@@ -9,6 +9,7 @@ import numpy as np
 from jaxclip.chunked import apply_in_chunks, mean_over_batches
 from jaxclip.config import ClipConfig, OptimConfig, TrainConfig
 from jaxclip.epoch import make_epoch_fn, partial_batch_rows
+from jaxclip.errors import UserInputError
 from jaxclip.loss import symmetric_infonce_loss
 from jaxclip.model import apply_clip, embed_audio, embed_video, init_clip
 from jaxclip.optim import adamw, apply_updates
@@ -135,6 +136,12 @@ def embed_dataset(state: dict, data: dict, config: ClipConfig) -> tuple[np.ndarr
         data["audio"],
         data["video"],
     )
+    bad = int(np.sum(~np.isfinite(both).all(axis=1)))
+    if bad:
+        raise UserInputError(
+            f"{bad} of {both.shape[0]} rows have non-finite embeddings after projection: the "
+            "inputs are too large for the network (or the checkpoint diverged)"
+        )
     split = config.audio.out_dim
     return both[:, :split], both[:, split:]
 

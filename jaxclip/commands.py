@@ -11,7 +11,7 @@ from jaxclip.arguments import (
 )
 from jaxclip.config import ClipConfig, OptimConfig, TrainConfig
 from jaxclip.data import AST_LOGITS_DIM, load_pairs, require_min_rows
-from jaxclip.fileio import save_npz_atomic
+from jaxclip.fileio import save_arrays
 
 
 def register(subparsers) -> None:
@@ -73,10 +73,11 @@ def register(subparsers) -> None:
 
 
 def run_synth(args) -> int:
-    from jaxclip.synth import synthesize
+    from jaxclip.synth import check_fits_in_memory, synthesize
 
+    check_fits_in_memory(args.n)
     data = synthesize(args.n, args.seed, args.world_seed)
-    save_npz_atomic(args.out, data)
+    save_arrays(args.out, data)
     print(
         f"wrote {args.out}: audio {data['audio'].shape}, video {data['video'].shape}, "
         f"{len(set(data['task'].tolist()))} tasks, {data['episode'].max() + 1} episodes",
@@ -144,6 +145,6 @@ def run_embed(args) -> int:
 
     config, _, state, data = _load_run_and_data(args)
     audio, video = embed_dataset(state, data, config)
-    save_npz_atomic(args.out, {"audio": audio, "video": video})
+    save_arrays(args.out, {"audio": audio, "video": video})
     print(f"wrote {args.out}: audio {audio.shape}, video {video.shape}", file=sys.stderr)
     return 0

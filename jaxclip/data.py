@@ -12,26 +12,26 @@ AST_LOGITS_DIM = 527
 MINECLIP_DIM = 512
 
 
-def validate_pairs(
+def validate_embeddings(
     arrays: dict[str, np.ndarray],
     source: str,
+    dims: dict[str, int],
     *,
-    audio_dim: int,
-    video_dim: int = MINECLIP_DIM,
     drop_nonfinite: bool = False,
-    audio_hint: str = "",
+    hints: dict[str, str] | None = None,
 ) -> dict[str, np.ndarray]:
-    """Checks keys, dtypes, dimensions, row counts and finiteness; returns float32 arrays.
+    """Checks that each key of ``dims`` holds a float (N, dim) array, rows agree and are finite.
 
-    Extra keys with the same number of rows (``task``, ``episode``) are carried along.
-    Raises UserInputError with one line that names the file and the problem.
+    Returns them as float32; extra keys with the same number of rows (``task``, ``episode``)
+    are carried along. Raises UserInputError with one line naming the file and the problem.
     """
-    missing = [key for key in ("audio", "video") if key not in arrays]
+    hints = hints or {}
+    missing = [key for key in dims if key not in arrays]
     if missing:
         found = ", ".join(sorted(arrays)) or "nothing"
         raise UserInputError(f"{source}: missing key(s) {', '.join(missing)} (found: {found})")
     checked = {}
-    for key, dim in (("audio", audio_dim), ("video", video_dim)):
+    for key, dim in dims.items():
         array = arrays[key]
         if not np.issubdtype(array.dtype, np.floating):
             # An int array is not an embedding (labels or indices saved under the wrong key);
@@ -40,22 +40,23 @@ def validate_pairs(
                 f"{source}: {key} has dtype {array.dtype}; embeddings must be floats (float32)"
             )
         if array.ndim != 2 or array.shape[1] != dim:
-            hint = audio_hint if key == "audio" else ""
             raise UserInputError(
-                f"{source}: {key} has shape {array.shape}, expected (N, {dim}){hint}"
+                f"{source}: {key} has shape {array.shape}, expected (N, {dim}){hints.get(key, '')}"
             )
         checked[key] = array.astype(np.float32, copy=False)
-    n = checked["audio"].shape[0]
-    if checked["video"].shape[0] != n:
-        raise UserInputError(
-            f"{source}: audio has {n} rows but video has {checked['video'].shape[0]}"
-        )
+    first, *others = dims
+    n = checked[first].shape[0]
+    for key in others:
+        if checked[key].shape[0] != n:
+            raise UserInputError(
+                f"{source}: {first} has {n} rows but {key} has {checked[key].shape[0]}"
+            )
     for key, array in arrays.items():
-        if key in checked:
-            continue
-        if array.ndim >= 1 and array.shape[0] == n:
+        if key not in checked and array.ndim >= 1 and array.shape[0] == n:
             checked[key] = array
-    finite = np.isfinite(checked["audio"]).all(axis=1) & np.isfinite(checked["video"]).all(axis=1)
+    finite = np.ones(n, bool)
+    for key in dims:
+        finite &= np.isfinite(checked[key]).all(axis=1)
     bad = int(n - finite.sum())
     if bad:
         if not drop_nonfinite:
@@ -65,9 +66,28 @@ def validate_pairs(
             )
         print(f"warning: {source}: dropped {bad} of {n} rows with NaN or Inf", file=sys.stderr)
         checked = {key: array[finite] for key, array in checked.items()}
-    if checked["audio"].shape[0] == 0:
+    if checked[first].shape[0] == 0:
         raise UserInputError(f"{source}: no rows left to use")
     return checked
+
+
+def validate_pairs(
+    arrays: dict[str, np.ndarray],
+    source: str,
+    *,
+    audio_dim: int,
+    video_dim: int = MINECLIP_DIM,
+    drop_nonfinite: bool = False,
+    audio_hint: str = "",
+) -> dict[str, np.ndarray]:
+    """``audio`` (N, audio_dim) / ``video`` (N, 512) pairs; see ``validate_embeddings``."""
+    return validate_embeddings(
+        arrays,
+        source,
+        {"audio": audio_dim, "video": video_dim},
+        drop_nonfinite=drop_nonfinite,
+        hints={"audio": audio_hint},
+    )
 
 
 def load_pairs(path, *, audio_dim: int, drop_nonfinite: bool = False, audio_hint: str = ""):
@@ -78,6 +98,17 @@ def load_pairs(path, *, audio_dim: int, drop_nonfinite: bool = False, audio_hint
         audio_dim=audio_dim,
         drop_nonfinite=drop_nonfinite,
         audio_hint=audio_hint,
+    )
+
+
+def load_conditions(path, *, dim: int, drop_nonfinite: bool = False, hint: str = ""):
+    """Loads ``audio`` (N, dim) alone: what a prior needs to predict goals (no video)."""
+    return validate_embeddings(
+        load_arrays(path),
+        str(path),
+        {"audio": dim},
+        drop_nonfinite=drop_nonfinite,
+        hints={"audio": hint},
     )
 
 

@@ -15,24 +15,32 @@ TORCH_SUFFIXES = (".pt", ".pth")
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | os.PathLike, suffix: str = ".tmp"):
+def atomic_path(path: str | os.PathLike, suffix: str = ".tmp", before_rename=None):
     """Yields a temporary path beside ``path``; renames it over ``path`` only on success.
 
     The rename is atomic on one filesystem, so readers see the old file or the new one, never
-    a partial write. On error the temporary file is removed and ``path`` is untouched.
-    ``suffix`` lets writers that pick a format by extension (OpenCV) see the real one.
+    a partial write. On error the temporary file is removed and ``path`` is untouched, and an
+    OSError that names no file (a full disk, a file-size limit) is re-raised naming ``path``.
+    ``suffix`` lets writers that pick a format by extension (OpenCV) see the real one;
+    ``before_rename`` runs once the temporary file is complete (a test hook).
     """
     path = Path(path)
+    if path.is_dir():
+        raise UserInputError(f"{path}: is a directory; give a file name")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
     os.close(fd)
     try:
         yield Path(tmp)
         os.chmod(tmp, 0o666 & ~_current_umask())  # mkstemp's 0600 would surprise readers.
+        if before_rename:
+            before_rename()
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as error:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+        if isinstance(error, OSError) and (not error.filename or str(error.filename) == tmp):
+            raise OSError(error.errno, error.strerror or str(error), str(path)) from None
         raise
 
 
@@ -42,16 +50,39 @@ def _current_umask() -> int:
     return mask
 
 
-def save_npz_atomic(path, arrays: dict[str, np.ndarray]) -> None:
+def save_npz_atomic(path, arrays: dict[str, np.ndarray], before_rename=None) -> None:
     """An .npz (a zip of .npy members, as np.savez writes) under an atomic rename.
 
     Written member by member because np.savez cannot take an array named ``file``, and with
     allow_pickle=False so an object array can never be written either.
     """
-    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w", allowZip64=True) as archive:
+    with (
+        atomic_path(path, before_rename=before_rename) as tmp,
+        zipfile.ZipFile(tmp, "w", allowZip64=True) as archive,
+    ):
         for name, array in arrays.items():
             with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
                 np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
+
+
+def save_arrays(path, arrays: dict[str, np.ndarray]) -> None:
+    """Writes arrays in the format the name asks for: a torch dict of tensors for ``.pt`` /
+    ``.pth`` (what ``load_arrays`` reads back), an .npz otherwise."""
+    if Path(path).suffix.lower() not in TORCH_SUFFIXES:
+        save_npz_atomic(path, arrays)
+        return
+    import torch
+
+    tensors = {}
+    for name, array in arrays.items():
+        if array.dtype.kind not in "fiub":
+            raise UserInputError(
+                f"{path}: {name} holds {array.dtype} values, which a torch file cannot hold; "
+                "write an .npz instead"
+            )
+        tensors[name] = torch.from_numpy(np.ascontiguousarray(array))
+    with atomic_path(path) as tmp:
+        torch.save(tensors, tmp)
 
 
 def write_json_atomic(path, obj) -> None:
@@ -64,22 +95,69 @@ def write_text_atomic(path, text: str) -> None:
         tmp.write_text(text)
 
 
-def read_json(path) -> dict:
+def read_json(path):
     try:
         return json.loads(Path(path).read_text())
     except FileNotFoundError:
         raise UserInputError(f"{path}: file not found") from None
+    except PermissionError as error:
+        raise _open_error(path, error) from None
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise UserInputError(f"{path}: not valid JSON ({error})") from None
 
 
+ZIP_MAGIC = b"PK\x03\x04"
+NPY_MAGIC = b"\x93NUMPY"
+PICKLE_MAGIC = b"\x80"  # Protocol 2 and later start with the PROTO opcode.
+
+
+def _open_error(path, error: OSError) -> UserInputError:
+    if isinstance(error, PermissionError):
+        return UserInputError(f"{path}: permission denied")
+    if isinstance(error, IsADirectoryError):
+        return UserInputError(f"{path}: is a directory, expected a file")
+    return UserInputError(f"{path}: cannot be read ({error.strerror or error})")
+
+
+def _file_kind(path) -> str:
+    try:
+        with open(path, "rb") as handle:
+            head = handle.read(8)
+    except FileNotFoundError:
+        raise UserInputError(f"{path}: file not found") from None
+    except OSError as error:
+        raise _open_error(path, error) from None
+    if head.startswith(ZIP_MAGIC):
+        return "zip"
+    if head.startswith(NPY_MAGIC):
+        return "npy"
+    if head.startswith(PICKLE_MAGIC):
+        return "pickle"
+    return "other"
+
+
 def load_npz(path) -> dict[str, np.ndarray]:
     """Every array of an .npz, refusing pickled objects (allow_pickle=False)."""
+    kind = _file_kind(path)
+    if kind == "npy":
+        raise UserInputError(
+            f"{path}: a bare .npy array; expected an .npz archive with 'audio' and 'video' "
+            "arrays (np.savez(path, audio=..., video=...))"
+        )
+    if kind == "pickle":
+        raise UserInputError(f"{path}: holds pickled objects, which are refused; expected an .npz")
+    if kind != "zip":
+        raise UserInputError(f"{path}: not an .npz archive (not a zip file)")
     try:
         with np.load(path, allow_pickle=False) as archive:
-            if not isinstance(archive, np.lib.npyio.NpzFile):
-                raise UserInputError(f"{path}: a bare .npy array, expected an .npz archive")
-            return {name: archive[name] for name in archive.files}
+            arrays = {}
+            for name in archive.files:
+                # NpzFile hands back raw bytes for a member without the .npy header.
+                value = archive[name]
+                if f"{name}.npy" not in archive.zip.namelist() or not isinstance(value, np.ndarray):
+                    raise UserInputError(f"{path}: member {name!r} is not an .npy array")
+                arrays[name] = value
+            return arrays
     except UserInputError:
         raise
     except ValueError as error:
@@ -88,8 +166,25 @@ def load_npz(path) -> dict[str, np.ndarray]:
                 f"{path}: holds pickled objects or object arrays, which are refused"
             ) from None
         raise UserInputError(f"{path}: corrupt or truncated .npz ({error})") from None
+    except PermissionError as error:
+        raise _open_error(path, error) from None
     except (zipfile.BadZipFile, EOFError, OSError, KeyError) as error:
         raise UserInputError(f"{path}: corrupt or truncated .npz ({error})") from None
+
+
+def _tensor_to_array(torch, path, name: str, value) -> np.ndarray:
+    """A dense CPU tensor as an array; bf16 and fp16 are widened to float32 (numpy has no
+    bf16), sparse and meta tensors are refused."""
+    if value.is_sparse or value.layout != torch.strided:
+        raise UserInputError(f"{path}: entry {name!r} is a sparse tensor; save it dense")
+    if value.is_meta:
+        raise UserInputError(f"{path}: entry {name!r} is a meta tensor and holds no data")
+    if value.dtype in (torch.bfloat16, torch.float16):
+        value = value.to(torch.float32)
+    try:
+        return value.detach().cpu().numpy()
+    except (TypeError, RuntimeError) as error:
+        raise UserInputError(f"{path}: entry {name!r} cannot be read ({error})") from None
 
 
 def load_torch_tensors(path) -> dict[str, np.ndarray]:
@@ -98,6 +193,8 @@ def load_torch_tensors(path) -> dict[str, np.ndarray]:
 
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
+    except PermissionError as error:
+        raise _open_error(path, error) from None
     except Exception as error:  # torch raises many types for corrupt or unsafe pickles.
         reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
         raise UserInputError(
@@ -109,13 +206,15 @@ def load_torch_tensors(path) -> dict[str, np.ndarray]:
     for name, value in obj.items():
         if not isinstance(value, torch.Tensor):
             raise UserInputError(f"{path}: entry {name!r} is {type(value).__name__}, not a tensor")
-        arrays[str(name)] = value.detach().cpu().numpy()
+        arrays[str(name)] = _tensor_to_array(torch, path, str(name), value)
     return arrays
 
 
 def load_arrays(path) -> dict[str, np.ndarray]:
     """Arrays from an .npz or a torch ``.pt``/``.pth`` dict of tensors."""
     path = Path(path)
+    if path.is_dir():
+        raise UserInputError(f"{path}: is a directory, expected an .npz or .pt file")
     if not path.is_file():
         raise UserInputError(f"{path}: file not found")
     if path.suffix.lower() in TORCH_SUFFIXES:

@@ -64,5 +64,11 @@ def mapping_flops_per_sample(config: MappingConfig) -> int:
 
 
 def l2_normalize(x: jax.Array, eps: float = 1e-12) -> jax.Array:
-    """Row-wise L2 normalisation, guarded against all-zero rows (LeakyReLU outputs can be 0)."""
-    return x / jnp.maximum(jnp.linalg.norm(x, axis=-1, keepdims=True), eps)
+    """Row-wise L2 normalisation, guarded against all-zero rows (LeakyReLU outputs can be 0).
+
+    Each row is first divided by its largest magnitude, so squaring can neither overflow
+    (entries of ~1e20 would square to inf in float32 and normalise to 0) nor underflow.
+    """
+    scale = jnp.max(jnp.abs(x), axis=-1, keepdims=True)
+    unit = x / jnp.where(scale > 0, scale, 1)
+    return unit / jnp.maximum(jnp.linalg.norm(unit, axis=-1, keepdims=True), eps)

@@ -20,10 +20,12 @@ def _ranks_of_true_keys(queries, keys, chunk_size: int):
         chunk = jax.lax.dynamic_slice_in_dim(padded, start, chunk_size)
         similarities = jnp.dot(chunk, keys.T)  # (chunk, N)
         rows = jnp.arange(chunk_size)
-        # Reading the true score out of the same matmul keeps ties with itself impossible.
+        # The true score is read out of the same matmul, so the match ties with itself exactly
+        # and counts once. Every other key scoring >= the match counts against the query:
+        # rank = 1 + #{j != i : s_j >= s_i}. Identical rows thus rank at chance, not first.
         true_index = jnp.minimum(start + rows, num_rows - 1)
         true_scores = similarities[rows, true_index]
-        return 1 + jnp.sum(similarities > true_scores[:, None], axis=1)
+        return jnp.sum(similarities >= true_scores[:, None], axis=1)
 
     ranks = jax.lax.map(one_chunk, jnp.arange(num_chunks))
     return ranks.reshape(-1)[:num_rows]
@@ -37,7 +39,8 @@ def retrieval_ranks(queries, keys, chunk_size: int = 512) -> np.ndarray:
         keys: (N, D) embeddings; row i is the match of query i.
         chunk_size: query rows per similarity block; memory is chunk_size x N floats.
 
-    Ties count in the query's favour: the rank is 1 + the number of strictly better keys.
+    Ties count against the query: the rank is 1 + the number of other keys scoring at least
+    as high as the match.
     """
     queries, keys = l2_normalize(jnp.asarray(queries)), l2_normalize(jnp.asarray(keys))
     chunk_size = min(chunk_size, queries.shape[0])

@@ -18,10 +18,12 @@ episode are near-duplicates, and both views are noisy).
 """
 
 import dataclasses
+import os
 
 import numpy as np
 
 from jaxclip.data import AST_LOGITS_DIM, MINECLIP_DIM
+from jaxclip.errors import UserInputError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,6 +37,38 @@ class SynthConfig:
     drift: float = 0.08  # Per-window random-walk step inside an episode.
     audio_noise: float = 0.6  # Per-view noise; sets how hard exact-pair retrieval is.
     video_noise: float = 0.15
+
+
+def peak_bytes_per_row(config: SynthConfig = SynthConfig()) -> int:
+    """Peak memory of ``synthesize`` per row: its float64 temporaries (the latent walk, both
+    hidden layers, both views and a noise draw of each) plus the float32 results."""
+    float64_values = (
+        2 * config.latent_dim + 2 * config.hidden_dim + 2 * (AST_LOGITS_DIM + MINECLIP_DIM)
+    )
+    return 8 * float64_values + 4 * (AST_LOGITS_DIM + MINECLIP_DIM) + 3 * 4
+
+
+def available_memory_bytes() -> int | None:
+    """MemAvailable from /proc/meminfo (None where there is no such file)."""
+    try:
+        with open("/proc/meminfo") as meminfo:
+            for line in meminfo:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    pages = os.sysconf("SC_AVPHYS_PAGES") if hasattr(os, "sysconf") else None
+    return pages * os.sysconf("SC_PAGE_SIZE") if pages else None
+
+
+def check_fits_in_memory(n: int, config: SynthConfig = SynthConfig()) -> None:
+    """Refuses, at once, a size that would run out of memory after minutes of work."""
+    needed, available = n * peak_bytes_per_row(config), available_memory_bytes()
+    if available is not None and needed > available:
+        raise UserInputError(
+            f"--n {n} needs about {needed / 2**30:.1f} GiB, more than the "
+            f"{available / 2**30:.1f} GiB of memory available; lower --n"
+        )
 
 
 def _world(world_seed: int, config: SynthConfig) -> dict[str, np.ndarray]:

@@ -4,8 +4,11 @@ The device does whole epochs (see ``jaxclip.epoch``); this loop only reads back 
 means, writes ``metrics.jsonl`` and checkpoints, and draws the progress bar on stderr.
 """
 
+import contextlib
 import dataclasses
 import math
+import os
+import shutil
 import sys
 import time
 from collections.abc import Callable
@@ -16,14 +19,22 @@ import numpy as np
 from tqdm import tqdm
 
 from jaxclip.checkpoint import load_checkpoint, save_checkpoint
-from jaxclip.errors import TrainingDivergedError
+from jaxclip.crash_hook import crash_point
+from jaxclip.errors import TrainingDivergedError, UserInputError
 from jaxclip.rundir import (
+    append_metrics,
+    check_checkpoint_identity,
+    check_new_run_dir,
     checkpoint_path,
-    prepare_run_dir,
+    prepare_resume,
     read_metrics,
+    remove_stale_staging,
+    remove_stale_temporaries,
+    staging_dir,
     write_metrics,
     write_run_record,
 )
+from jaxclip.runlock import lock_run_dir
 
 
 @dataclasses.dataclass
@@ -62,37 +73,119 @@ def _epoch_means(metrics: dict) -> dict:
     return {key: float(np.mean(value)) for key, value in host.items()}
 
 
-def resume_state(run_dir, template) -> tuple[dict, list[dict], dict]:
-    """Loads ``last`` and truncates metrics to its epoch; returns (state, records, best)."""
-    state, meta = load_checkpoint(checkpoint_path(run_dir), template)
+def resume_state(run_dir, template, record: dict, epochs: int) -> tuple[dict, list[dict], dict]:
+    """Loads ``last`` and the metrics up to its epoch; returns (state, records, best).
+
+    Read-only: the checkpoint must belong to this run, and ``epochs`` may not be fewer than
+    it has, before anything is changed.
+    """
+    path = checkpoint_path(run_dir)
+    state, meta = load_checkpoint(path, template)
+    check_checkpoint_identity(meta, record, path)
+    if epochs < meta["epoch"]:
+        raise UserInputError(
+            f"{run_dir}: --epochs {epochs} is fewer than the {meta['epoch']} epochs its "
+            "checkpoint has; a resumed run can only grow"
+        )
     records = [r for r in read_metrics(run_dir) if r["epoch"] <= meta["epoch"]]
     return jax.device_put(state), records, meta.get("best", {})
 
 
+@contextlib.contextmanager
 def open_run(run_dir, record: dict, init_state: Callable[[], dict], *, resume: bool, epochs: int):
-    """Starts a new run (epoch-0 checkpoint) or resumes one; returns (state, records, best).
+    """Starts a new run or resumes one; yields (state, records, best) under the run's lock.
 
-    Everything is validated before the first write, so a refused invocation writes nothing.
+    Everything is validated before the first write, so a refused invocation writes nothing. A
+    new run is built in a hidden sibling (run record, epoch-0 checkpoint, empty metrics) and
+    renamed into place, so a failure there leaves no half-made run directory. The lock is
+    held until the block ends: a second writer of the same directory is refused.
     """
     run_dir = Path(run_dir)
     template = jax.eval_shape(init_state)
-    stored = prepare_run_dir(run_dir, record, resume=resume)
-    if stored is not None:
-        state, records, best = resume_state(run_dir, template)
-        write_run_record(run_dir, {**stored, "epochs": epochs, "finished": False})
-        return state, records, best
+    if resume:
+        lock = lock_run_dir(run_dir) if run_dir.is_dir() else None
+        try:
+            stored = prepare_resume(run_dir, record)
+            state, records, best = resume_state(run_dir, template, stored, epochs)
+            remove_stale_temporaries(run_dir)
+            write_metrics(run_dir, records)  # Drops lines past the checkpoint's epoch.
+            write_run_record(run_dir, {**stored, "epochs": epochs, "finished": False})
+            yield state, records, best
+        finally:
+            if lock:
+                lock.release()
+        return
+    check_new_run_dir(run_dir)
     state = init_state()
-    run_dir.mkdir(parents=True, exist_ok=True)
-    write_run_record(run_dir, {**record, "epochs": epochs, "finished": False})
-    save_checkpoint(
-        checkpoint_path(run_dir), state, {**run_identity(record), "epoch": 0, "best": {}}
-    )
-    write_metrics(run_dir, [])
-    return state, [], {}
+    lock = _create_run_dir(run_dir, record, state, epochs)
+    try:
+        yield state, [], {}
+    finally:
+        lock.release()
+
+
+def _create_run_dir(run_dir: Path, record: dict, state: dict, epochs: int):
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_staging(run_dir)
+    staging = staging_dir(run_dir, os.getpid())
+    staging.mkdir()
+    lock = lock_run_dir(staging, shown_as=run_dir)
+    try:
+        write_run_record(staging, {**record, "epochs": epochs, "finished": False})
+        save_checkpoint(
+            checkpoint_path(staging), state, {**run_identity(record), "epoch": 0, "best": {}}
+        )
+        write_metrics(staging, [])
+        try:
+            os.rename(staging, run_dir)  # The lock's open file moves with the directory.
+        except OSError:
+            if run_dir.exists():
+                raise UserInputError(
+                    f"{run_dir}: another process created this run meanwhile; "
+                    "pass --resume to continue it or choose a new --out"
+                ) from None
+            raise
+    except OSError as error:
+        lock.release()
+        shutil.rmtree(staging, ignore_errors=True)
+        # Name the run's own path, not the hidden staging directory the user never made.
+        where = str(error.filename or run_dir).replace(str(staging), str(run_dir))
+        raise OSError(error.errno, error.strerror or str(error), where) from None
+    except BaseException:
+        lock.release()
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return lock
 
 
 def finish_run(run_dir, record: dict, epochs: int) -> None:
     write_run_record(run_dir, {**record, "epochs": epochs, "finished": True})
+
+
+def train_run(
+    spec: FitSpec,
+    record: dict,
+    init_state: Callable[[], dict],
+    run_epoch,
+    train_data: dict,
+    *,
+    resume: bool,
+    notes: tuple[str, ...] = (),
+) -> dict:
+    """Opens (or resumes) ``spec.run_dir``, trains it to ``spec.epochs`` and marks it finished,
+    under the run's lock; returns the final state. ``notes`` are warnings shown once the run
+    is open (not before a refusal, so a refused command prints only its error)."""
+    with open_run(spec.run_dir, record, init_state, resume=resume, epochs=spec.epochs) as (
+        state,
+        records,
+        best,
+    ):
+        for note in notes:
+            print(f"warning: {note}", file=sys.stderr)
+        device_train = jax.device_put({"audio": train_data["audio"], "video": train_data["video"]})
+        state = fit(spec, run_epoch, state, device_train, records, best)
+        finish_run(spec.run_dir, record, spec.epochs)
+    return state
 
 
 def fit(spec: FitSpec, run_epoch, state: dict, data: dict, records: list[dict], best: dict):
@@ -142,6 +235,10 @@ def fit(spec: FitSpec, run_epoch, state: dict, data: dict, records: list[dict], 
                 "epoch_seconds": seconds,
             }
             records.append(record)
+            # The line goes in before the checkpoint that covers it; a resume truncates the
+            # file to the checkpoint's epoch, so a crash anywhere leaves the two agreeing.
+            append_metrics(spec.run_dir, record)
+            crash_point("metrics-appended", epoch)
             if spec.select_best and record[spec.select_best] < best.get("value", math.inf):
                 best = {
                     "value": record[spec.select_best],
@@ -154,7 +251,7 @@ def fit(spec: FitSpec, run_epoch, state: dict, data: dict, records: list[dict], 
             if epoch % spec.checkpoint_every == 0 or epoch == spec.epochs:
                 save_checkpoint(last_path, state, {**spec.identity, "epoch": epoch, "best": best})
                 saved_epoch = epoch
-            write_metrics(spec.run_dir, records)
+                crash_point("checkpoint-renamed", epoch)
             bar.update(1)
             bar.set_postfix(_postfix(record, spec.select_best))
             if spec.on_epoch_end:

@@ -142,6 +142,24 @@ def original_ast_state_dict(raw: dict) -> dict:
     return {key.removeprefix("module."): value for key, value in raw.items()}
 
 
+def _load_hf_ast_dir(path: Path, model_class):
+    """An HF directory: ``config.json`` and safetensors weights. A pickled
+    ``pytorch_model.bin`` alone is refused, as every pickle is."""
+    if not (path / "config.json").is_file():
+        raise UserInputError(f"{path}: not an HF AST directory (no config.json)")
+    if not any(path.glob("*.safetensors")):
+        pickled = any(path.glob("*.bin"))
+        raise UserInputError(
+            f"{path}: holds no model.safetensors"
+            + ("; its pytorch_model.bin is a pickle, which is refused" if pickled else "")
+        )
+    try:
+        return model_class.from_pretrained(path, local_files_only=True, use_safetensors=True).eval()
+    except Exception as error:  # transformers and safetensors raise many types for bad files.
+        first_line = (str(error).strip().splitlines() or [type(error).__name__])[0]
+        raise UserInputError(f"{path}: not a loadable HF AST directory ({first_line})") from None
+
+
 def load_ast(path):
     """An eval-mode ASTForAudioClassification from an HF directory, the original AST .pth, or
     the original full ``avclip.pth`` (its ``audio_encoder.*`` keys)."""
@@ -152,11 +170,7 @@ def load_ast(path):
 
     path = Path(path)
     if path.is_dir():
-        try:
-            return ASTForAudioClassification.from_pretrained(path, local_files_only=True).eval()
-        except (OSError, ValueError) as error:
-            first_line = (str(error).strip().splitlines() or [type(error).__name__])[0]
-            raise UserInputError(f"{path}: not an HF AST directory ({first_line})") from None
+        return _load_hf_ast_dir(path, ASTForAudioClassification)
     state_dict = original_ast_state_dict(load_state_dict_file(path))
     try:
         config = original_ast_config(state_dict)

@@ -5,7 +5,7 @@ import sys
 from pathlib import Path
 
 from jaxclip import __version__
-from jaxclip.arguments import positive_int
+from jaxclip.arguments import finite_float, positive_int
 from jaxclip.errors import UserInputError
 from jaxclip.fileio import write_json_atomic
 from jaxclip.rundir import checkpoint_path
@@ -68,7 +68,7 @@ def register(subparsers) -> None:
     )
     rollout.add_argument(
         "--cond-scale",
-        type=float,
+        type=finite_float,
         default=6.0,
         help="classifier-free guidance scale (audio 6.0 in the paper)",
     )
@@ -147,7 +147,7 @@ def run_goal(args) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from jaxclip.fileio import save_npz_atomic
+    from jaxclip.fileio import save_arrays
     from policy_bridge.audio_io import collect_wavs
     from policy_bridge.goal_encoder import AudioGoalEncoder
 
@@ -159,7 +159,7 @@ def run_goal(args) -> int:
         for warning in warnings:
             print(f"warning: {warning}", file=sys.stderr)
         goals.append(goal[0])
-    save_npz_atomic(
+    save_arrays(
         args.out,
         {
             "goal": np.stack(goals).astype(np.float32),

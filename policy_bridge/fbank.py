@@ -60,6 +60,11 @@ def kaldi_fbank(waveform: np.ndarray, num_mel_bins: int = 128) -> np.ndarray:
     return np.log(np.maximum(energies, LOG_FLOOR)).astype(np.float32)
 
 
+def fbank_input_samples(num_frames: int = AST_FRAMES) -> int:
+    """Samples at 16 kHz that make exactly ``num_frames`` frames; later ones are cut off."""
+    return (num_frames - 1) * FRAME_SHIFT + FRAME_LENGTH
+
+
 def ast_features(waveform: np.ndarray, num_frames: int = AST_FRAMES) -> np.ndarray:
     """(samples,) 16 kHz waveform -> (num_frames, 128) normalised AST input.
 

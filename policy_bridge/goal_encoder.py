@@ -11,7 +11,7 @@ import numpy as np
 from jaxclip.errors import UserInputError
 from policy_bridge.ast_model import ast_logits, load_ast
 from policy_bridge.audio_io import read_wav_16k_mono
-from policy_bridge.fbank import ast_features
+from policy_bridge.fbank import ast_features, fbank_input_samples
 from policy_bridge.torch_files import load_state_dict_file
 
 
@@ -85,6 +85,7 @@ class AudioGoalEncoder:
         self.prior = load_prior(bridge_dir / "audio_prior.pth")
         self.ast = load_ast(ast)
         self.num_frames = int(self.ast.config.max_length)
+        self.input_samples = fbank_input_samples(self.num_frames)
         self.mode = mode
         self.generator = torch.Generator().manual_seed(seed)
 
@@ -106,6 +107,10 @@ class AudioGoalEncoder:
         return goal.numpy().astype(np.float32)
 
     def encode_file(self, path) -> tuple[np.ndarray, list[str]]:
-        """A wav file -> ((1, 512) goal, warnings about the clip)."""
-        waveform, warnings = read_wav_16k_mono(path)
-        return self.encode_waveform(waveform), warnings
+        """A wav file -> ((1, 512) goal, warnings about the clip). Only the first
+        ``input_samples`` (10.24 s for the AudioSet AST) are read: AST sees no more."""
+        waveform, warnings = read_wav_16k_mono(path, max_samples=self.input_samples)
+        goal = self.encode_waveform(waveform)
+        if not np.isfinite(goal).all():
+            raise UserInputError(f"{path}: the goal came out non-finite; nothing was written")
+        return goal, warnings

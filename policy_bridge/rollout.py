@@ -52,9 +52,13 @@ def load_goals(path) -> dict:
     """``goal`` (M, 512) plus ``task``/``file``/``modality`` (M,) if present, with defaults."""
     arrays = load_arrays(path)
     goal = arrays.get("goal")
-    if goal is None or goal.ndim != 2 or goal.shape[1] != 512:
-        shape = None if goal is None else goal.shape
-        raise UserInputError(f"{path}: goal has shape {shape}, expected (M, 512)")
+    if goal is None:
+        found = ", ".join(sorted(arrays)) or "nothing"
+        raise UserInputError(
+            f"{path}: no 'goal' array (found: {found}); write one with `steve-audio goal`"
+        )
+    if goal.ndim != 2 or goal.shape[1] != 512:
+        raise UserInputError(f"{path}: goal has shape {goal.shape}, expected (M, 512)")
     if not np.isfinite(goal).all():
         raise UserInputError(f"{path}: goal holds NaN or Inf")
     count = goal.shape[0]

@@ -12,8 +12,14 @@ from jaxclip.arguments import (
     positive_int,
 )
 from jaxclip.config import OptimConfig, TrainConfig
-from jaxclip.data import AST_LOGITS_DIM, MINECLIP_DIM, load_pairs, require_min_rows
-from jaxclip.fileio import save_npz_atomic
+from jaxclip.data import (
+    AST_LOGITS_DIM,
+    MINECLIP_DIM,
+    load_conditions,
+    load_pairs,
+    require_min_rows,
+)
+from jaxclip.fileio import save_arrays
 from prior.config import PriorConfig, PriorObjective
 from prior.evaluate import MODES
 from prior.loss import KL_REDUCTIONS
@@ -40,7 +46,9 @@ def register(subparsers) -> None:
     train.add_argument("--batch-size", type=positive_int, default=2048)
     train.add_argument("--lr", type=positive_float, default=1e-4)
     train.add_argument("--weight-decay", type=non_negative_float, default=0.01)
-    train.add_argument("--beta", type=float, default=1.0, help="weight of the KL term (>= 0)")
+    train.add_argument(
+        "--beta", type=non_negative_float, default=1.0, help="weight of the KL term (>= 0)"
+    )
     train.add_argument(
         "--kl-reduction",
         choices=KL_REDUCTIONS,
@@ -91,7 +99,7 @@ def run_prior_data(args) -> int:
     data = load_pairs(args.data, audio_dim=AST_LOGITS_DIM, drop_nonfinite=args.drop_nonfinite)
     audio, _ = embed_dataset(state, data, config)
     extras = {key: value for key, value in data.items() if key not in ("audio", "video")}
-    save_npz_atomic(args.out, {"audio": audio, "video": data["video"], **extras})
+    save_arrays(args.out, {"audio": audio, "video": data["video"], **extras})
     print(
         f"wrote {args.out}: audio {audio.shape} (audio-CLIP), video {data['video'].shape}"
         + (f", carried {', '.join(sorted(extras))}" if extras else ""),
@@ -107,11 +115,8 @@ def load_prior_pairs(path, drop_nonfinite: bool):
 
 
 def run_train_prior(args) -> int:
-    from jaxclip.errors import UserInputError
     from prior.training import train_prior_run
 
-    if not args.beta >= 0:
-        raise UserInputError(f"--beta must be >= 0, got {args.beta}")
     config = PriorConfig(hidden_dim=args.hidden_dim, latent_dim=args.latent_dim)
     objective = PriorObjective(beta=args.beta, kl_reduction=args.kl_reduction)
     train_config = TrainConfig(
@@ -138,17 +143,18 @@ def run_train_prior(args) -> int:
     return 0
 
 
-def _run_and_data(args):
+def _load_prior(args):
     from prior.training import load_prior_run
 
     config, _, params, record = load_prior_run(args.run)
-    return config, params, record, load_prior_pairs(args.data, args.drop_nonfinite)
+    return config, params, record
 
 
 def run_eval_prior(args) -> int:
     from prior.evaluate import evaluate_prior
 
-    config, params, record, data = _run_and_data(args)
+    config, params, record = _load_prior(args)
+    data = load_prior_pairs(args.data, args.drop_nonfinite)
     metrics = evaluate_prior(
         params,
         data,
@@ -165,10 +171,17 @@ def run_eval_prior(args) -> int:
 def run_predict_goal(args) -> int:
     from prior.evaluate import predict_goals
 
-    config, params, _, data = _run_and_data(args)
+    config, params, _ = _load_prior(args)
+    # Goals need only the conditions: a file of audio-CLIP embeddings without video will do.
+    data = load_conditions(
+        args.data,
+        dim=config.condition_dim,
+        drop_nonfinite=args.drop_nonfinite,
+        hint=PRIOR_AUDIO_HINT,
+    )
     goal = predict_goals(
         params, data["audio"], config, mode=args.mode, samples=args.samples, seed=args.seed
     )
-    save_npz_atomic(args.out, {"goal": goal.astype(np.float32)})
+    save_arrays(args.out, {"goal": goal.astype(np.float32)})
     print(f"wrote {args.out}: goal {goal.shape}", file=sys.stderr)
     return 0

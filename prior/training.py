@@ -8,15 +8,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxclip import __version__
-from jaxclip.checkpoint import load_checkpoint
 from jaxclip.chunked import mean_over_batches
 from jaxclip.clip_training import make_optimizer, samples_per_epoch
 from jaxclip.config import TrainConfig, config_to_dict, train_config_from_dict
 from jaxclip.data import fingerprint
 from jaxclip.epoch import make_epoch_fn
 from jaxclip.optim import apply_updates
-from jaxclip.rundir import checkpoint_path, load_finished_run
-from jaxclip.trainer import FitSpec, finish_run, fit, open_run, run_identity
+from jaxclip.rundir import configs_of, load_finished_run, load_run_checkpoint
+from jaxclip.trainer import FitSpec, run_identity, train_run
 from prior.config import PriorConfig, PriorObjective
 from prior.loss import cvae_loss
 from prior.model import init_cvae
@@ -130,13 +129,6 @@ def train_prior_run(
     """Trains (or resumes) a prior run. With validation data, ``best`` keeps the epoch of the
     lowest validation loss; without it, ``best`` is the lowest training loss."""
     record = run_record(config, objective, train_config, train_data)
-    state, records, best = open_run(
-        run_dir,
-        record,
-        lambda: init_prior_train_state(config, train_config),
-        resume=resume,
-        epochs=epochs,
-    )
     batch_size = train_config.batch_size
     fresh_z = train_config.rules().prior_fresh_validation_z
     evaluate = None
@@ -162,19 +154,23 @@ def train_prior_run(
         identity=run_identity(record),
         progress_label="train-prior",
     )
-    device_train = jax.device_put({"audio": train_data["audio"], "video": train_data["video"]})
-    run_epoch = make_prior_epoch_fn(config, objective, train_config)
-    state = fit(spec, run_epoch, state, device_train, records, best)
-    finish_run(run_dir, record, epochs)
-    return state
+    return train_run(
+        spec,
+        record,
+        lambda: init_prior_train_state(config, train_config),
+        make_prior_epoch_fn(config, objective, train_config),
+        train_data,
+        resume=resume,
+    )
 
 
 def load_prior_run(run_dir, which: str = "best"):
     """(config, objective, params, record) of a finished prior run's ``best`` (or ``last``)."""
     record = load_finished_run(run_dir, KIND)
-    config = PriorConfig(**record["config"]["model"])
-    objective = PriorObjective(**record["config"]["objective"])
-    train_config = train_config_from_dict(record["config"]["train"])
+    with configs_of(run_dir):
+        config = PriorConfig(**record["config"]["model"])
+        objective = PriorObjective(**record["config"]["objective"])
+        train_config = train_config_from_dict(record["config"]["train"])
     template = jax.eval_shape(lambda: init_prior_train_state(config, train_config))
-    state, _ = load_checkpoint(checkpoint_path(run_dir, which), template)
+    state = load_run_checkpoint(run_dir, record, template, which)
     return config, objective, state["params"], record

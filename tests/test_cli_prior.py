@@ -166,5 +166,5 @@ def test_nan_rows_and_negative_beta(cli, pipeline, write_npz, tmp_path):
         "-1",
         *SMALL_PRIOR,
     )
-    assert_clean_failure(result, "--beta must be >= 0")
+    assert_clean_failure(result, "--beta", "must be >= 0")
     assert not (tmp_path / "p").exists()
