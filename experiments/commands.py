@@ -15,7 +15,7 @@ def register(subparsers) -> None:
     demo.set_defaults(handler=_run_demo)
 
     bench = subparsers.add_parser("bench", help="benchmarks that print figures")
-    bench.add_argument("target", choices=["clip", "prior"])
+    bench.add_argument("target", choices=["clip", "prior", "dataset"])
     bench.add_argument(
         "--batch-size",
         type=positive_int,
@@ -31,6 +31,12 @@ def register(subparsers) -> None:
         default=None,
         help="timed steps per round (default: clip 5, prior 20)",
     )
+    bench.add_argument(
+        "--seconds", type=positive_float, default=60.0, help="dataset only: video length"
+    )
+    bench.add_argument(
+        "--size", choices=("small", "full"), default="small", help="dataset only: encoder sizes"
+    )
     bench.set_defaults(handler=_run_bench)
 
 
@@ -41,6 +47,10 @@ def _run_demo(args) -> int:
 
 
 def _run_bench(args) -> int:
+    if args.target == "dataset":
+        from experiments.bench_dataset import run_bench_dataset
+
+        return run_bench_dataset(args)
     if args.target == "clip":
         from experiments.bench_clip import run_bench_clip
 

@@ -1,6 +1,7 @@
 """``steve-audio demo``: the whole pipeline on synthetic data, in a few CPU minutes.
 
-Synthesises train/val/test splits with disjoint episodes, trains the paper-sized AV-CLIP,
+Builds a small dataset from generated videos with random-init encoders (the plumbing of the
+first stage), synthesises train/val/test splits with disjoint episodes, trains the AV-CLIP,
 evaluates it on the held-out split, trains the prior on its embeddings, exports both to
 torch, turns demo audio prompts into STEVE-1 goals, prints tables and writes ``curves.png``.
 """
@@ -9,6 +10,7 @@ import sys
 from pathlib import Path
 
 from experiments.demo_bridge import run_bridge_demo
+from experiments.demo_dataset import run_dataset_demo
 from experiments.plots import plot_curves
 from jaxclip.clip_run import train_clip_run
 from jaxclip.clip_training import embed_dataset, evaluate_clip
@@ -51,6 +53,7 @@ def run_demo(args) -> int:
     if out.exists() and any(out.iterdir()):
         print(f"demo: reusing {out}; delete it for a fresh run", file=sys.stderr)
     out.mkdir(parents=True, exist_ok=True)
+    run_dataset_demo(out)
     splits = _splits(out)
     epochs = max(3, round(args.minutes * 60 * SAMPLES_PER_SECOND_ESTIMATE / TRAIN_ROWS))
     config, train_config = ClipConfig(), TrainConfig()

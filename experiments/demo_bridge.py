@@ -61,7 +61,14 @@ def run_bridge_demo(out: Path, clip_dir: Path, prior_dir: Path) -> None:
     goals_path = out / "goals.npz"
     run_goal(
         argparse.Namespace(
-            wav=[prompts], bridge=bridge, ast=ast, mode="deterministic", seed=0, out=goals_path
+            wav=[prompts],
+            video=[],
+            bridge=bridge,
+            ast=ast,
+            mineclip=None,
+            mode="deterministic",
+            seed=0,
+            out=goals_path,
         )
     )
     with np.load(goals_path) as goals:

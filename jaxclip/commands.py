@@ -71,6 +71,14 @@ def register(subparsers) -> None:
     embed.add_argument("--drop-nonfinite", action="store_true")
     embed.set_defaults(handler=run_embed)
 
+    split = subparsers.add_parser("split", help="train/val/test splits by episode")
+    split.add_argument("--data", required=True, help="a build-dataset DS/ or an .npz with episode")
+    split.add_argument("--val", type=_share, default=0.1, help="share of episodes (0.1)")
+    split.add_argument("--test", type=_share, default=0.1, help="share of episodes (0.1)")
+    split.add_argument("--seed", type=int, default=0)
+    split.add_argument("--out-dir", required=True, help="gets train.npz val.npz test.npz")
+    split.set_defaults(handler=run_split)
+
 
 def run_synth(args) -> int:
     from jaxclip.synth import check_fits_in_memory, synthesize
@@ -147,4 +155,45 @@ def run_embed(args) -> int:
     audio, video = embed_dataset(state, data, config)
     save_arrays(args.out, {"audio": audio, "video": video})
     print(f"wrote {args.out}: audio {audio.shape}, video {video.shape}", file=sys.stderr)
+    return 0
+
+
+def _share(text: str) -> float:
+    import argparse
+
+    value = non_negative_float(text)
+    if value >= 1:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {text}")
+    return value
+
+
+def run_split(args) -> int:
+    from pathlib import Path
+
+    from jaxclip.errors import UserInputError
+    from jaxclip.fileio import write_json_atomic
+    from jaxclip.split import rows_of, split_episodes
+
+    if args.val + args.test >= 1:
+        raise UserInputError("--val plus --test must leave a share for training")
+    arrays = load_pairs(args.data, audio_dim=AST_LOGITS_DIM)
+    if "episode" not in arrays:
+        raise UserInputError(f"{args.data}: no 'episode' column; splits are made by episode")
+    sides = split_episodes(arrays["episode"], args.val, args.test, args.seed)
+    out = Path(args.out_dir)
+    if out.exists() and not out.is_dir():
+        raise UserInputError(f"{out}: exists and is not a directory")
+    counts = {}
+    for name, episodes in sides.items():
+        part = rows_of(arrays, episodes)
+        counts[name] = int(part["audio"].shape[0])
+        save_arrays(out / f"{name}.npz", part)
+    write_json_atomic(
+        out / "split.json",
+        {"source": str(args.data), "seed": args.seed, "episodes": sides, "rows": counts},
+    )
+    print(
+        "wrote " + ", ".join(f"{name}.npz ({counts[name]} rows)" for name in sides) + f" to {out}",
+        file=sys.stderr,
+    )
     return 0

@@ -211,10 +211,16 @@ def load_torch_tensors(path) -> dict[str, np.ndarray]:
 
 
 def load_arrays(path) -> dict[str, np.ndarray]:
-    """Arrays from an .npz or a torch ``.pt``/``.pth`` dict of tensors."""
+    """Arrays from an .npz, a torch ``.pt``/``.pth`` dict of tensors, or a built ``DS/``."""
+    from jaxclip.dataset_dir import is_dataset_dir, load_dataset_dir
+
     path = Path(path)
+    if is_dataset_dir(path):
+        return load_dataset_dir(path)
     if path.is_dir():
-        raise UserInputError(f"{path}: is a directory, expected an .npz or .pt file")
+        raise UserInputError(
+            f"{path}: is a directory, expected an .npz or .pt file or a build-dataset DS/"
+        )
     if not path.is_file():
         raise UserInputError(f"{path}: file not found")
     if path.suffix.lower() in TORCH_SUFFIXES:

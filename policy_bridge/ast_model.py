@@ -186,9 +186,10 @@ def load_ast(path):
     return model.eval().to(torch.float32)
 
 
-def ast_logits(model, features: np.ndarray) -> np.ndarray:
+def ast_logits(model, features: np.ndarray, device="cpu") -> np.ndarray:
     """(B, frames, 128) normalised features -> (B, 527) logits, no sigmoid."""
     import torch
 
     with torch.no_grad():
-        return model(input_values=torch.from_numpy(features)).logits.numpy()
+        inputs = torch.from_numpy(features).to(device)
+        return model(input_values=inputs).logits.float().cpu().numpy()

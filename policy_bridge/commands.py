@@ -1,4 +1,4 @@
-"""Subcommands of the torch side: export."""
+"""Subcommands of the torch side: export, goal, rollout (and the dataset commands)."""
 
 import hashlib
 import sys
@@ -26,18 +26,30 @@ def register(subparsers) -> None:
     )
     export.set_defaults(handler=run_export)
 
-    goal = subparsers.add_parser("goal", help="audio prompts (.wav) -> STEVE-1 goal embeddings")
+    goal = subparsers.add_parser(
+        "goal", help="audio prompts (.wav) or video clips -> STEVE-1 goal embeddings"
+    )
     goal.add_argument(
         "--wav",
         action="append",
-        required=True,
+        default=[],
         help="a .wav file or a directory laid out as <task>/*.wav; repeatable",
     )
-    goal.add_argument("--bridge", required=True, help="directory written by `export`")
+    goal.add_argument(
+        "--video",
+        action="append",
+        default=[],
+        help="a video clip: its first second's MineCLIP embedding is a visual goal, as "
+        "STEVE-1's visual prompts; repeatable",
+    )
+    goal.add_argument("--bridge", help="directory written by `export` (for --wav)")
     goal.add_argument(
         "--ast",
-        required=True,
-        help="HF-format AST directory or the original audioset_10_10_0.4593.pth",
+        help="for --wav: HF-format AST directory, the original audioset_10_10_0.4593.pth, or "
+        "the original full avclip.pth",
+    )
+    goal.add_argument(
+        "--mineclip", help="for --video: MineCLIP's attn.pth or the original full avclip.pth"
     )
     goal.add_argument(
         "--mode",
@@ -47,7 +59,7 @@ def register(subparsers) -> None:
         "the same goal on every run",
     )
     goal.add_argument("--seed", type=int, default=0, help="seeds the stochastic draws")
-    goal.add_argument("--out", required=True, help="goals.npz: goal (M,512), file, task")
+    goal.add_argument("--out", required=True, help="goals.npz: goal (M,512), file, task, modality")
     goal.set_defaults(handler=run_goal)
 
     rollout = subparsers.add_parser("rollout", help="roll out STEVE-1 on goal embeddings")
@@ -74,6 +86,10 @@ def register(subparsers) -> None:
     )
     rollout.add_argument("--out", required=True, help="output directory")
     rollout.set_defaults(handler=run_rollout)
+
+    from policy_bridge import dataset_commands
+
+    dataset_commands.register(subparsers)
 
 
 def _file_digest(path) -> str:
@@ -149,26 +165,46 @@ def run_goal(args) -> int:
 
     from jaxclip.fileio import save_arrays
     from policy_bridge.audio_io import collect_wavs
-    from policy_bridge.goal_encoder import AudioGoalEncoder
+    from policy_bridge.goal_encoder import AudioGoalEncoder, video_goal
 
-    wavs = collect_wavs(args.wav)
-    encoder = AudioGoalEncoder(args.bridge, args.ast, mode=args.mode, seed=args.seed)
-    goals = []
-    for path, _ in tqdm(wavs, desc="goal", unit="wav", file=sys.stderr):
-        goal, warnings = encoder.encode_file(path)
-        for warning in warnings:
-            print(f"warning: {warning}", file=sys.stderr)
-        goals.append(goal[0])
+    if not args.wav and not args.video:
+        raise UserInputError("goal: give --wav prompts, --video clips, or both")
+    if args.wav and not (args.bridge and args.ast):
+        raise UserInputError("goal --wav needs --bridge (from `export`) and --ast")
+    if args.video and not args.mineclip:
+        raise UserInputError("goal --video needs --mineclip (attn.pth or an original avclip.pth)")
+    wavs = collect_wavs(args.wav) if args.wav else []
+    videos = [(Path(v), Path(v).parent.name) for v in args.video]
+    for path, _ in videos:
+        if not path.is_file():
+            raise UserInputError(f"{path}: file not found")
+    rows = []  # (goal, file, task, modality)
+    if wavs:
+        encoder = AudioGoalEncoder(args.bridge, args.ast, mode=args.mode, seed=args.seed)
+        for path, task in tqdm(wavs, desc="goal", unit="wav", file=sys.stderr):
+            goal, warnings = encoder.encode_file(path)
+            for warning in warnings:
+                print(f"warning: {warning}", file=sys.stderr)
+            rows.append((goal[0], path, task, "audio"))
+    if videos:
+        from policy_bridge.mineclip_checkpoint import load_mineclip
+
+        mineclip = load_mineclip(args.mineclip)
+        for path, task in tqdm(videos, desc="goal", unit="video", file=sys.stderr):
+            goal, warnings = video_goal(mineclip, path)
+            for warning in warnings:
+                print(f"warning: {warning}", file=sys.stderr)
+            rows.append((goal[0], path, task, "visual"))
     save_arrays(
         args.out,
         {
-            "goal": np.stack(goals).astype(np.float32),
-            "file": np.array([str(path) for path, _ in wavs]),
-            "task": np.array([task for _, task in wavs]),
-            "modality": np.array(["audio"] * len(wavs)),
+            "goal": np.stack([row[0] for row in rows]).astype(np.float32),
+            "file": np.array([str(row[1]) for row in rows]),
+            "task": np.array([row[2] for row in rows]),
+            "modality": np.array([row[3] for row in rows]),
         },
     )
-    print(f"wrote {args.out}: {len(goals)} goals (M, 512)", file=sys.stderr)
+    print(f"wrote {args.out}: {len(rows)} goals (M, 512)", file=sys.stderr)
     return 0
 
 

@@ -114,3 +114,28 @@ class AudioGoalEncoder:
         if not np.isfinite(goal).all():
             raise UserInputError(f"{path}: the goal came out non-finite; nothing was written")
         return goal, warnings
+
+
+def video_goal(mineclip, path) -> tuple[np.ndarray, list[str]]:
+    """A video clip -> ((1, 512) MineCLIP embedding of its first second, warnings): the 16
+    frames a dataset window would take from the 32 fps timeline, as a visual prompt."""
+    import torch
+
+    from policy_bridge.media import MediaError, timeline_frames, video_frame_times
+    from policy_bridge.windows import FRAMES_PER_WINDOW, WINDOW_SECONDS, window_ticks
+
+    ticks = window_ticks(np.zeros(1), "linspace")[0].tolist()
+    try:
+        seconds, _ = video_frame_times(path)
+        frames = [frame for _, frame in timeline_frames(path, ticks)]
+    except MediaError as error:
+        raise UserInputError(f"{path}: {error}") from None
+    warnings = []
+    if seconds < WINDOW_SECONDS:
+        warnings.append(
+            f"{path}: only {seconds:.2f} s long; its last frame fills the rest of the "
+            f"{FRAMES_PER_WINDOW} frames"
+        )
+    with torch.inference_mode():
+        goal = mineclip.encode_video(torch.from_numpy(np.stack(frames))[None]).numpy()
+    return goal.astype(np.float32), warnings

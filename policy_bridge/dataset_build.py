@@ -1,0 +1,183 @@
+"""``build-dataset``: gameplay videos -> ``DS/`` of paired AST / MineCLIP window embeddings.
+
+One shard per video (``jaxclip.dataset_dir`` reads them), written atomically, and a manifest
+rewritten atomically after each video: the sources (size, duration, content hash, status,
+rows, or why a video was skipped), the settings and the encoders' file hashes. Rerunning the
+same command on the same ``DS/`` continues: finished and skipped videos are kept, the one a
+kill interrupted is redone. Other settings, encoders or videos are refused.
+"""
+
+import dataclasses
+import hashlib
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from jaxclip import __version__
+from jaxclip.dataset_dir import DONE, MANIFEST_FILE, read_manifest, shard_path
+from jaxclip.errors import UserInputError
+from jaxclip.fileio import save_npz_atomic, write_json_atomic
+from jaxclip.runlock import lock_run_dir
+from policy_bridge.fbank import SAMPLE_RATE
+from policy_bridge.media import MediaError, read_audio_16k_mono, video_frame_times
+from policy_bridge.window_encoder import EncoderCalls
+from policy_bridge.windows import WINDOW_SECONDS, window_starts
+
+VIDEO_SUFFIXES = (".mp4", ".mkv", ".webm", ".mov", ".avi", ".m4v")
+SKIPPED = "skipped"
+
+
+@dataclasses.dataclass(frozen=True)
+class BuildSettings:
+    """Everything that shapes the rows; a resumed build must use the same."""
+
+    skip_seconds: float = 120.0  # The paper skips every video's first 2 minutes (intros).
+    overlap: float = 0.75  # 1 s windows every 0.25 s.
+    frame_sampling: str = "linspace"  # Which 16 of a window's 32 timeline frames.
+    task_from_folder: bool = False  # Label rows with the video's parent folder name.
+
+
+def file_digest(path, chunk_size: int = 1 << 22) -> str:
+    digest = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as handle:
+        while chunk := handle.read(chunk_size):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def collect_videos(source) -> list[Path]:
+    """A directory (searched recursively for video files) or a text file of paths, one per
+    line; every listed path must exist before any work starts."""
+    source = Path(source)
+    if source.is_dir():
+        videos = sorted(p for p in source.rglob("*") if p.suffix.lower() in VIDEO_SUFFIXES)
+        if not videos:
+            raise UserInputError(f"{source}: no video files ({', '.join(VIDEO_SUFFIXES)})")
+        return videos
+    if not source.is_file():
+        raise UserInputError(f"{source}: no such directory or list file")
+    try:
+        lines = source.read_text().splitlines()
+    except UnicodeDecodeError:
+        raise UserInputError(f"{source}: not a text list of video paths") from None
+    videos = []
+    for number, line in enumerate(lines, start=1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        path = Path(line.strip())
+        path = path if path.is_absolute() else source.parent / path
+        if not path.is_file():
+            raise UserInputError(f"{source}: line {number} names a missing file: {line.strip()}")
+        videos.append(path)
+    if not videos:
+        raise UserInputError(f"{source}: lists no videos")
+    return videos
+
+
+def video_rows(encoder, path: Path, episode: int, task: str | None, settings, calls):
+    """(the shard's arrays, the seconds with both audio and frames) of one video; MediaError
+    when it cannot give a window."""
+    waveform = read_audio_16k_mono(path)
+    video_seconds, _ = video_frame_times(path)
+    usable = min(waveform.shape[0] / SAMPLE_RATE, video_seconds)  # Streams may end early.
+    starts = window_starts(usable, settings.skip_seconds, settings.overlap)
+    if starts.size == 0:
+        raise MediaError(
+            f"too short: {usable:.2f} s of audio and frames together, less than the "
+            f"{settings.skip_seconds:g} s skip plus one {WINDOW_SECONDS:g} s window"
+        )
+    rows = {
+        "audio": encoder.audio_logits(waveform, starts),
+        "video": encoder.video_embeddings(path, starts, settings.frame_sampling, calls),
+        "episode": np.full(starts.shape, episode, np.int32),
+        "start_s": starts.astype(np.float32),
+    }
+    if task is not None:
+        rows["task"] = np.array([task] * starts.size)
+    return rows, usable
+
+
+def _source_entry(path: Path, episode: int) -> dict:
+    return {
+        "path": str(path.resolve()),
+        "size": path.stat().st_size,
+        "hash": file_digest(path),
+        "episode": episode,
+        "status": "pending",
+    }
+
+
+def _check_resumable(manifest: dict, settings: dict, encoders: dict, sources: list, out) -> None:
+    if manifest.get("settings") != settings:
+        raise UserInputError(
+            f"{out}: was built with other settings ({manifest.get('settings')}); "
+            "use a new --out or the same settings"
+        )
+    if manifest.get("encoders") != encoders:
+        raise UserInputError(f"{out}: was built with other encoders (their file hashes differ)")
+    previous = [(s["path"], s["hash"]) for s in manifest["sources"]]
+    if previous != [(s["path"], s["hash"]) for s in sources]:
+        raise UserInputError(f"{out}: was built from other videos (or they changed since)")
+
+
+def build_dataset(videos, encoder, out, settings: BuildSettings, encoders: dict) -> dict:
+    """Builds or continues ``out``; returns the final manifest."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UserInputError(f"{out}: exists and is not a directory")
+    sources = [_source_entry(path, episode) for episode, path in enumerate(videos)]
+    settings_record = dataclasses.asdict(settings)
+    manifest = {
+        "tool": "steve-audio",
+        "version": __version__,
+        "settings": settings_record,
+        "encoders": encoders,
+        "sources": sources,
+    }
+    if (out / MANIFEST_FILE).is_file():
+        previous = read_manifest(out)
+        _check_resumable(previous, settings_record, encoders, sources, out)
+        manifest = previous
+    elif out.is_dir() and any(out.iterdir()):
+        raise UserInputError(f"{out}: exists, is not empty and holds no build manifest")
+    out.mkdir(parents=True, exist_ok=True)
+    lock = lock_run_dir(out)
+    try:
+        _build_pending(manifest, videos, encoder, out, settings)
+    finally:
+        lock.release()
+    return manifest
+
+
+def _build_pending(manifest, videos, encoder, out: Path, settings: BuildSettings) -> None:
+    pending = [s for s in manifest["sources"] if s["status"] not in (DONE, SKIPPED)]
+    kept = len(manifest["sources"]) - len(pending)
+    if kept:
+        print(f"build-dataset: {kept} videos already done, {len(pending)} to go", file=sys.stderr)
+    if not pending:
+        return  # A finished build: nothing is rewritten.
+    manifest["rows"] = sum(s.get("rows", 0) for s in manifest["sources"])
+    write_json_atomic(out / MANIFEST_FILE, manifest)
+    calls, windows, started = EncoderCalls(), 0, time.perf_counter()
+    bar = tqdm(pending, desc="build-dataset", unit="video", file=sys.stderr, dynamic_ncols=True)
+    for source in bar:
+        path = videos[source["episode"]]
+        task = path.parent.name if settings.task_from_folder else None
+        try:
+            rows, usable = video_rows(encoder, path, source["episode"], task, settings, calls)
+        except MediaError as error:
+            source.update(status=SKIPPED, reason=str(error))
+            tqdm.write(f"warning: {path}: skipped: {error}", file=sys.stderr)
+        else:
+            save_npz_atomic(shard_path(out, source["episode"]), rows)
+            windows += rows["audio"].shape[0]
+            source.update(status=DONE, rows=int(rows["audio"].shape[0]), duration_s=usable)
+        manifest["rows"] = sum(s.get("rows", 0) for s in manifest["sources"])
+        manifest["frames_encoded_per_window"] = round(calls.per_window(), 3)
+        write_json_atomic(out / MANIFEST_FILE, manifest)
+        rate = windows / max(time.perf_counter() - started, 1e-9)
+        bar.set_postfix({"windows": windows, "windows/s": f"{rate:.1f}"})
+    bar.close()

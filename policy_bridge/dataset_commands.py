@@ -1,0 +1,110 @@
+"""Subcommands that build training data from gameplay video: build-dataset, encoders."""
+
+import sys
+
+from jaxclip.arguments import non_negative_float, positive_int
+from jaxclip.errors import UserInputError
+from policy_bridge.windows import FRAME_SAMPLINGS
+
+
+def register(subparsers) -> None:
+    build = subparsers.add_parser(
+        "build-dataset", help="gameplay videos -> paired AST / MineCLIP window embeddings"
+    )
+    build.add_argument(
+        "--videos", required=True, help="a directory of videos, or a text file of video paths"
+    )
+    build.add_argument(
+        "--encoders", help="the original full avclip.pth: MineCLIP and AST from one file"
+    )
+    build.add_argument("--mineclip", help="MineCLIP's attn.pth (with --ast)")
+    build.add_argument("--ast", help="AST: an HF directory or audioset_10_10_0.4593.pth")
+    build.add_argument("--out", required=True, help="dataset directory DS/ (rerun to continue)")
+    build.add_argument(
+        "--skip-seconds",
+        type=non_negative_float,
+        default=120.0,
+        help="seconds skipped at each video's start (the paper: 120, intros)",
+    )
+    build.add_argument(
+        "--overlap", type=_overlap, default=0.75, help="window overlap in [0, 0.96] (0.75)"
+    )
+    build.add_argument(
+        "--frame-sampling",
+        choices=FRAME_SAMPLINGS,
+        default="linspace",
+        help="which 16 of a window's 32 frames: round(linspace(0, 31, 16)) or every second",
+    )
+    build.add_argument("--batch-size", type=positive_int, default=64)
+    build.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    build.add_argument(
+        "--autocast", action="store_true", help="CUDA only: run the encoders in float16"
+    )
+    build.add_argument(
+        "--task-from-folder", action="store_true", help="label rows with the parent folder name"
+    )
+    build.set_defaults(handler=run_build_dataset)
+
+    encoders = subparsers.add_parser(
+        "encoders", help="random-init MineCLIP and AST files in the official layouts"
+    )
+    encoders.add_argument("action", choices=["random"])
+    encoders.add_argument("--out", required=True, help="directory to write")
+    encoders.add_argument(
+        "--size",
+        choices=("small", "full"),
+        default="small",
+        help="small: shrunk widths and depths; full: the real architectures",
+    )
+    encoders.add_argument("--seed", type=int, default=0)
+    encoders.set_defaults(handler=run_encoders)
+
+
+def _overlap(text: str) -> float:
+    import argparse
+
+    value = non_negative_float(text)
+    if value > 0.96:  # A hop shorter than two 32 fps ticks would repeat windows.
+        raise argparse.ArgumentTypeError(f"must be in [0, 0.96], got {text}")
+    return value
+
+
+def run_build_dataset(args) -> int:
+    from policy_bridge.dataset_build import BuildSettings, build_dataset, collect_videos
+    from policy_bridge.encoders import load_dataset_encoders, pick_device
+    from policy_bridge.window_encoder import WindowEncoder
+
+    videos = collect_videos(args.videos)  # Every listed file must exist before any work.
+    device = pick_device(args.device)
+    if args.autocast and device != "cuda":
+        raise UserInputError("--autocast needs --device cuda")
+    video_encoder, ast, identity = load_dataset_encoders(args.encoders, args.mineclip, args.ast)
+    settings = BuildSettings(
+        skip_seconds=args.skip_seconds,
+        overlap=args.overlap,
+        frame_sampling=args.frame_sampling,
+        task_from_folder=args.task_from_folder,
+    )
+    encoder = WindowEncoder(
+        video_encoder, ast, device=device, batch_size=args.batch_size, autocast=args.autocast
+    )
+    manifest = build_dataset(videos, encoder, args.out, settings, identity)
+    done = [s for s in manifest["sources"] if s["status"] == "done"]
+    skipped = [s for s in manifest["sources"] if s["status"] == "skipped"]
+    if not done:
+        raise UserInputError(f"{args.out}: no video gave a window; nothing to train on")
+    print(
+        f"wrote {args.out}: {manifest['rows']} windows in {len(done)} shards, "
+        f"{len(skipped)} videos skipped",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def run_encoders(args) -> int:
+    from policy_bridge.encoders import RANDOM_NOTICE, write_random_encoders
+
+    paths = write_random_encoders(args.out, args.size, args.seed)
+    print(RANDOM_NOTICE.strip(), file=sys.stderr)
+    print(f"wrote {paths['mineclip']} and {paths['ast']}/", file=sys.stderr)
+    return 0
