@@ -14,6 +14,20 @@ def register(subparsers) -> None:
     )
     demo.set_defaults(handler=_run_demo)
 
+    sweep = subparsers.add_parser(
+        "sweep", help="train a grid of configs, each group of equal shapes as one vmapped program"
+    )
+    sweep.add_argument("spec", help="SPEC.toml: kind, train, val, base settings, [grid], [zip]")
+    sweep.add_argument("--out", required=True, help="sweep directory")
+    sweep.add_argument("--resume", action="store_true", help="continue a killed sweep")
+    sweep.add_argument(
+        "--max-parallel",
+        type=positive_int,
+        default=None,
+        help="train at most K trials of a group at once (memory); default: the whole group",
+    )
+    sweep.set_defaults(handler=_run_sweep)
+
     bench = subparsers.add_parser("bench", help="benchmarks that print figures")
     bench.add_argument("target", choices=["clip", "prior", "dataset"])
     bench.add_argument(
@@ -44,6 +58,12 @@ def _run_demo(args) -> int:
     from experiments.demo import run_demo
 
     return run_demo(args)
+
+
+def _run_sweep(args) -> int:
+    from experiments.sweep import run_sweep
+
+    return run_sweep(args)
 
 
 def _run_bench(args) -> int:

@@ -38,6 +38,41 @@ def run_record(config: ClipConfig, train_config: TrainConfig, train_data: dict) 
     }
 
 
+def clip_fit_spec(
+    run_dir,
+    config,
+    train_config,
+    train_data,
+    val_data,
+    *,
+    epochs,
+    checkpoint_every,
+    on_epoch_end=None,
+) -> FitSpec:
+    """What the host loop needs for a CLIP run (a sweep's trials use the same)."""
+    record = run_record(config, train_config, train_data)
+    batch_size = train_config.batch_size
+    num_rows = train_data["audio"].shape[0]
+    return FitSpec(
+        run_dir=Path(run_dir),
+        epochs=epochs,
+        checkpoint_every=checkpoint_every,
+        samples_per_epoch=samples_per_epoch(num_rows, train_config, MIN_PARTIAL_CLIP_ROWS),
+        learning_rate=train_config.optim.learning_rate,
+        evaluate=(
+            lambda s: validation_metrics(
+                s, val_data, config, batch_size, seed=(train_config.seed, int(s["epoch"]))
+            )
+        )
+        if val_data is not None
+        else None,
+        describe=lambda s: {"logit_scale": float(s["params"]["logit_scale"])},
+        on_epoch_end=on_epoch_end,
+        identity=run_identity(record),
+        progress_label="train-clip",
+    )
+
+
 def train_clip_run(
     run_dir,
     config: ClipConfig,
@@ -56,26 +91,17 @@ def train_clip_run(
     half-made run directory behind.
     """
     record = run_record(config, train_config, train_data)
-    batch_size = train_config.batch_size
-    num_rows = train_data["audio"].shape[0]
-    spec = FitSpec(
-        run_dir=Path(run_dir),
+    spec = clip_fit_spec(
+        run_dir,
+        config,
+        train_config,
+        train_data,
+        val_data,
         epochs=epochs,
         checkpoint_every=checkpoint_every,
-        samples_per_epoch=samples_per_epoch(num_rows, train_config, MIN_PARTIAL_CLIP_ROWS),
-        learning_rate=train_config.optim.learning_rate,
-        evaluate=(
-            lambda s: validation_metrics(
-                s, val_data, config, batch_size, seed=(train_config.seed, int(s["epoch"]))
-            )
-        )
-        if val_data is not None
-        else None,
-        describe=lambda s: {"logit_scale": float(s["params"]["logit_scale"])},
         on_epoch_end=on_epoch_end,
-        identity=run_identity(record),
-        progress_label="train-clip",
     )
+    batch_size, num_rows = train_config.batch_size, train_data["audio"].shape[0]
     one_row_tail = train_config.rules().train_partial_batch and num_rows % batch_size == 1
     notes = (
         (

@@ -8,7 +8,7 @@ import numpy as np
 
 from jaxclip.chunked import apply_in_chunks, mean_over_batches
 from jaxclip.config import ClipConfig, OptimConfig, TrainConfig
-from jaxclip.epoch import make_epoch_fn, partial_batch_rows
+from jaxclip.epoch import partial_batch_rows, recipe_epoch_fn
 from jaxclip.errors import UserInputError
 from jaxclip.loss import symmetric_infonce_loss
 from jaxclip.model import apply_clip, embed_audio, embed_video, init_clip
@@ -70,11 +70,13 @@ def clip_train_step(
     for _ in range(optimizer_steps):
         updates, opt_state = optimizer.update(grads, opt_state, params)
         params = apply_updates(params, updates)
-    if config.clamp_logit_scale:
-        params = {
-            **params,
-            "logit_scale": jnp.minimum(params["logit_scale"], config.max_logit_scale),
-        }
+    # A select rather than a Python ``if``, so a sweep can pass the flag as a traced array; a
+    # constant flag folds away.
+    clamped = jnp.minimum(params["logit_scale"], config.max_logit_scale)
+    params = {
+        **params,
+        "logit_scale": jnp.where(config.clamp_logit_scale, clamped, params["logit_scale"]),
+    }
     new_state = {**state, "params": params, "model_state": model_state, "opt_state": opt_state}
     return new_state, metrics
 
@@ -93,20 +95,13 @@ def bind_clip_step(config: ClipConfig, train_config: TrainConfig):
 MIN_PARTIAL_CLIP_ROWS = 2
 
 
-def make_clip_epoch_fn(config: ClipConfig, train_config: TrainConfig):
-    """The jitted epoch; under a recipe that trains the partial batch, a masked step ends it."""
-    step = bind_clip_step(config, train_config)
-    partial_step = None
-    if train_config.rules().train_partial_batch:
-
-        def partial_step(state, batch, mask, key):
-            return step(state, batch, key, mask=mask)
-
-    return make_epoch_fn(
-        step,
-        train_config.batch_size,
-        partial_step_fn=partial_step,
+def make_clip_epoch_fn(config: ClipConfig, train_config: TrainConfig, *, jitted: bool = True):
+    """The epoch; under a recipe that trains the partial batch, a masked step ends it."""
+    return recipe_epoch_fn(
+        bind_clip_step(config, train_config),
+        train_config,
         min_partial_rows=MIN_PARTIAL_CLIP_ROWS,
+        jitted=jitted,
     )
 
 

@@ -35,7 +35,21 @@ def make_epoch_fn(
     partial_step_fn: MaskedStepFn | None = None,
     min_partial_rows: int = 1,
 ):
-    """Builds ``run_epoch(state, data) -> (state, metrics)``, jitted with the state donated.
+    """``epoch_body`` jitted with the state donated: what a single run compiles."""
+    body = epoch_body(
+        step_fn, batch_size, partial_step_fn=partial_step_fn, min_partial_rows=min_partial_rows
+    )
+    return jax.jit(body, donate_argnums=0)
+
+
+def epoch_body(
+    step_fn: StepFn,
+    batch_size: int,
+    *,
+    partial_step_fn: MaskedStepFn | None = None,
+    min_partial_rows: int = 1,
+):
+    """Builds ``run_epoch(state, data) -> (state, metrics)``, unjitted, so a sweep can vmap it.
 
     ``state`` must hold ``key`` (the run's PRNG key) and ``epoch`` (finished epochs, int32);
     ``data`` is a dict of (N, ...) device arrays. Each epoch draws a fresh permutation on the
@@ -72,4 +86,22 @@ def make_epoch_fn(
             )
         return {**state, "epoch": state["epoch"] + 1}, metrics
 
-    return jax.jit(run_epoch, donate_argnums=0)
+    return run_epoch
+
+
+def recipe_epoch_fn(step_fn, train_config, *, min_partial_rows: int = 1, jitted: bool = True):
+    """The epoch of a run's recipe: its partial batch trained by ``step_fn(..., mask=)`` when
+    the recipe keeps it. ``jitted=False`` gives the body, for a sweep to vmap."""
+    partial_step = None
+    if train_config.rules().train_partial_batch:
+
+        def partial_step(state, batch, mask, key):
+            return step_fn(state, batch, key, mask=mask)
+
+    build = make_epoch_fn if jitted else epoch_body
+    return build(
+        step_fn,
+        train_config.batch_size,
+        partial_step_fn=partial_step,
+        min_partial_rows=min_partial_rows,
+    )

@@ -68,7 +68,7 @@ def run_identity(record: dict) -> dict:
     }
 
 
-def _epoch_means(metrics: dict) -> dict:
+def epoch_means(metrics: dict) -> dict:
     host = jax.device_get(metrics)
     return {key: float(np.mean(value)) for key, value in host.items()}
 
@@ -188,6 +188,52 @@ def train_run(
     return state
 
 
+def epoch_record(spec: FitSpec, epoch: int, train: dict, state: dict, seconds: float) -> dict:
+    """One line of ``metrics.jsonl``: training means, validation, extras, timing."""
+    return {
+        "epoch": epoch,
+        **{f"train_{key}": value for key, value in train.items()},
+        **(spec.evaluate(state) if spec.evaluate else {}),
+        **spec.describe(state),
+        "lr": spec.learning_rate,
+        "samples_per_s": spec.samples_per_epoch / seconds,
+        "epoch_seconds": seconds,
+    }
+
+
+def check_finite_loss(train: dict, epoch: int, last_path, saved_epoch: int) -> None:
+    if not math.isfinite(train["loss"]):
+        raise TrainingDivergedError(
+            f"epoch {epoch}: training loss is {train['loss']}; stopped, the last good "
+            f"checkpoint {last_path} (epoch {saved_epoch}) is kept"
+        )
+
+
+def record_epoch(spec: FitSpec, epoch: int, record: dict, state: dict, best: dict) -> dict:
+    """Writes one finished epoch: its metrics line, then ``best`` and ``last`` when due.
+
+    The line goes in before the checkpoint that covers it; a resume truncates the file to the
+    checkpoint's epoch, so a crash anywhere leaves the two agreeing. Returns the new ``best``.
+    """
+    append_metrics(spec.run_dir, record)
+    crash_point("metrics-appended", epoch)
+    if spec.select_best and record[spec.select_best] < best.get("value", math.inf):
+        best = {"value": record[spec.select_best], "epoch": epoch, "metric": spec.select_best}
+        save_checkpoint(
+            checkpoint_path(spec.run_dir, "best"), state, {**spec.identity, "epoch": epoch}
+        )
+    if is_checkpoint_epoch(spec, epoch):
+        save_checkpoint(
+            checkpoint_path(spec.run_dir), state, {**spec.identity, "epoch": epoch, "best": best}
+        )
+        crash_point("checkpoint-renamed", epoch)
+    return best
+
+
+def is_checkpoint_epoch(spec: FitSpec, epoch: int) -> bool:
+    return epoch % spec.checkpoint_every == 0 or epoch == spec.epochs
+
+
 def fit(spec: FitSpec, run_epoch, state: dict, data: dict, records: list[dict], best: dict):
     """Trains from ``state['epoch']`` to ``spec.epochs``; returns the final state.
 
@@ -202,7 +248,6 @@ def fit(spec: FitSpec, run_epoch, state: dict, data: dict, records: list[dict], 
         f"{spec.progress_label}: compiled the epoch in {time.perf_counter() - started:.1f} s",
         file=sys.stderr,
     )
-    last_path = checkpoint_path(spec.run_dir, "last")
     saved_epoch = start
     bar = tqdm(
         total=spec.epochs,
@@ -218,40 +263,14 @@ def fit(spec: FitSpec, run_epoch, state: dict, data: dict, records: list[dict], 
             # Any hidden host<->device copy inside the epoch would be a bug: make it raise.
             with jax.transfer_guard("disallow"):
                 state, metrics = compiled(state, data)
-            train = _epoch_means(metrics)  # Reading the means back waits for the epoch.
+            train = epoch_means(metrics)  # Reading the means back waits for the epoch.
             seconds = time.perf_counter() - started
-            if not math.isfinite(train["loss"]):
-                raise TrainingDivergedError(
-                    f"epoch {epoch}: training loss is {train['loss']}; stopped, the last good "
-                    f"checkpoint {last_path} (epoch {saved_epoch}) is kept"
-                )
-            record = {
-                "epoch": epoch,
-                **{f"train_{key}": value for key, value in train.items()},
-                **(spec.evaluate(state) if spec.evaluate else {}),
-                **spec.describe(state),
-                "lr": spec.learning_rate,
-                "samples_per_s": spec.samples_per_epoch / seconds,
-                "epoch_seconds": seconds,
-            }
+            check_finite_loss(train, epoch, checkpoint_path(spec.run_dir), saved_epoch)
+            record = epoch_record(spec, epoch, train, state, seconds)
             records.append(record)
-            # The line goes in before the checkpoint that covers it; a resume truncates the
-            # file to the checkpoint's epoch, so a crash anywhere leaves the two agreeing.
-            append_metrics(spec.run_dir, record)
-            crash_point("metrics-appended", epoch)
-            if spec.select_best and record[spec.select_best] < best.get("value", math.inf):
-                best = {
-                    "value": record[spec.select_best],
-                    "epoch": epoch,
-                    "metric": spec.select_best,
-                }
-                save_checkpoint(
-                    checkpoint_path(spec.run_dir, "best"), state, {**spec.identity, "epoch": epoch}
-                )
-            if epoch % spec.checkpoint_every == 0 or epoch == spec.epochs:
-                save_checkpoint(last_path, state, {**spec.identity, "epoch": epoch, "best": best})
+            best = record_epoch(spec, epoch, record, state, best)
+            if is_checkpoint_epoch(spec, epoch):
                 saved_epoch = epoch
-                crash_point("checkpoint-renamed", epoch)
             bar.update(1)
             bar.set_postfix(_postfix(record, spec.select_best))
             if spec.on_epoch_end:

@@ -95,6 +95,9 @@ def write_random_encoders(out, size: str = "small", seed: int = 0) -> dict[str, 
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserInputError(f"{out}: exists and is not a directory")
+    for taken in (out / "mineclip_attn.pth", out / "ast"):
+        if taken.exists():
+            raise UserInputError(f"{taken}: already exists; choose a new --out")
     torch.manual_seed(seed)
     video = MineClipVideoEncoder(
         VisionTransformer(width=sizes["vision_width"], layers=sizes["vision_layers"]),

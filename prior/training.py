@@ -12,7 +12,7 @@ from jaxclip.chunked import mean_over_batches
 from jaxclip.clip_training import make_optimizer, samples_per_epoch
 from jaxclip.config import TrainConfig, config_to_dict, train_config_from_dict
 from jaxclip.data import fingerprint
-from jaxclip.epoch import make_epoch_fn
+from jaxclip.epoch import recipe_epoch_fn
 from jaxclip.optim import apply_updates
 from jaxclip.rundir import configs_of, load_finished_run, load_run_checkpoint
 from jaxclip.trainer import FitSpec, run_identity, train_run
@@ -48,22 +48,16 @@ def prior_train_step(state, batch, key, *, config, objective, optimizer, mask=No
     return {**state, "params": params, "opt_state": opt_state}, metrics
 
 
-def make_prior_epoch_fn(config, objective, train_config: TrainConfig):
-    """The jitted epoch; under ``--recipe original`` a masked step trains the partial batch,
-    as the original's DataLoader (drop_last=False) does."""
+def make_prior_epoch_fn(config, objective, train_config: TrainConfig, *, jitted: bool = True):
+    """The epoch; under ``--recipe original`` a masked step trains the partial batch, as the
+    original's DataLoader (drop_last=False) does."""
     step = functools.partial(
         prior_train_step,
         config=config,
         objective=objective,
         optimizer=make_optimizer(train_config.optim),
     )
-    partial_step = None
-    if train_config.rules().train_partial_batch:
-
-        def partial_step(state, batch, mask, key):
-            return step(state, batch, key, mask=mask)
-
-    return make_epoch_fn(step, train_config.batch_size, partial_step_fn=partial_step)
+    return recipe_epoch_fn(step, train_config, jitted=jitted)
 
 
 @functools.partial(jax.jit, static_argnames=("config", "objective"))
@@ -113,6 +107,47 @@ def run_record(config, objective, train_config, train_data) -> dict:
     }
 
 
+def prior_fit_spec(
+    run_dir,
+    config,
+    objective,
+    train_config,
+    train_data,
+    val_data,
+    *,
+    epochs,
+    checkpoint_every,
+    on_epoch_end=None,
+) -> FitSpec:
+    """What the host loop needs for a prior run (a sweep's trials use the same)."""
+    record = run_record(config, objective, train_config, train_data)
+    batch_size = train_config.batch_size
+    fresh_z = train_config.rules().prior_fresh_validation_z
+    evaluate = None
+    if val_data is not None:
+
+        def evaluate(s):
+            epoch = int(s["epoch"]) if fresh_z else None
+            return {
+                "val_loss": validation_loss(
+                    s["params"], val_data, config, objective, batch_size, epoch
+                )
+            }
+
+    return FitSpec(
+        run_dir=Path(run_dir),
+        epochs=epochs,
+        checkpoint_every=checkpoint_every,
+        samples_per_epoch=samples_per_epoch(train_data["audio"].shape[0], train_config),
+        learning_rate=train_config.optim.learning_rate,
+        evaluate=evaluate,
+        select_best="val_loss" if val_data is not None else "train_loss",
+        on_epoch_end=on_epoch_end,
+        identity=run_identity(record),
+        progress_label="train-prior",
+    )
+
+
 def train_prior_run(
     run_dir,
     config: PriorConfig,
@@ -129,30 +164,16 @@ def train_prior_run(
     """Trains (or resumes) a prior run. With validation data, ``best`` keeps the epoch of the
     lowest validation loss; without it, ``best`` is the lowest training loss."""
     record = run_record(config, objective, train_config, train_data)
-    batch_size = train_config.batch_size
-    fresh_z = train_config.rules().prior_fresh_validation_z
-    evaluate = None
-    if val_data is not None:
-
-        def evaluate(s):
-            epoch = int(s["epoch"]) if fresh_z else None
-            return {
-                "val_loss": validation_loss(
-                    s["params"], val_data, config, objective, batch_size, epoch
-                )
-            }
-
-    spec = FitSpec(
-        run_dir=Path(run_dir),
+    spec = prior_fit_spec(
+        run_dir,
+        config,
+        objective,
+        train_config,
+        train_data,
+        val_data,
         epochs=epochs,
         checkpoint_every=checkpoint_every,
-        samples_per_epoch=samples_per_epoch(train_data["audio"].shape[0], train_config),
-        learning_rate=train_config.optim.learning_rate,
-        evaluate=evaluate,
-        select_best="val_loss" if val_data is not None else "train_loss",
         on_epoch_end=on_epoch_end,
-        identity=run_identity(record),
-        progress_label="train-prior",
     )
     return train_run(
         spec,

@@ -1,0 +1,162 @@
+"""What a sweep trial of each kind is: the configs of its equivalent single run, its record,
+its host-loop spec, and the epoch whose hyperparameters are traced arrays."""
+
+import dataclasses
+
+from jaxclip.clip_run import clip_fit_spec, run_record, small_variant
+from jaxclip.clip_training import init_clip_train_state, make_clip_epoch_fn
+from jaxclip.config import ClipConfig, OptimConfig, TrainConfig
+from jaxclip.data import AST_LOGITS_DIM, load_pairs
+from jaxclip.sweep import Trial
+from prior.commands import load_prior_pairs
+from prior.config import PriorConfig, PriorObjective
+from prior.training import (
+    init_prior_train_state,
+    make_prior_epoch_fn,
+    prior_fit_spec,
+)
+from prior.training import run_record as prior_run_record
+
+
+def clip_configs(settings: dict) -> tuple[ClipConfig, TrainConfig]:
+    config = small_variant(
+        ClipConfig(
+            init_logit_scale=settings["logit_scale_init"],
+            clamp_logit_scale=settings["clamp_logit_scale"],
+        ),
+        hidden_dim=settings["hidden_dim"],
+        num_layers=settings["num_layers"],
+        lr_multiplier=settings["lr_multiplier"],
+        leaky_slope=settings["leaky_slope"],
+    )
+    optim = OptimConfig(
+        learning_rate=settings["lr"],
+        b1=settings["b1"],
+        b2=settings["b2"],
+        weight_decay=settings["weight_decay"],
+    )
+    train_config = TrainConfig(
+        batch_size=settings["batch_size"],
+        seed=settings["seed"],
+        optim=optim,
+        recipe=settings["recipe"],
+    )
+    return config, train_config
+
+
+def clip_trial(name, run_dir, settings, train, val) -> Trial:
+    config, train_config = clip_configs(settings)
+    return Trial(
+        name=name,
+        spec=clip_fit_spec(
+            run_dir,
+            config,
+            train_config,
+            train,
+            val,
+            epochs=settings["epochs"],
+            checkpoint_every=settings["checkpoint_every"],
+        ),
+        record=run_record(config, train_config, train),
+        init_state=lambda: init_clip_train_state(config, train_config),
+        hyper={
+            "lr": settings["lr"],
+            "weight_decay": settings["weight_decay"],
+            "b1": settings["b1"],
+            "b2": settings["b2"],
+            "clamp_logit_scale": settings["clamp_logit_scale"],
+            "lr_multiplier": settings["lr_multiplier"],
+            "leaky_slope": settings["leaky_slope"],
+        },
+        epochs=settings["epochs"],
+    )
+
+
+def clip_group_body(settings: dict):
+    """``make_body(hyper)``: the CLIP epoch with the group's shapes and traced hyperparameters."""
+    config, train_config = clip_configs(settings)
+
+    def make_body(hyper):
+        mapping = {"lr_multiplier": hyper["lr_multiplier"], "leaky_slope": hyper["leaky_slope"]}
+        traced = dataclasses.replace(
+            config,
+            audio=dataclasses.replace(config.audio, **mapping),
+            video=dataclasses.replace(config.video, **mapping),
+            clamp_logit_scale=hyper["clamp_logit_scale"],
+        )
+        optim = dataclasses.replace(
+            train_config.optim,
+            learning_rate=hyper["lr"],
+            weight_decay=hyper["weight_decay"],
+            b1=hyper["b1"],
+            b2=hyper["b2"],
+        )
+        return make_clip_epoch_fn(
+            traced, dataclasses.replace(train_config, optim=optim), jitted=False
+        )
+
+    return make_body
+
+
+def prior_configs(settings: dict):
+    config = PriorConfig(hidden_dim=settings["hidden_dim"], latent_dim=settings["latent_dim"])
+    objective = PriorObjective(beta=settings["beta"], kl_reduction=settings["kl_reduction"])
+    train_config = TrainConfig(
+        batch_size=settings["batch_size"],
+        seed=settings["seed"],
+        optim=OptimConfig(learning_rate=settings["lr"], weight_decay=settings["weight_decay"]),
+        recipe=settings["recipe"],
+    )
+    return config, objective, train_config
+
+
+def prior_trial(name, run_dir, settings, train, val) -> Trial:
+    config, objective, train_config = prior_configs(settings)
+    return Trial(
+        name=name,
+        spec=prior_fit_spec(
+            run_dir,
+            config,
+            objective,
+            train_config,
+            train,
+            val,
+            epochs=settings["epochs"],
+            checkpoint_every=settings["checkpoint_every"],
+        ),
+        record=prior_run_record(config, objective, train_config, train),
+        init_state=lambda: init_prior_train_state(config, train_config),
+        hyper={
+            "lr": settings["lr"],
+            "weight_decay": settings["weight_decay"],
+            "beta": settings["beta"],
+        },
+        epochs=settings["epochs"],
+    )
+
+
+def prior_group_body(settings: dict):
+    config, objective, train_config = prior_configs(settings)
+
+    def make_body(hyper):
+        traced_objective = dataclasses.replace(objective, beta=hyper["beta"])
+        optim = dataclasses.replace(
+            train_config.optim, learning_rate=hyper["lr"], weight_decay=hyper["weight_decay"]
+        )
+        return make_prior_epoch_fn(
+            config, traced_objective, dataclasses.replace(train_config, optim=optim), jitted=False
+        )
+
+    return make_body
+
+
+def load_kind_data(kind: str, path):
+    if kind == "clip":
+        return load_pairs(path, audio_dim=AST_LOGITS_DIM)
+    return load_prior_pairs(path, drop_nonfinite=False)
+
+
+KINDS = {
+    "clip": {"trial": clip_trial, "body": clip_group_body},
+    "prior": {"trial": prior_trial, "body": prior_group_body},
+}

@@ -1,0 +1,73 @@
+"""``sweep.png``: each trial's validation curve, and the best metric over the first two axes."""
+
+import math
+
+import matplotlib
+import numpy as np
+
+matplotlib.use("Agg")  # No display where sweeps run.
+import matplotlib.pyplot as plt  # noqa: E402
+
+from jaxclip.fileio import atomic_path  # noqa: E402
+
+
+def plot_sweep(path, rows: list[dict], axes: list[str], metrics: dict[str, list[dict]]) -> None:
+    curve_key = (
+        "val_loss" if any("val_loss" in r for m in metrics.values() for r in m) else ("train_loss")
+    )
+    best_key = f"best_{curve_key}"
+    figure, (curves, summary) = plt.subplots(1, 2, figsize=(13, 4.8))
+    for name, records in metrics.items():
+        points = [(r["epoch"], r[curve_key]) for r in records if curve_key in r]
+        if points:
+            curves.plot(*zip(*points, strict=True), marker=".", label=name)
+    curves.set_title(f"{curve_key} per trial")
+    curves.set_xlabel("epoch")
+    curves.grid(alpha=0.3)
+    if len(metrics) <= 12:
+        curves.legend(fontsize="small")
+    if len(axes) >= 2:
+        _heatmap(summary, rows, axes[0], axes[1], best_key, figure)
+    else:
+        _bars(summary, rows, axes[0], best_key)
+    figure.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        figure.savefig(tmp, format="png", dpi=110)
+    plt.close(figure)
+
+
+def _heatmap(axis, rows, x_axis: str, y_axis: str, key: str, figure) -> None:
+    xs = sorted({r[x_axis] for r in rows}, key=_order)
+    ys = sorted({r[y_axis] for r in rows}, key=_order)
+    grid = np.full((len(ys), len(xs)), np.nan)
+    for row in rows:  # Trials that differ in later axes share a cell: it shows their best.
+        value = row.get(key)
+        if value is None or not math.isfinite(value):
+            continue
+        cell = (ys.index(row[y_axis]), xs.index(row[x_axis]))
+        grid[cell] = value if np.isnan(grid[cell]) else min(grid[cell], value)
+    image = axis.imshow(grid, cmap="viridis_r", aspect="auto")
+    axis.set_xticks(range(len(xs)), [str(x) for x in xs])
+    axis.set_yticks(range(len(ys)), [str(y) for y in ys])
+    axis.set_xlabel(x_axis)
+    axis.set_ylabel(y_axis)
+    for (i, j), value in np.ndenumerate(grid):
+        if not np.isnan(value):
+            axis.text(j, i, f"{value:.3g}", ha="center", va="center", color="white", fontsize=8)
+    axis.set_title(f"{key} (lower is better)")
+    figure.colorbar(image, ax=axis)
+
+
+def _bars(axis, rows, x_axis: str, key: str) -> None:
+    pairs = sorted(((r[x_axis], r.get(key)) for r in rows), key=lambda p: _order(p[0]))
+    labels = [str(x) for x, _ in pairs]
+    values = [v if v is not None else np.nan for _, v in pairs]
+    axis.bar(range(len(values)), values)
+    axis.set_xticks(range(len(values)), labels)
+    axis.set_xlabel(x_axis)
+    axis.set_title(f"{key} (lower is better)")
+    axis.grid(axis="y", alpha=0.3)
+
+
+def _order(value):
+    return (0, value) if isinstance(value, int | float) else (1, str(value))

@@ -1,0 +1,201 @@
+"""Many runs of one shape trained as one compiled program: ``vmap`` over a leading trial axis.
+
+Every trial is an ordinary run directory: it is opened, initialised, checkpointed, logged and
+finished by the same code as a single run (``jaxclip.trainer``), so its ``run.json``,
+``metrics.jsonl`` and checkpoints are those of the equivalent single run. Only the epoch is
+shared: the trials' states are stacked, their hyperparameters are arrays with a leading trial
+axis (never Python constants baked into the trace), and one jitted epoch advances them all.
+
+A trial advances only when it is at the group's previous epoch and below its own epoch count,
+so a trial with fewer epochs keeps its state from its last epoch, and a resumed group whose
+trials were checkpointed at different epochs lets the laggards catch up first. With more than
+one device the trial axis is sharded over a 1-D mesh, the data replicated; the group is padded
+with never-active copies to a multiple of the device count.
+"""
+
+import contextlib
+import dataclasses
+import math
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from tqdm import tqdm
+
+from jaxclip.fileio import read_json
+from jaxclip.rundir import RUN_FILE, checkpoint_path
+from jaxclip.trainer import FitSpec, epoch_record, finish_run, open_run, record_epoch
+
+
+@dataclasses.dataclass
+class Trial:
+    """One run of a group: where it lives, what its single run would record, its hyperparameters
+    (the same keys for every trial of a group) and its epoch count."""
+
+    name: str
+    spec: FitSpec
+    record: dict
+    init_state: Callable[[], dict]
+    hyper: dict
+    epochs: int
+    diverged: bool = False
+
+
+def is_finished(trial: Trial) -> bool:
+    run_file = trial.spec.run_dir / RUN_FILE
+    if not run_file.is_file() or not checkpoint_path(trial.spec.run_dir).is_file():
+        return False
+    record = read_json(run_file)
+    finished = isinstance(record, dict) and record.get("finished")
+    return bool(finished) and record.get("epochs") == trial.epochs
+
+
+def group_epoch_fn(make_body: Callable[[dict], Callable]):
+    """``(states, hyper, limits, epoch, data) -> (states, metrics)``, vmapped over trials.
+
+    ``make_body(hyper)`` returns the unjitted epoch of one trial whose hyperparameters are the
+    traced scalars in ``hyper``.
+    """
+
+    def one_trial(state, hyper, limit, epoch, data):
+        new_state, metrics = make_body(hyper)(state, data)
+        active = (state["epoch"] == epoch - 1) & (epoch <= limit)
+        new_state = jax.tree.map(lambda new, old: jnp.where(active, new, old), new_state, state)
+        return new_state, metrics
+
+    def group(states, hyper, limits, epoch, data):
+        return jax.vmap(one_trial, in_axes=(0, 0, 0, None, None))(
+            states, hyper, limits, epoch, data
+        )
+
+    return group
+
+
+def _stack(trees):
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
+
+
+def _hyper_arrays(trials: list[Trial]) -> dict:
+    return {
+        key: jnp.asarray([trial.hyper[key] for trial in trials])
+        for key in trials[0].hyper
+    }
+
+
+def _place(states, hyper, limits, data, devices):
+    if len(devices) <= 1:
+        return jax.device_put((states, hyper, limits, data))
+    mesh = Mesh(np.array(devices), ("trials",))
+    by_trial, replicated = NamedSharding(mesh, PartitionSpec("trials")), NamedSharding(
+        mesh, PartitionSpec()
+    )
+    return (
+        jax.device_put(states, by_trial),
+        jax.device_put(hyper, by_trial),
+        jax.device_put(limits, by_trial),
+        jax.device_put(data, replicated),
+    )
+
+
+def train_trials(
+    trials: list[Trial],
+    make_body,
+    train_data: dict,
+    *,
+    resume: bool,
+    label: str,
+    devices=None,
+    on_epoch_end=None,
+) -> list[Trial]:
+    """Trains one group (trials of equal shapes and batch size) to each trial's epochs.
+
+    Finished trials are left alone on resume. Returns the trials that trained here.
+    """
+    todo = [t for t in trials if not (resume and is_finished(t))]
+    if not todo:
+        return []
+    devices = list(devices or jax.local_devices())
+    with contextlib.ExitStack() as stack:
+        opened = [
+            stack.enter_context(
+                open_run(
+                    t.spec.run_dir,
+                    t.record,
+                    t.init_state,
+                    resume=resume and (t.spec.run_dir / RUN_FILE).is_file(),
+                    epochs=t.epochs,
+                )
+            )
+            for t in todo
+        ]
+        states = [state for state, _, _ in opened]
+        bests = [best for _, _, best in opened]
+        scores = [math.inf] * len(todo)  # Each trial's lowest validation (or training) loss.
+        done = [int(state["epoch"]) for state in states]
+        padding = -len(todo) % len(devices)
+        lanes = todo + [todo[0]] * padding  # Padded lanes never advance: their limit is 0.
+        limits = jnp.asarray([t.epochs for t in todo] + [0] * padding, jnp.int32)
+        placed = _place(
+            _stack(states + [states[0]] * padding),
+            _hyper_arrays(lanes),
+            limits,
+            {"audio": train_data["audio"], "video": train_data["video"]},
+            devices,
+        )
+        stacked, hyper, limits, data = placed
+        step = jax.jit(group_epoch_fn(make_body), donate_argnums=0)
+        started = time.perf_counter()
+        compiled = step.lower(stacked, hyper, limits, jnp.int32(1), data).compile()
+        print(
+            f"{label}: compiled one epoch of {len(todo)} trials in "
+            f"{time.perf_counter() - started:.1f} s",
+            file=sys.stderr,
+        )
+        first, last = min(done), max(t.epochs for t in todo)
+        bar = tqdm(total=last, initial=first, desc=label, unit="epoch", file=sys.stderr)
+        try:
+            for epoch in range(first + 1, last + 1):
+                started = time.perf_counter()
+                stacked, metrics = compiled(stacked, hyper, limits, jnp.int32(epoch), data)
+                host = jax.device_get(metrics)
+                seconds = time.perf_counter() - started
+                for lane, trial in enumerate(todo):
+                    if trial.diverged or done[lane] != epoch - 1 or epoch > trial.epochs:
+                        continue
+                    train = {key: float(np.mean(value[lane])) for key, value in host.items()}
+                    if not math.isfinite(train["loss"]):
+                        trial.diverged = True
+                        tqdm.write(
+                            f"warning: {trial.name}: training loss is {train['loss']} at epoch "
+                            f"{epoch}; the trial stops, its last good checkpoint is kept",
+                            file=sys.stderr,
+                        )
+                        continue
+                    state = jax.tree.map(lambda leaf, i=lane: leaf[i], stacked)
+                    record = epoch_record(trial.spec, epoch, train, state, seconds)
+                    bests[lane] = record_epoch(trial.spec, epoch, record, state, bests[lane])
+                    scores[lane] = min(scores[lane], record.get("val_loss", record["train_loss"]))
+                    done[lane] = epoch
+                    if epoch == trial.epochs:
+                        finish_run(trial.spec.run_dir, trial.record, trial.epochs)
+                bar.update(1)
+                bar.set_postfix(_best_so_far(todo, scores))
+                if on_epoch_end:
+                    on_epoch_end(epoch)
+        finally:
+            bar.close()
+    return todo
+
+
+def _best_so_far(trials: list[Trial], scores: list[float]) -> dict:
+    value, name = min(zip(scores, (t.name for t in trials), strict=True))
+    return {"best": f"{name} {value:.4f}"} if math.isfinite(value) else {}
+
+
+def trial_dir(sweep_dir, name: str) -> Path:
+    return Path(sweep_dir) / "trials" / name

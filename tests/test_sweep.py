@@ -1,0 +1,284 @@
+"""Sweeps: each vmapped trial equals the same config trained alone; resume, devices, bad specs."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments.sweep_kinds import clip_configs, prior_configs
+from experiments.sweep_spec import load_spec
+from jaxclip.checkpoint import META_KEY
+from jaxclip.clip_run import train_clip_run
+from jaxclip.crash_hook import CRASH_ENV
+from jaxclip.fileio import save_npz_atomic
+from jaxclip.rundir import checkpoint_path, read_metrics
+from jaxclip.synth import synthesize
+from prior.training import train_prior_run
+from tests.conftest import assert_clean_failure
+
+ROOT = Path(__file__).resolve().parents[1]
+TIMING = ("samples_per_s", "epoch_seconds")
+CLIP_SPEC = """
+kind = "clip"
+train = "train.npz"
+val = "val.npz"
+epochs = 3
+batch_size = 64
+hidden_dim = 32
+num_layers = 3
+checkpoint_every = 1
+[grid]
+lr = [1e-3, 3e-3]
+[zip]
+seed = [0, 1]
+epochs = [3, 2]
+"""
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sweep_data")
+    save_npz_atomic(root / "train.npz", synthesize(300, seed=1))
+    save_npz_atomic(root / "val.npz", synthesize(128, seed=2))
+    return root
+
+
+def write_spec(folder: Path, text: str, name="spec.toml") -> Path:
+    path = folder / name
+    path.write_text(text)
+    return path
+
+
+@pytest.fixture(scope="module")
+def clip_sweep(data_dir):
+    from jaxclip.cli import main
+
+    spec = write_spec(data_dir, CLIP_SPEC)
+    out = data_dir / "sweep"
+    assert main(["sweep", str(spec), "--out", str(out)]) == 0
+    return {"spec": spec, "out": out, "trials": load_spec(spec)["trials"]}
+
+
+def params_of(run_dir) -> dict:
+    with np.load(checkpoint_path(run_dir)) as checkpoint:
+        return {k: checkpoint[k] for k in checkpoint.files if k != META_KEY}
+
+
+# A bias followed by a LayerNorm (the prior's input and hidden layers) has a gradient of 0
+# up to rounding: Adam turns that noise into +-lr steps, so such a leaf matches only loosely on
+# any two machines or batchings (about 1e-4 of the tree here), so it is left out.
+GRADIENT_FREE = ("['input']['bias']", "['hidden']['bias']")
+
+
+def assert_close_params(ours: dict, theirs: dict, rtol=1e-5, leaf_rtol=None):
+    """Parameters and BatchNorm statistics within ``rtol`` (relative norm) over the whole
+    tree, and within ``leaf_rtol`` (default ``rtol``) leaf by leaf. The optimizer's moments
+    are not compared."""
+    leaf_rtol = leaf_rtol or rtol
+    keys = [
+        k
+        for k in theirs
+        if k.startswith(("['params']", "['model_state']")) and not k.endswith(GRADIENT_FREE)
+    ]
+    assert ours.keys() == theirs.keys() and keys
+    floats = [k for k in keys if theirs[k].dtype.kind == "f"]
+    total = sum(float(np.sum((ours[k] - theirs[k]) ** 2)) for k in floats)
+    assert np.sqrt(total / sum(float(np.sum(theirs[k] ** 2)) for k in floats)) <= rtol
+    for key in keys:
+        if theirs[key].dtype.kind == "f" and theirs[key].size > 1:
+            scale = max(np.linalg.norm(theirs[key]), 1e-30)
+            error = np.linalg.norm(ours[key] - theirs[key]) / scale
+            assert error <= leaf_rtol, (key, error)
+        else:
+            np.testing.assert_allclose(ours[key], theirs[key], rtol=leaf_rtol, err_msg=key)
+
+
+def strip(records):
+    return [{k: v for k, v in r.items() if k not in TIMING} for r in records]
+
+
+def assert_same_metrics(ours, theirs):
+    assert [r["epoch"] for r in ours] == [r["epoch"] for r in theirs]
+    for mine, single in zip(strip(ours), strip(theirs), strict=True):
+        assert mine.keys() == single.keys()
+        for key in single:
+            assert mine[key] == pytest.approx(single[key], rel=1e-4, abs=1e-6), key
+
+
+def test_each_trial_equals_the_same_config_trained_alone(clip_sweep, data_dir, tmp_path):
+    from jaxclip.data import load_pairs
+
+    train = load_pairs(data_dir / "train.npz", audio_dim=527)
+    val = load_pairs(data_dir / "val.npz", audio_dim=527)
+    for name, settings in clip_sweep["trials"].items():
+        config, train_config = clip_configs(settings)
+        alone = tmp_path / name
+        train_clip_run(
+            alone,
+            config,
+            train_config,
+            train,
+            val,
+            epochs=settings["epochs"],
+            checkpoint_every=1,
+            resume=False,
+        )
+        trial = clip_sweep["out"] / "trials" / name
+        assert_close_params(params_of(trial), params_of(alone))
+        assert_same_metrics(read_metrics(trial), read_metrics(alone))
+        ours, theirs = (json.loads((d / "run.json").read_text()) for d in (trial, alone))
+        assert ours == theirs  # The same record: configs, data fingerprint, epochs, finished.
+
+
+def test_a_trial_with_fewer_epochs_stops_and_outputs_are_written(clip_sweep):
+    out = clip_sweep["out"]
+    short = [n for n, s in clip_sweep["trials"].items() if s["epochs"] == 2]
+    for name in short:
+        assert [r["epoch"] for r in read_metrics(out / "trials" / name)] == [1, 2]
+    rows = json.loads((out / "results.json").read_text())
+    assert {r["trial"] for r in rows} == set(clip_sweep["trials"])
+    assert {"trial", "lr", "seed", "epochs", "best_val_loss", "final_val_loss"} <= set(rows[0])
+    assert rows == sorted(rows, key=lambda r: r["best_val_loss"])
+    header = (out / "results.csv").read_text().splitlines()[0].split(",")
+    assert header[:4] == ["trial", "lr", "seed", "epochs"]
+    assert (out / "sweep.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_trials_work_with_the_run_commands(cli, clip_sweep, data_dir, tmp_path):
+    trial = clip_sweep["out"] / "trials" / "t000"
+    assert cli("eval-clip", "--run", trial, "--data", data_dir / "val.npz").code == 0
+    out = tmp_path / "p.npz"
+    assert (
+        cli("prior-data", "--clip", trial, "--data", data_dir / "val.npz", "--out", out).code == 0
+    )
+
+
+def sweep_process(spec, out, *extra, env_extra=None):
+    env = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2", **(env_extra or {})}
+    return subprocess.run(
+        [sys.executable, "-m", "jaxclip.cli", "sweep", str(spec), "--out", str(out), *extra],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+def test_a_killed_sweep_resumes_bitwise(clip_sweep, tmp_path):
+    out = tmp_path / "killed"
+    # Killed right after the first trial's epoch-2 checkpoint: the others are at epoch 1.
+    killed = sweep_process(clip_sweep["spec"], out, env_extra={CRASH_ENV: "checkpoint-renamed:2"})
+    assert killed.returncode == -9, killed.stderr
+    resumed = sweep_process(clip_sweep["spec"], out, "--resume")
+    assert resumed.returncode == 0, resumed.stderr
+    for name in clip_sweep["trials"]:
+        ours, whole = (
+            params_of(out / "trials" / name),
+            params_of(clip_sweep["out"] / "trials" / name),
+        )
+        for key in whole:
+            np.testing.assert_array_equal(ours[key], whole[key], err_msg=f"{name} {key}")
+        assert strip(read_metrics(out / "trials" / name)) == strip(
+            read_metrics(clip_sweep["out"] / "trials" / name)
+        )
+
+
+def test_the_trial_axis_shards_over_two_devices(clip_sweep, tmp_path):
+    out = tmp_path / "two_devices"
+    flags = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    result = sweep_process(clip_sweep["spec"], out, "--max-parallel", "3", env_extra=flags)
+    assert result.returncode == 0, result.stderr
+    for name in clip_sweep["trials"]:
+        assert_close_params(
+            params_of(out / "trials" / name), params_of(clip_sweep["out"] / "trials" / name)
+        )
+
+
+def test_a_prior_sweep_trial_equals_its_single_run(cli, pipeline, tmp_path):
+    spec = write_spec(
+        tmp_path,
+        f"""
+kind = "prior"
+train = "{pipeline["train"]}"
+val = "{pipeline["val"]}"
+epochs = 3
+batch_size = 64
+hidden_dim = 32
+latent_dim = 8
+[grid]
+beta = [0.5, 1.0]
+lr = [1e-4, 1e-3]
+""",
+    )
+    out = tmp_path / "prior_sweep"
+    assert cli("sweep", spec, "--out", out).code == 0
+    from prior.commands import load_prior_pairs
+
+    train = load_prior_pairs(pipeline["train"], False)
+    val = load_prior_pairs(pipeline["val"], False)
+    settings = load_spec(spec)["trials"]["t002"]  # beta 1.0, lr 1e-4 (the default).
+    config, objective, train_config = prior_configs(settings)
+    alone = tmp_path / "alone"
+    train_prior_run(
+        alone,
+        config,
+        objective,
+        train_config,
+        train,
+        val,
+        epochs=3,
+        checkpoint_every=50,
+        resume=False,
+    )
+    # The prior amplifies rounding: its summed KL makes early gradients ~100x the MSE's, and
+    # Adam turns near-zero ones into +-lr steps. A batched (vmapped) matmul rounds differently
+    # from a single one, so single leaves drift to ~2e-5; the whole tree stays within 1e-5.
+    assert_close_params(params_of(out / "trials" / "t002"), params_of(alone), leaf_rtol=1e-4)
+    assert_same_metrics(read_metrics(out / "trials" / "t002"), read_metrics(alone))
+    assert (out / "trials" / "t002" / "checkpoints" / "best.npz").is_file()
+
+
+BAD_SPECS = {
+    "unknown key": (
+        'kind = "clip"\ntrain = "train.npz"\nlearning_rate = 1\n[grid]\nlr = [1e-3]',
+        "unknown key 'learning_rate'",
+    ),
+    "not sweepable": (
+        'kind = "clip"\ntrain = "train.npz"\n[grid]\nrecipe = ["default"]',
+        "recipe is not sweepable",
+    ),
+    "empty grid": ('kind = "clip"\ntrain = "train.npz"\n', "the grid is empty"),
+    "empty axis": ('kind = "clip"\ntrain = "train.npz"\n[grid]\nlr = []', "non-empty list"),
+    "wrong type": ('kind = "clip"\ntrain = "train.npz"\n[grid]\nseed = [0.5]', "seed must be int"),
+    "grid and zip": (
+        'kind = "clip"\ntrain = "train.npz"\n[grid]\nlr = [1e-3]\n[zip]\nlr = [1e-3]',
+        "in both [grid] and [zip]",
+    ),
+    "zip lengths": (
+        'kind = "clip"\ntrain = "train.npz"\n[zip]\nlr = [1e-3, 2e-3]\nseed = [0]',
+        "different lengths",
+    ),
+    "bad data": ('kind = "clip"\ntrain = "missing.npz"\n[grid]\nlr = [1e-3]', "file not found"),
+    "bad kind": ('kind = "text"\ntrain = "train.npz"\n[grid]\nlr = [1e-3]', "kind must be"),
+    "not toml": ("kind = = clip", "not valid TOML"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_SPECS))
+def test_bad_specs_are_refused_before_anything_is_written(cli, data_dir, tmp_path, case):
+    text, fragment = BAD_SPECS[case]
+    spec = write_spec(data_dir, text, name=f"bad_{case.replace(' ', '_')}.toml")
+    result = cli("sweep", spec, "--out", tmp_path / "out")
+    assert_clean_failure(result, fragment)
+    assert not (tmp_path / "out").exists()
+
+
+def test_resume_with_a_changed_spec_is_refused(cli, clip_sweep, data_dir, tmp_path):
+    changed = write_spec(data_dir, CLIP_SPEC.replace("3e-3", "2e-3"), name="changed.toml")
+    result = cli("sweep", changed, "--out", clip_sweep["out"], "--resume")
+    assert_clean_failure(result, "changed spec")
