@@ -29,7 +29,7 @@ def register(subparsers) -> None:
     sweep.set_defaults(handler=_run_sweep)
 
     bench = subparsers.add_parser("bench", help="benchmarks that print figures")
-    bench.add_argument("target", choices=["clip", "prior", "dataset"])
+    bench.add_argument("target", choices=["clip", "prior", "dataset", "sweep"])
     bench.add_argument(
         "--batch-size",
         type=positive_int,
@@ -67,6 +67,11 @@ def _run_sweep(args) -> int:
 
 
 def _run_bench(args) -> int:
+    if args.target == "sweep":
+        from experiments.bench_sweep import run_bench_sweep
+
+        args.steps = args.steps or 3
+        return run_bench_sweep(args)
     if args.target == "dataset":
         from experiments.bench_dataset import run_bench_dataset
 

@@ -2,7 +2,8 @@
 
 Builds a small dataset from generated videos with random-init encoders (the plumbing of the
 first stage), synthesises train/val/test splits with disjoint episodes, trains the AV-CLIP,
-evaluates it on the held-out split, trains the prior on its embeddings, exports both to
+evaluates it on the held-out split, sweeps six small configs as vmapped groups, trains the
+prior on its embeddings, exports both to
 torch, turns demo audio prompts into STEVE-1 goals, prints tables and writes ``curves.png``.
 """
 
@@ -11,6 +12,7 @@ from pathlib import Path
 
 from experiments.demo_bridge import run_bridge_demo
 from experiments.demo_dataset import run_dataset_demo
+from experiments.demo_sweep import run_sweep_demo
 from experiments.plots import plot_curves
 from jaxclip.clip_run import train_clip_run
 from jaxclip.clip_training import embed_dataset, evaluate_clip
@@ -90,6 +92,7 @@ def run_demo(args) -> int:
             for d in ("a2v", "v2a")
         ],
     )
+    run_sweep_demo(out)
     prior_dir, _ = _train_and_evaluate_prior(out, state, splits, config)
     run_bridge_demo(out, clip_dir, prior_dir)
     records = read_metrics(clip_dir)

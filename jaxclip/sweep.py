@@ -81,18 +81,16 @@ def _stack(trees):
 
 
 def _hyper_arrays(trials: list[Trial]) -> dict:
-    return {
-        key: jnp.asarray([trial.hyper[key] for trial in trials])
-        for key in trials[0].hyper
-    }
+    return {key: jnp.asarray([trial.hyper[key] for trial in trials]) for key in trials[0].hyper}
 
 
 def _place(states, hyper, limits, data, devices):
     if len(devices) <= 1:
         return jax.device_put((states, hyper, limits, data))
     mesh = Mesh(np.array(devices), ("trials",))
-    by_trial, replicated = NamedSharding(mesh, PartitionSpec("trials")), NamedSharding(
-        mesh, PartitionSpec()
+    by_trial, replicated = (
+        NamedSharding(mesh, PartitionSpec("trials")),
+        NamedSharding(mesh, PartitionSpec()),
     )
     return (
         jax.device_put(states, by_trial),
