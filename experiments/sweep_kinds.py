@@ -46,10 +46,12 @@ def clip_configs(settings: dict) -> tuple[ClipConfig, TrainConfig]:
 
 def clip_trial(name, run_dir, settings, train, val) -> Trial:
     config, train_config = clip_configs(settings)
+    record = run_record(config, train_config, train)
     return Trial(
         name=name,
         spec=clip_fit_spec(
             run_dir,
+            record,
             config,
             train_config,
             train,
@@ -57,7 +59,7 @@ def clip_trial(name, run_dir, settings, train, val) -> Trial:
             epochs=settings["epochs"],
             checkpoint_every=settings["checkpoint_every"],
         ),
-        record=run_record(config, train_config, train),
+        record=record,
         init_state=lambda: init_clip_train_state(config, train_config),
         hyper={
             "lr": settings["lr"],
@@ -112,10 +114,12 @@ def prior_configs(settings: dict):
 
 def prior_trial(name, run_dir, settings, train, val) -> Trial:
     config, objective, train_config = prior_configs(settings)
+    record = prior_run_record(config, objective, train_config, train)
     return Trial(
         name=name,
         spec=prior_fit_spec(
             run_dir,
+            record,
             config,
             objective,
             train_config,
@@ -124,7 +128,7 @@ def prior_trial(name, run_dir, settings, train, val) -> Trial:
             epochs=settings["epochs"],
             checkpoint_every=settings["checkpoint_every"],
         ),
-        record=prior_run_record(config, objective, train_config, train),
+        record=record,
         init_state=lambda: init_prior_train_state(config, train_config),
         hyper={
             "lr": settings["lr"],

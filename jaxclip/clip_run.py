@@ -40,6 +40,7 @@ def run_record(config: ClipConfig, train_config: TrainConfig, train_data: dict) 
 
 def clip_fit_spec(
     run_dir,
+    record: dict,
     config,
     train_config,
     train_data,
@@ -49,8 +50,8 @@ def clip_fit_spec(
     checkpoint_every,
     on_epoch_end=None,
 ) -> FitSpec:
-    """What the host loop needs for a CLIP run (a sweep's trials use the same)."""
-    record = run_record(config, train_config, train_data)
+    """What the host loop needs for a CLIP run whose ``run_record`` is ``record`` (a sweep's
+    trials use the same)."""
     batch_size = train_config.batch_size
     num_rows = train_data["audio"].shape[0]
     return FitSpec(
@@ -93,6 +94,7 @@ def train_clip_run(
     record = run_record(config, train_config, train_data)
     spec = clip_fit_spec(
         run_dir,
+        record,
         config,
         train_config,
         train_data,

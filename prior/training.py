@@ -109,6 +109,7 @@ def run_record(config, objective, train_config, train_data) -> dict:
 
 def prior_fit_spec(
     run_dir,
+    record: dict,
     config,
     objective,
     train_config,
@@ -119,8 +120,8 @@ def prior_fit_spec(
     checkpoint_every,
     on_epoch_end=None,
 ) -> FitSpec:
-    """What the host loop needs for a prior run (a sweep's trials use the same)."""
-    record = run_record(config, objective, train_config, train_data)
+    """What the host loop needs for a prior run whose ``run_record`` is ``record`` (a sweep's
+    trials use the same)."""
     batch_size = train_config.batch_size
     fresh_z = train_config.rules().prior_fresh_validation_z
     evaluate = None
@@ -166,6 +167,7 @@ def train_prior_run(
     record = run_record(config, objective, train_config, train_data)
     spec = prior_fit_spec(
         run_dir,
+        record,
         config,
         objective,
         train_config,
