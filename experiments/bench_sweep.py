@@ -10,7 +10,7 @@ import time
 import jax
 import jax.numpy as jnp
 
-from experiments.sweep_kinds import clip_configs, clip_group_body
+from experiments.sweep_kinds import CLIP_TRACED, clip_configs, clip_group_body
 from experiments.sweep_spec import CLIP_SETTINGS
 from jaxclip.clip_training import init_clip_train_state, make_clip_epoch_fn
 from jaxclip.sweep import group_epoch_fn
@@ -54,8 +54,7 @@ def _sequential(trials, data):
 def _vmapped(trials, data):
     states = [init_clip_train_state(*clip_configs(s)) for s in trials]
     stacked = jax.tree.map(lambda *leaves: jnp.stack(leaves), *states)
-    keys = ("lr", "weight_decay", "b1", "b2", "clamp_logit_scale", "lr_multiplier", "leaky_slope")
-    hyper = {k: jnp.asarray([s[k] for s in trials]) for k in keys}
+    hyper = {k: jnp.asarray([s[k] for s in trials]) for k in CLIP_TRACED}
     limits = jnp.full((len(trials),), 10**9, jnp.int32)
     step = jax.jit(group_epoch_fn(clip_group_body(trials[0])), donate_argnums=0)
     holder = {"state": stacked, "epoch": 1}

@@ -17,6 +17,19 @@ from prior.training import (
 )
 from prior.training import run_record as prior_run_record
 
+# The settings a group's one program takes as traced arrays, one value per trial; the others
+# either fix shapes (they form the groups) or only set up a trial's initial state.
+CLIP_TRACED = (
+    "lr",
+    "weight_decay",
+    "b1",
+    "b2",
+    "clamp_logit_scale",
+    "lr_multiplier",
+    "leaky_slope",
+)
+PRIOR_TRACED = ("lr", "weight_decay", "beta")
+
 
 def clip_configs(settings: dict) -> tuple[ClipConfig, TrainConfig]:
     config = small_variant(
@@ -61,15 +74,7 @@ def clip_trial(name, run_dir, settings, train, val) -> Trial:
         ),
         record=record,
         init_state=lambda: init_clip_train_state(config, train_config),
-        hyper={
-            "lr": settings["lr"],
-            "weight_decay": settings["weight_decay"],
-            "b1": settings["b1"],
-            "b2": settings["b2"],
-            "clamp_logit_scale": settings["clamp_logit_scale"],
-            "lr_multiplier": settings["lr_multiplier"],
-            "leaky_slope": settings["leaky_slope"],
-        },
+        hyper={key: settings[key] for key in CLIP_TRACED},
         epochs=settings["epochs"],
     )
 
@@ -130,11 +135,7 @@ def prior_trial(name, run_dir, settings, train, val) -> Trial:
         ),
         record=record,
         init_state=lambda: init_prior_train_state(config, train_config),
-        hyper={
-            "lr": settings["lr"],
-            "weight_decay": settings["weight_decay"],
-            "beta": settings["beta"],
-        },
+        hyper={key: settings[key] for key in PRIOR_TRACED},
         epochs=settings["epochs"],
     )
 
