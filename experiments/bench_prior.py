@@ -1,10 +1,15 @@
 """``steve-audio bench prior``: the JAX prior trainer against the original-style torch loop.
 
-The torch loop is written like the original script: a DataLoader over a TensorDataset with
-``shuffle=True``, run with its default ``num_workers=2`` and with ``num_workers=0``, AdamW,
-and the CVAE of ``policy_bridge.torch_prior``. Contenders alternate epoch by epoch.
+The JAX trainer is timed as a user runs it: ``train-prior``'s run loop (no ``--val``, so
+``best`` follows the training loss) in steady-state epochs, its per-epoch bookkeeping
+included, at ``--precision``. The torch loop is written like the original script: a
+DataLoader over a TensorDataset with ``shuffle=True``, run with ``num_workers=2`` and with
+``num_workers=0``, AdamW, and the CVAE of ``policy_bridge.torch_prior``. Contenders alternate
+round by round.
 """
 
+import dataclasses
+import functools
 import statistics
 import time
 import warnings
@@ -12,15 +17,25 @@ import warnings
 import jax
 import numpy as np
 
-from experiments.timing import timed_jax_epochs
+from experiments.profile import print_epoch_profile
+from experiments.timing import timed_run_epochs
 from prior.config import PriorConfig, PriorObjective, default_prior_train_config
-from prior.training import init_prior_train_state, make_prior_epoch_fn
+from prior.training import init_prior_train_state, make_prior_epoch_fn, train_prior_run
 
 
 def _jax_epoch(data, train_config):
+    """``train-prior``'s own run loop (``train_prior_run``), resumed for a few epochs a round."""
     config, objective = PriorConfig(), PriorObjective()
-    run_epoch = make_prior_epoch_fn(config, objective, train_config)
-    return timed_jax_epochs(run_epoch, init_prior_train_state(config, train_config), data)
+
+    train = functools.partial(
+        train_prior_run,
+        config=config,
+        objective=objective,
+        train_config=train_config,
+        train_data=data,
+        val_data=None,
+    )
+    return timed_run_epochs(train)
 
 
 def _torch_epoch(data, batch_size, num_workers):
@@ -53,7 +68,11 @@ def _torch_epoch(data, batch_size, num_workers):
 def run_bench_prior(args) -> int:
     import torch
 
-    train_config = default_prior_train_config()
+    train_config = dataclasses.replace(
+        default_prior_train_config(),
+        precision=args.precision,
+        matmul_precision=args.matmul_precision,
+    )
     batch_size = train_config.batch_size
     rows = args.steps * batch_size
     rng = np.random.default_rng(0)
@@ -63,11 +82,12 @@ def run_bench_prior(args) -> int:
     }
     print(
         f"prior 512/256/256, batch {batch_size}, {rows} rows ({args.steps} steps) an epoch, "
-        f"{args.rounds} rounds; jax {jax.__version__}, torch {torch.__version__} "
-        f"({torch.get_num_threads()} threads)"
+        f"{args.rounds} rounds, jax --precision {args.precision} --matmul-precision "
+        f"{args.matmul_precision}; jax {jax.__version__}, "
+        f"torch {torch.__version__} ({torch.get_num_threads()} threads)"
     )
     contenders = {
-        "jax (one jitted scan per epoch)": _jax_epoch(jax.device_put(data), train_config),
+        f"jax {args.precision} (train-prior)": _jax_epoch(data, train_config),
         "torch DataLoader num_workers=2": _torch_epoch(data, batch_size, 2),
         "torch DataLoader num_workers=0": _torch_epoch(data, batch_size, 0),
     }
@@ -85,6 +105,18 @@ def run_bench_prior(args) -> int:
     for name, rate in rates.items():
         print(f"{name:34s} {rate:10.0f} samples/s")
     names = list(rates)
-    print(f"jax / num_workers=2: {jax_rate / rates[names[1]]:.2f}x  (target >= 2x)")
-    print(f"jax / num_workers=0: {jax_rate / rates[names[2]]:.2f}x  (target >= 1.2x)")
+    targets = {"float32": ("2x", "1.2x"), "bf16": ("3x", None)}[args.precision]
+    for name, target in zip(names[1:], targets, strict=True):
+        wanted = f"  (target >= {target})" if target else ""
+        workers = name.removeprefix("torch DataLoader ")
+        print(f"jax / {workers}: {jax_rate / rates[name]:.2f}x{wanted}")
+    if args.profile:
+        config, objective = PriorConfig(), PriorObjective()
+        print_epoch_profile(
+            f"jax {args.precision} epoch",
+            make_prior_epoch_fn(config, objective, train_config),
+            init_prior_train_state(config, train_config),
+            jax.device_put(data),
+            args.steps,
+        )
     return 0

@@ -20,7 +20,7 @@ LEARNING_RATES = (3e-4, 1e-3, 2e-3, 3e-3)
 SIZES = {"paper (1024 x 10)": (1024, 10), "small (256 x 4)": (256, 4)}
 
 
-def _settings(lr, hidden, layers, batch_size):
+def _settings(lr, hidden, layers, batch_size, precision):
     base = {name: default for name, (_, default) in CLIP_SETTINGS.items()}
     return {
         **base,
@@ -29,6 +29,7 @@ def _settings(lr, hidden, layers, batch_size):
         "num_layers": layers,
         "batch_size": batch_size,
         "recipe": "default",
+        "precision": precision,
         "checkpoint_every": 10,
     }
 
@@ -78,11 +79,14 @@ def run_bench_sweep(args) -> int:
     data = jax.device_put({"audio": raw["audio"], "video": raw["video"]})
     print(
         f"bench sweep: K = {len(LEARNING_RATES)} configs, batch {batch_size}, {steps} steps an "
-        f"epoch, {args.rounds} rounds, {jax.devices()[0].platform}"
+        f"epoch, {args.rounds} rounds, --precision {args.precision}, "
+        f"{jax.devices()[0].platform}"
     )
     print(f"  {'size':<18} {'sequential trials/h':>20} {'vmapped trials/h':>17} {'ratio':>7}")
     for label, (hidden, layers) in SIZES.items():
-        trials = [_settings(lr, hidden, layers, batch_size) for lr in LEARNING_RATES]
+        trials = [
+            _settings(lr, hidden, layers, batch_size, args.precision) for lr in LEARNING_RATES
+        ]
         contenders = {"sequential": _sequential(trials, data), "vmapped": _vmapped(trials, data)}
         times = {name: [] for name in contenders}
         for _ in range(args.rounds):

@@ -1,6 +1,11 @@
 """Subcommands that compose the packages: demo and bench."""
 
-from jaxclip.arguments import positive_float, positive_int
+from jaxclip.arguments import (
+    add_matmul_precision_argument,
+    add_precision_argument,
+    positive_float,
+    positive_int,
+)
 
 
 def register(subparsers) -> None:
@@ -26,6 +31,7 @@ def register(subparsers) -> None:
         default=None,
         help="train at most K trials of a group at once (memory); default: the whole group",
     )
+    add_precision_argument(sweep, default=None)
     sweep.set_defaults(handler=_run_sweep)
 
     bench = subparsers.add_parser("bench", help="benchmarks that print figures")
@@ -50,6 +56,13 @@ def register(subparsers) -> None:
     )
     bench.add_argument(
         "--size", choices=("small", "full"), default="small", help="dataset only: encoder sizes"
+    )
+    add_precision_argument(bench)
+    add_matmul_precision_argument(bench)
+    bench.add_argument(
+        "--profile",
+        action="store_true",
+        help="clip and prior: also print where one epoch's time goes, by kind of XLA operation",
     )
     bench.set_defaults(handler=_run_bench)
 

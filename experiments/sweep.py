@@ -14,7 +14,7 @@ from pathlib import Path
 
 from experiments.sweep_kinds import KINDS, load_kind_data
 from experiments.sweep_plot import plot_sweep
-from experiments.sweep_spec import group_trials, load_spec
+from experiments.sweep_spec import group_trials, load_spec, with_base_setting
 from jaxclip.data import fingerprint, require_min_rows
 from jaxclip.errors import UserInputError
 from jaxclip.fileio import read_json, write_json_atomic, write_text_atomic
@@ -53,6 +53,8 @@ def prepare_sweep_dir(out: Path, identity: dict, spec_text: str, resume: bool) -
 def run_sweep(args) -> int:
     spec_path = Path(args.spec)
     spec = load_spec(spec_path)
+    if args.precision:
+        spec = with_base_setting(spec, "precision", args.precision)
     kind = spec["kind"]
     train = load_kind_data(kind, _data_path(spec_path, spec["train"]))
     val = load_kind_data(kind, _data_path(spec_path, spec["val"])) if spec["val"] else None

@@ -53,6 +53,7 @@ def clip_configs(settings: dict) -> tuple[ClipConfig, TrainConfig]:
         seed=settings["seed"],
         optim=optim,
         recipe=settings["recipe"],
+        precision=settings["precision"],
     )
     return config, train_config
 
@@ -113,6 +114,7 @@ def prior_configs(settings: dict):
         seed=settings["seed"],
         optim=OptimConfig(learning_rate=settings["lr"], weight_decay=settings["weight_decay"]),
         recipe=settings["recipe"],
+        precision=settings["precision"],
     )
     return config, objective, train_config
 

@@ -51,8 +51,17 @@ PRIOR_SETTINGS = {
 }
 # Settings that are not axes: fixed for the whole sweep.
 BASE_ONLY = {
-    "clip": {"checkpoint_every": (int, 10), "recipe": (str, "default")},
-    "prior": {"epochs": (int, 500), "checkpoint_every": (int, 50), "recipe": (str, "default")},
+    "clip": {
+        "checkpoint_every": (int, 10),
+        "recipe": (str, "default"),
+        "precision": (str, "float32"),
+    },
+    "prior": {
+        "epochs": (int, 500),
+        "checkpoint_every": (int, 50),
+        "recipe": (str, "default"),
+        "precision": (str, "float32"),
+    },
 }
 SWEEPABLE = {"clip": CLIP_SETTINGS, "prior": PRIOR_SETTINGS}
 # Settings that change array shapes or the traced program: trials differing in them train as
@@ -61,7 +70,11 @@ GROUP_KEYS = {
     "clip": ("batch_size", "hidden_dim", "num_layers"),
     "prior": ("batch_size", "hidden_dim", "latent_dim", "kl_reduction"),
 }
-CHOICES = {"kl_reduction": ("sum", "mean"), "recipe": ("default", "original")}
+CHOICES = {
+    "kl_reduction": ("sum", "mean"),
+    "recipe": ("default", "original"),
+    "precision": ("float32", "bf16"),
+}
 POSITIVE = {
     "lr",
     "epochs",
@@ -158,6 +171,15 @@ def load_spec(path) -> dict:
         "base": base,
         "axes": list(axes),
         "trials": trials,
+    }
+
+
+def with_base_setting(spec: dict, name: str, value) -> dict:
+    """The spec with a base-only setting replaced in it and in every trial (a CLI override)."""
+    return {
+        **spec,
+        "base": {**spec["base"], name: value},
+        "trials": {trial: {**s, name: value} for trial, s in spec["trials"].items()},
     }
 
 

@@ -35,6 +35,40 @@ def non_negative_float(text: str) -> float:
     return value
 
 
+def add_precision_argument(parser, default: str | None = "float32") -> None:
+    from jaxclip.layers import PRECISIONS
+
+    parser.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default=default,
+        help="what the training matmuls read: float32 (the recipe, default) or bf16 (bf16 "
+        "operands, float32 accumulation and master weights; reaches AMX on CPU)",
+    )
+
+
+def add_matmul_precision_argument(parser) -> None:
+    from jaxclip.config import MATMUL_PRECISIONS
+
+    parser.add_argument(
+        "--matmul-precision",
+        choices=MATMUL_PRECISIONS,
+        default="highest",
+        help="precision of the training step's float32 matmuls: highest (default, full float32 "
+        "as torch), high or default (TF32-like on GPUs)",
+    )
+
+
+def add_devices_argument(parser) -> None:
+    parser.add_argument(
+        "--devices",
+        type=positive_int,
+        default=None,
+        help="data parallel over this many local devices (default: all); the batch is split "
+        "over them and the math is that of one device",
+    )
+
+
 def add_recipe_argument(parser) -> None:
     from jaxclip.config import RECIPES
 

@@ -34,6 +34,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     args = build_parser().parse_args(argv)
+    import jax
+
+    # Every command's float32 matmuls are full float32, as torch's are, unless a training
+    # run records otherwise (--matmul-precision); JAX's GPU default is TF32-like.
+    jax.config.update("jax_default_matmul_precision", "highest")
     # Library warnings (torch, numpy overflow) are held back: shown after a success, dropped
     # when the command fails, so a failure prints its one error line and nothing else.
     with warnings.catch_warnings(record=True) as caught:

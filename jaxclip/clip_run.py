@@ -21,6 +21,7 @@ from jaxclip.config import (
     train_config_from_dict,
 )
 from jaxclip.data import fingerprint
+from jaxclip.devices import batch_sharding, check_batch_divisible, data_mesh
 from jaxclip.rundir import configs_of, load_finished_run, load_run_checkpoint
 from jaxclip.trainer import FitSpec, run_identity, train_run
 
@@ -85,12 +86,16 @@ def train_clip_run(
     checkpoint_every: int,
     resume: bool,
     on_epoch_end=None,
+    devices: int | None = None,
 ) -> dict:
     """Trains (or resumes) a run in ``run_dir``; returns the final train state.
 
-    All inputs are validated before anything is written, so a bad invocation leaves no
-    half-made run directory behind.
+    ``devices``: data parallel over that many local devices (default: all of them). All
+    inputs are validated before anything is written, so a bad invocation leaves no half-made
+    run directory behind.
     """
+    mesh = data_mesh(devices)
+    check_batch_divisible(train_config.batch_size, mesh)
     record = run_record(config, train_config, train_data)
     spec = clip_fit_spec(
         run_dir,
@@ -117,10 +122,11 @@ def train_clip_run(
         spec,
         record,
         lambda: init_clip_train_state(config, train_config),
-        make_clip_epoch_fn(config, train_config),
+        make_clip_epoch_fn(config, train_config, batch_sharding=batch_sharding(mesh)),
         train_data,
         resume=resume,
         notes=notes,
+        mesh=mesh,
     )
 
 

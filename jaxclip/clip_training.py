@@ -42,12 +42,15 @@ def clip_train_step(
     optimizer,
     optimizer_steps: int = 1,
     mask=None,
+    precision: str = "float32",
 ) -> tuple:
     """AdamW on the symmetric InfoNCE loss; BatchNorm uses batch statistics.
 
     ``optimizer_steps`` > 1 applies the optimizer that many times to the same gradients, as
     the released training script does (``--recipe original``). ``mask`` (B,) marks the real
     rows of a padded partial batch; None (every full batch) leaves the step as it always was.
+    ``precision`` is what the matmuls read (``TrainConfig.precision``); the loss, the logit
+    scale, BatchNorm and the optimizer stay float32 either way.
     ``key`` is unused (the CLIP step is deterministic) but keeps the generic step signature.
     """
     del key
@@ -61,6 +64,7 @@ def clip_train_step(
             config,
             train=True,
             mask=mask,
+            precision=precision,
         )
         loss, metrics = symmetric_infonce_loss(audio, video, params["logit_scale"], mask)
         return loss, (metrics, model_state)
@@ -88,6 +92,7 @@ def bind_clip_step(config: ClipConfig, train_config: TrainConfig):
         config=config,
         optimizer=make_optimizer(train_config.optim),
         optimizer_steps=train_config.rules().clip_steps_per_batch,
+        precision=train_config.precision,
     )
 
 
@@ -95,13 +100,16 @@ def bind_clip_step(config: ClipConfig, train_config: TrainConfig):
 MIN_PARTIAL_CLIP_ROWS = 2
 
 
-def make_clip_epoch_fn(config: ClipConfig, train_config: TrainConfig, *, jitted: bool = True):
+def make_clip_epoch_fn(
+    config: ClipConfig, train_config: TrainConfig, *, jitted: bool = True, batch_sharding=None
+):
     """The epoch; under a recipe that trains the partial batch, a masked step ends it."""
     return recipe_epoch_fn(
         bind_clip_step(config, train_config),
         train_config,
         min_partial_rows=MIN_PARTIAL_CLIP_ROWS,
         jitted=jitted,
+        batch_sharding=batch_sharding,
     )
 
 

@@ -4,6 +4,9 @@ import json
 import sys
 
 from jaxclip.arguments import (
+    add_devices_argument,
+    add_matmul_precision_argument,
+    add_precision_argument,
     add_recipe_argument,
     non_negative_float,
     positive_float,
@@ -39,6 +42,9 @@ def register(subparsers) -> None:
     train.add_argument("--weight-decay", type=non_negative_float, default=0.01)
     train.add_argument("--seed", type=int, default=0)
     add_recipe_argument(train)
+    add_precision_argument(train)
+    add_devices_argument(train)
+    add_matmul_precision_argument(train)
     train.add_argument("--checkpoint-every", type=positive_int, default=10)
     train.add_argument("--resume", action="store_true", help="continue the run in --out")
     train.add_argument("--drop-nonfinite", action="store_true", help="skip rows with NaN/Inf")
@@ -104,7 +110,12 @@ def clip_config_from_args(args) -> tuple[ClipConfig, TrainConfig]:
     )
     optim = OptimConfig(learning_rate=args.lr, weight_decay=args.weight_decay)
     return config, TrainConfig(
-        batch_size=args.batch_size, seed=args.seed, optim=optim, recipe=args.recipe
+        batch_size=args.batch_size,
+        seed=args.seed,
+        optim=optim,
+        recipe=args.recipe,
+        precision=args.precision,
+        matmul_precision=args.matmul_precision,
     )
 
 
@@ -126,6 +137,7 @@ def run_train_clip(args) -> int:
         epochs=args.epochs,
         checkpoint_every=args.checkpoint_every,
         resume=args.resume,
+        devices=args.devices,
     )
     print(f"finished: {args.out}", file=sys.stderr)
     return 0

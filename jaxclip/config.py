@@ -45,6 +45,7 @@ class OptimConfig:
 
 
 RECIPES = ("default", "original")
+MATMUL_PRECISIONS = ("highest", "high", "default")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,6 +77,12 @@ class TrainConfig:
     seed: int = 0  # Seeds init, the per-epoch permutations and any per-step noise.
     optim: OptimConfig = OptimConfig()
     recipe: str = "default"  # A key of RECIPE_RULES: "default" or "original".
+    # What the training step's matmuls read: "float32" (the recipe) or "bf16" (bf16 operands,
+    # float32 accumulation; see jaxclip.layers.PRECISIONS). Evaluation is always float32.
+    precision: str = "float32"
+    # jax's precision of the step's float32 matmuls (MATMUL_PRECISIONS). On GPUs JAX's own
+    # default is TF32-like; torch's, and so the original's, is full float32: "highest".
+    matmul_precision: str = "highest"
 
     def rules(self) -> RecipeRules:
         return RECIPE_RULES[self.recipe]

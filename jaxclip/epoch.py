@@ -34,10 +34,15 @@ def make_epoch_fn(
     *,
     partial_step_fn: MaskedStepFn | None = None,
     min_partial_rows: int = 1,
+    batch_sharding=None,
 ):
     """``epoch_body`` jitted with the state donated: what a single run compiles."""
     body = epoch_body(
-        step_fn, batch_size, partial_step_fn=partial_step_fn, min_partial_rows=min_partial_rows
+        step_fn,
+        batch_size,
+        partial_step_fn=partial_step_fn,
+        min_partial_rows=min_partial_rows,
+        batch_sharding=batch_sharding,
     )
     return jax.jit(body, donate_argnums=0)
 
@@ -48,6 +53,7 @@ def epoch_body(
     *,
     partial_step_fn: MaskedStepFn | None = None,
     min_partial_rows: int = 1,
+    batch_sharding=None,
 ):
     """Builds ``run_epoch(state, data) -> (state, metrics)``, unjitted, so a sweep can vmap it.
 
@@ -57,7 +63,14 @@ def epoch_body(
     The trailing partial batch is dropped, unless ``partial_step_fn`` is given: then it is
     zero-padded to ``batch_size`` and trained last, with a mask of its real rows (when it has
     at least ``min_partial_rows``). ``metrics`` holds each step's metrics stacked: (steps, ...).
+    ``batch_sharding`` (see ``jaxclip.devices``) splits each gathered batch over a mesh.
     """
+
+    def gather(data, indices):
+        batch = jax.tree.map(lambda column: column[indices], data)
+        if batch_sharding is None:
+            return batch
+        return jax.lax.with_sharding_constraint(batch, batch_sharding)
 
     def run_epoch(state: dict, data: dict) -> tuple[dict, dict]:
         num_rows = jax.tree.leaves(data)[0].shape[0]
@@ -67,7 +80,7 @@ def epoch_body(
 
         def body(carry, step_inputs):
             indices, step = step_inputs
-            batch = jax.tree.map(lambda column: column[indices], data)
+            batch = gather(data, indices)
             return step_fn(carry, batch, jax.random.fold_in(step_key, step))
 
         state, metrics = jax.lax.scan(body, state, (batches, jnp.arange(num_batches)))
@@ -76,7 +89,7 @@ def epoch_body(
             # Padding repeats row order[0]; the mask keeps it out of every statistic.
             tail = order[num_batches * batch_size :]
             indices = jnp.concatenate([tail, jnp.full(batch_size - partial_rows, order[0])])
-            batch = jax.tree.map(lambda column: column[indices], data)
+            batch = gather(data, indices)
             mask = jnp.arange(batch_size) < partial_rows
             state, last = partial_step_fn(
                 state, batch, mask, jax.random.fold_in(step_key, num_batches)
@@ -89,9 +102,28 @@ def epoch_body(
     return run_epoch
 
 
-def recipe_epoch_fn(step_fn, train_config, *, min_partial_rows: int = 1, jitted: bool = True):
+def with_matmul_precision(step_fn, precision: str):
+    """``step_fn`` traced under ``jax.default_matmul_precision(precision)``, so every float32
+    matmul of the step carries that precision explicitly, whatever the backend's default."""
+
+    def step(*args, **kwargs):
+        with jax.default_matmul_precision(precision):
+            return step_fn(*args, **kwargs)
+
+    return step
+
+
+def recipe_epoch_fn(
+    step_fn,
+    train_config,
+    *,
+    min_partial_rows: int = 1,
+    jitted: bool = True,
+    batch_sharding=None,
+):
     """The epoch of a run's recipe: its partial batch trained by ``step_fn(..., mask=)`` when
     the recipe keeps it. ``jitted=False`` gives the body, for a sweep to vmap."""
+    step_fn = with_matmul_precision(step_fn, train_config.matmul_precision)
     partial_step = None
     if train_config.rules().train_partial_batch:
 
@@ -104,4 +136,5 @@ def recipe_epoch_fn(step_fn, train_config, *, min_partial_rows: int = 1, jitted:
         train_config.batch_size,
         partial_step_fn=partial_step,
         min_partial_rows=min_partial_rows,
+        batch_sharding=batch_sharding,
     )

@@ -8,6 +8,69 @@ import math
 import jax
 import jax.numpy as jnp
 
+# ``--precision``: what a layer's matmuls read. "float32" is the recipe; "bf16" feeds bf16
+# copies of both operands to the matmul and accumulates in float32, everything else (weights,
+# optimizer state, normalisation statistics, the loss) staying float32.
+PRECISIONS = ("float32", "bf16")
+
+
+def matmul_nt(x: jax.Array, weight: jax.Array, precision: str = "float32") -> jax.Array:
+    """``x @ weight.T`` for x (B, in) and a weight stored (out, in): the product of a layer."""
+    if precision == "float32":
+        return jnp.dot(x, weight.T)
+    if precision == "bf16":
+        return _bf16_matmul_nt(x, weight)
+    raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+
+
+def _contract_last(a: jax.Array, b: jax.Array) -> jax.Array:
+    """(m, k) x (n, k) -> (m, n) in float32: the "NT" form."""
+    dims = (((1,), (1,)), ((), ()))
+    return jax.lax.dot_general(a, b, dims, preferred_element_type=jnp.float32)
+
+
+def _contract_inner(a: jax.Array, b: jax.Array) -> jax.Array:
+    """(m, k) x (k, n) -> (m, n) in float32: the "NN" form."""
+    dims = (((1,), (0,)), ((), ()))
+    return jax.lax.dot_general(a, b, dims, preferred_element_type=jnp.float32)
+
+
+def _row_major_transpose(a: jax.Array) -> jax.Array:
+    """``a.T`` as a copy that XLA keeps.
+
+    XLA's CPU backend reaches AMX only for bf16 products in the NN and NT forms. A plain
+    ``a.T`` feeding a dot is folded into the dot's dimension numbers, which turns the weight
+    gradient back into the "TN" form (contracting the batch axis of both operands) that XLA
+    runs in float32 at a fifth of the speed. A transpose through a 3-D view of the rows is not
+    folded, so the copy is made (a few hundred microseconds) and the dot stays NN.
+    """
+    rows, cols = a.shape
+    tile = math.gcd(rows, 16)
+    return a.reshape(rows // tile, tile, cols).transpose(2, 0, 1).reshape(cols, rows)
+
+
+@jax.custom_vjp
+def _bf16_matmul_nt(x: jax.Array, weight: jax.Array) -> jax.Array:
+    return _contract_last(x.astype(jnp.bfloat16), weight.astype(jnp.bfloat16))
+
+
+def _bf16_matmul_nt_forward(x, weight):
+    x16, weight16 = x.astype(jnp.bfloat16), weight.astype(jnp.bfloat16)
+    # Keeping the bf16 copies as residuals costs half of plain autodiff's float32 x.
+    return _contract_last(x16, weight16), (x16, weight16)
+
+
+def _bf16_matmul_nt_backward(residuals, grad_out):
+    x16, weight16 = residuals
+    grad16 = grad_out.astype(jnp.bfloat16)
+    grad_x = _contract_inner(grad16, weight16)  # (B, out) x (out, in): NN.
+    # grad_out.T @ x, with grad_out.T a real copy: (out, B) x (B, in) is NN too.
+    grad_weight = _contract_inner(_row_major_transpose(grad16), x16)
+    return grad_x, grad_weight
+
+
+_bf16_matmul_nt.defvjp(_bf16_matmul_nt_forward, _bf16_matmul_nt_backward)
+
 
 def init_equalized_linear(key, in_dim: int, out_dim: int, lr_multiplier: float) -> dict:
     """StyleGAN's equalized-learning-rate fully connected layer.
@@ -22,19 +85,26 @@ def init_equalized_linear(key, in_dim: int, out_dim: int, lr_multiplier: float) 
     return {"weights": weights, "bias": jnp.zeros((out_dim,), jnp.float32)}
 
 
-def apply_equalized_linear(params: dict, x: jax.Array, lr_multiplier: float) -> jax.Array:
+def apply_equalized_linear(
+    params: dict, x: jax.Array, lr_multiplier: float, precision: str = "float32"
+) -> jax.Array:
     """(B, in) -> (B, out) with effective weight ``weights * lr_mul / sqrt(in)``."""
     fan_in = params["weights"].shape[1]
     weight_gain = lr_multiplier / math.sqrt(fan_in)
     # Scaling the (B, out) product instead of the (out, in) weight is the same math and keeps
     # the weight read by the matmul untouched, which lets XLA skip a weight-sized temporary.
-    y = jnp.dot(x, params["weights"].T) * weight_gain
+    y = matmul_nt(x, params["weights"], precision) * weight_gain
     return y + params["bias"] * lr_multiplier
 
 
 def leaky_relu(x: jax.Array, negative_slope: float) -> jax.Array:
-    """LeakyReLU without StyleGAN's sqrt(2) gain, as the original's layers apply it."""
-    return jnp.where(x >= 0, x, x * negative_slope)
+    """LeakyReLU without StyleGAN's sqrt(2) gain, as the original's layers apply it.
+
+    Written as one product, so its gradient is one product too: ``where(x >= 0, x, x * s)``
+    reads x in both branches, and autodiff adds their two cotangents in a separate pass over
+    each (B, width) activation. The values are bitwise the same either way.
+    """
+    return x * jnp.where(x >= 0, 1.0, negative_slope).astype(x.dtype)
 
 
 def init_batch_norm(num_features: int) -> tuple[dict, dict]:
@@ -116,9 +186,9 @@ def init_linear(key, in_dim: int, out_dim: int) -> dict:
     }
 
 
-def apply_linear(params: dict, x: jax.Array) -> jax.Array:
+def apply_linear(params: dict, x: jax.Array, precision: str = "float32") -> jax.Array:
     """(B, in) -> (B, out)."""
-    return jnp.dot(x, params["weight"].T) + params["bias"]
+    return matmul_nt(x, params["weight"], precision) + params["bias"]
 
 
 def init_layer_norm(num_features: int) -> dict:

@@ -36,12 +36,14 @@ def apply_mapping(
     *,
     train: bool,
     mask: jax.Array | None = None,
+    precision: str = "float32",
 ) -> tuple[jax.Array, dict]:
     """(B, in_dim) -> (B, out_dim), unnormalised.
 
     Every layer, the last one included, is followed by LeakyReLU: the original passes its
     activation flag into the bias slot, and the published checkpoints were trained that way.
     ``mask`` (B,) limits the training-mode BatchNorm statistics to the rows it marks.
+    ``precision`` is what the layers' matmuls read (``jaxclip.layers.PRECISIONS``).
     """
     h, bn_state = apply_batch_norm(
         params["bn"],
@@ -53,7 +55,8 @@ def apply_mapping(
         mask=mask,
     )
     for layer in params["layers"]:
-        h = leaky_relu(apply_equalized_linear(layer, h, config.lr_multiplier), config.leaky_slope)
+        h = apply_equalized_linear(layer, h, config.lr_multiplier, precision)
+        h = leaky_relu(h, config.leaky_slope)
     return h, {"bn": bn_state}
 
 

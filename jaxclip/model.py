@@ -33,17 +33,18 @@ def apply_clip(
     *,
     train,
     mask: jax.Array | None = None,
+    precision: str = "float32",
 ) -> tuple[jax.Array, jax.Array, dict]:
     """(B, 527), (B, 512) -> audio (B, 512), video (B, 512) unnormalised, and the new state.
 
     ``mask`` (B,) marks the real rows of a padded batch for the BatchNorm statistics.
     """
-    audio_out, audio_state = apply_mapping(
-        params["audio"], state["audio"], audio, config.audio, train=train, mask=mask
-    )
-    video_out, video_state = apply_mapping(
-        params["video"], state["video"], video, config.video, train=train, mask=mask
-    )
+    towers = {}
+    for name, inputs, tower in (("audio", audio, config.audio), ("video", video, config.video)):
+        towers[name] = apply_mapping(
+            params[name], state[name], inputs, tower, train=train, mask=mask, precision=precision
+        )
+    (audio_out, audio_state), (video_out, video_state) = towers["audio"], towers["video"]
     return audio_out, video_out, {"audio": audio_state, "video": video_state}
 
 

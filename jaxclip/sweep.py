@@ -29,7 +29,14 @@ from tqdm import tqdm
 
 from jaxclip.fileio import read_json
 from jaxclip.rundir import RUN_FILE, checkpoint_path
-from jaxclip.trainer import FitSpec, epoch_record, finish_run, open_run, record_epoch
+from jaxclip.trainer import (
+    BestEpoch,
+    FitSpec,
+    epoch_record,
+    finish_run,
+    open_run,
+    record_epoch,
+)
 
 
 @dataclasses.dataclass
@@ -132,7 +139,7 @@ def train_trials(
             for t in todo
         ]
         states = [state for state, _, _ in opened]
-        bests = [best for _, _, best in opened]
+        bests = [BestEpoch(best) for _, _, best in opened]
         scores = [math.inf] * len(todo)  # Each trial's lowest validation (or training) loss.
         done = [int(state["epoch"]) for state in states]
         padding = -len(todo) % len(devices)
@@ -168,6 +175,7 @@ def train_trials(
                     train = {key: float(np.mean(value[lane])) for key, value in host.items()}
                     if not math.isfinite(train["loss"]):
                         trial.diverged = True
+                        bests[lane].write(trial.spec)
                         tqdm.write(
                             f"warning: {trial.name}: training loss is {train['loss']} at epoch "
                             f"{epoch}; the trial stops, its last good checkpoint is kept",
@@ -176,7 +184,7 @@ def train_trials(
                         continue
                     state = jax.tree.map(lambda leaf, i=lane: leaf[i], stacked)
                     record = epoch_record(trial.spec, epoch, train, state, seconds)
-                    bests[lane] = record_epoch(trial.spec, epoch, record, state, bests[lane])
+                    record_epoch(trial.spec, epoch, record, state, bests[lane])
                     scores[lane] = min(scores[lane], record.get("val_loss", record["train_loss"]))
                     done[lane] = epoch
                     if epoch == trial.epochs:

@@ -15,11 +15,13 @@ from collections.abc import Callable
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
 from jaxclip.checkpoint import load_checkpoint, save_checkpoint
 from jaxclip.crash_hook import crash_point
+from jaxclip.devices import replicated
 from jaxclip.errors import TrainingDivergedError, UserInputError
 from jaxclip.rundir import (
     append_metrics,
@@ -171,10 +173,12 @@ def train_run(
     *,
     resume: bool,
     notes: tuple[str, ...] = (),
+    mesh=None,
 ) -> dict:
     """Opens (or resumes) ``spec.run_dir``, trains it to ``spec.epochs`` and marks it finished,
     under the run's lock; returns the final state. ``notes`` are warnings shown once the run
-    is open (not before a refusal, so a refused command prints only its error)."""
+    is open (not before a refusal, so a refused command prints only its error). With a
+    ``mesh`` (``jaxclip.devices``), the state and the data are replicated over its devices."""
     with open_run(spec.run_dir, record, init_state, resume=resume, epochs=spec.epochs) as (
         state,
         records,
@@ -182,7 +186,10 @@ def train_run(
     ):
         for note in notes:
             print(f"warning: {note}", file=sys.stderr)
-        device_train = jax.device_put({"audio": train_data["audio"], "video": train_data["video"]})
+        arrays = {"audio": train_data["audio"], "video": train_data["video"]}
+        placement = replicated(mesh) if mesh is not None else None
+        device_train = jax.device_put(arrays, placement)
+        state = jax.device_put(state, placement)
         state = fit(spec, run_epoch, state, device_train, records, best)
         finish_run(spec.run_dir, record, spec.epochs)
     return state
@@ -209,25 +216,52 @@ def check_finite_loss(train: dict, epoch: int, last_path, saved_epoch: int) -> N
         )
 
 
-def record_epoch(spec: FitSpec, epoch: int, record: dict, state: dict, best: dict) -> dict:
+@dataclasses.dataclass
+class BestEpoch:
+    """The best epoch so far: what ``last`` records of it (``meta``: value, epoch, metric),
+    and its state until a checkpoint writes it.
+
+    ``best.npz`` is written with ``last``, not at every improvement: early in a run almost
+    every epoch improves, and a file per epoch is most of a short epoch's bookkeeping. A crash
+    loses nothing resume needs, since a resumed run retrains and re-finds the epochs after
+    ``last``. The held state is a device copy, because the next epoch donates the live one.
+    """
+
+    meta: dict = dataclasses.field(default_factory=dict)
+    pending: dict | None = None
+
+    def offer(self, spec: FitSpec, epoch: int, record: dict, state: dict) -> None:
+        if spec.select_best and record[spec.select_best] < self.meta.get("value", math.inf):
+            self.meta = {
+                "value": record[spec.select_best],
+                "epoch": epoch,
+                "metric": spec.select_best,
+            }
+            self.pending = jax.tree.map(jnp.copy, state)
+
+    def write(self, spec: FitSpec) -> None:
+        """Writes a held best state to ``best.npz`` (nothing when there is none)."""
+        if self.pending is not None:
+            meta = {**spec.identity, "epoch": self.meta["epoch"]}
+            save_checkpoint(checkpoint_path(spec.run_dir, "best"), self.pending, meta)
+            self.pending = None
+
+
+def record_epoch(spec: FitSpec, epoch: int, record: dict, state: dict, best: BestEpoch) -> None:
     """Writes one finished epoch: its metrics line, then ``best`` and ``last`` when due.
 
     The line goes in before the checkpoint that covers it; a resume truncates the file to the
-    checkpoint's epoch, so a crash anywhere leaves the two agreeing. Returns the new ``best``.
+    checkpoint's epoch, so a crash anywhere leaves the two agreeing. ``best`` goes in before
+    the ``last`` that names it.
     """
     append_metrics(spec.run_dir, record)
     crash_point("metrics-appended", epoch)
-    if spec.select_best and record[spec.select_best] < best.get("value", math.inf):
-        best = {"value": record[spec.select_best], "epoch": epoch, "metric": spec.select_best}
-        save_checkpoint(
-            checkpoint_path(spec.run_dir, "best"), state, {**spec.identity, "epoch": epoch}
-        )
+    best.offer(spec, epoch, record, state)
     if is_checkpoint_epoch(spec, epoch):
-        save_checkpoint(
-            checkpoint_path(spec.run_dir), state, {**spec.identity, "epoch": epoch, "best": best}
-        )
+        best.write(spec)
+        meta = {**spec.identity, "epoch": epoch, "best": best.meta}
+        save_checkpoint(checkpoint_path(spec.run_dir), state, meta)
         crash_point("checkpoint-renamed", epoch)
-    return best
 
 
 def is_checkpoint_epoch(spec: FitSpec, epoch: int) -> bool:
@@ -239,8 +273,10 @@ def fit(spec: FitSpec, run_epoch, state: dict, data: dict, records: list[dict], 
 
     The state is checkpointed as ``last`` every ``checkpoint_every`` epochs and at the end.
     A non-finite training loss raises TrainingDivergedError before anything is written for
-    that epoch, so the last good checkpoint stays in place.
+    that epoch, so the last good checkpoint stays in place (and the best epoch since it is
+    written to ``best``). ``best`` is the ``best`` meta of the checkpoint resumed from.
     """
+    best = BestEpoch(best)
     start = int(state["epoch"])
     started = time.perf_counter()
     compiled = run_epoch.lower(state, data).compile()
@@ -265,10 +301,12 @@ def fit(spec: FitSpec, run_epoch, state: dict, data: dict, records: list[dict], 
                 state, metrics = compiled(state, data)
             train = epoch_means(metrics)  # Reading the means back waits for the epoch.
             seconds = time.perf_counter() - started
+            if not math.isfinite(train["loss"]):
+                best.write(spec)
             check_finite_loss(train, epoch, checkpoint_path(spec.run_dir), saved_epoch)
             record = epoch_record(spec, epoch, train, state, seconds)
             records.append(record)
-            best = record_epoch(spec, epoch, record, state, best)
+            record_epoch(spec, epoch, record, state, best)
             if is_checkpoint_epoch(spec, epoch):
                 saved_epoch = epoch
             bar.update(1)

@@ -6,6 +6,9 @@ import sys
 import numpy as np
 
 from jaxclip.arguments import (
+    add_devices_argument,
+    add_matmul_precision_argument,
+    add_precision_argument,
     add_recipe_argument,
     non_negative_float,
     positive_float,
@@ -59,6 +62,9 @@ def register(subparsers) -> None:
     train.add_argument("--hidden-dim", type=positive_int, default=256)
     train.add_argument("--seed", type=int, default=0)
     add_recipe_argument(train)
+    add_precision_argument(train)
+    add_devices_argument(train)
+    add_matmul_precision_argument(train)
     train.add_argument("--checkpoint-every", type=positive_int, default=50)
     train.add_argument("--resume", action="store_true")
     train.add_argument("--drop-nonfinite", action="store_true")
@@ -124,6 +130,8 @@ def run_train_prior(args) -> int:
         seed=args.seed,
         optim=OptimConfig(learning_rate=args.lr, weight_decay=args.weight_decay),
         recipe=args.recipe,
+        precision=args.precision,
+        matmul_precision=args.matmul_precision,
     )
     train = load_prior_pairs(args.train, args.drop_nonfinite)
     require_min_rows(train, args.batch_size, args.train)
@@ -138,6 +146,7 @@ def run_train_prior(args) -> int:
         epochs=args.epochs,
         checkpoint_every=args.checkpoint_every,
         resume=args.resume,
+        devices=args.devices,
     )
     print(f"finished: {args.out} (best epoch in checkpoints/best.npz)", file=sys.stderr)
     return 0

@@ -23,15 +23,24 @@ def gaussian_kl(mu, logvar, reduction: str = "sum", mask=None):
     return total if reduction == "sum" else total / jnp.sum(mask)
 
 
-def cvae_loss(params, batch: dict, key, config: PriorConfig, objective: PriorObjective, mask=None):
+def cvae_loss(
+    params,
+    batch: dict,
+    key,
+    config: PriorConfig,
+    objective: PriorObjective,
+    mask=None,
+    precision: str = "float32",
+):
     """Reparameterised ``beta * KL + mean MSE`` on ``batch = {audio: cond, video: target}``.
 
     ``mask`` (B,) marks the real rows of a zero-padded partial batch: the loss then equals the
-    unmasked one on those rows alone.
+    unmasked one on those rows alone. ``precision`` is what the matmuls read; the loss itself
+    is float32 either way.
     """
-    mu, logvar = encode(params, batch["video"], batch["audio"], config)
+    mu, logvar = encode(params, batch["video"], batch["audio"], config, precision)
     z = mu + jnp.exp(0.5 * logvar) * jax.random.normal(key, mu.shape, mu.dtype)
-    reconstruction = decode(params, z, batch["audio"], config)
+    reconstruction = decode(params, z, batch["audio"], config, precision)
     squared_error = jnp.square(reconstruction - batch["video"])
     if mask is None:
         mse = jnp.mean(squared_error)

@@ -28,11 +28,13 @@ def init_mlp(key, in_dim: int, hidden_dim: int, out_dim: int) -> dict:
     }
 
 
-def apply_mlp(params: dict, x: jax.Array, eps: float) -> jax.Array:
-    """(B, in) -> (B, out)."""
-    h = jax.nn.relu(apply_layer_norm(params["input_norm"], apply_linear(params["input"], x), eps))
-    h = jax.nn.relu(apply_layer_norm(params["hidden_norm"], apply_linear(params["hidden"], h), eps))
-    return apply_linear(params["output"], h)
+def apply_mlp(params: dict, x: jax.Array, eps: float, precision: str = "float32") -> jax.Array:
+    """(B, in) -> (B, out); ``precision`` is what the matmuls read (jaxclip.layers)."""
+    h = apply_linear(params["input"], x, precision)
+    h = jax.nn.relu(apply_layer_norm(params["input_norm"], h, eps))
+    h = apply_linear(params["hidden"], h, precision)
+    h = jax.nn.relu(apply_layer_norm(params["hidden_norm"], h, eps))
+    return apply_linear(params["output"], h, precision)
 
 
 def init_cvae(key, config: PriorConfig) -> dict:
@@ -54,18 +56,24 @@ def init_cvae(key, config: PriorConfig) -> dict:
     }
 
 
-def encode(params: dict, visual, condition, config: PriorConfig):
+def encode(params: dict, visual, condition, config: PriorConfig, precision: str = "float32"):
     """[visual (B, 512) ‖ condition (B, 512)] -> mu (B, latent), logvar (B, latent)."""
     stats = apply_mlp(
-        params["encoder"], jnp.concatenate([visual, condition], axis=-1), config.layer_norm_eps
+        params["encoder"],
+        jnp.concatenate([visual, condition], axis=-1),
+        config.layer_norm_eps,
+        precision,
     )
     return jnp.split(stats, 2, axis=-1)
 
 
-def decode(params: dict, z, condition, config: PriorConfig):
+def decode(params: dict, z, condition, config: PriorConfig, precision: str = "float32"):
     """[z (B, latent) ‖ condition (B, 512)] -> predicted visual embedding (B, 512)."""
     return apply_mlp(
-        params["decoder"], jnp.concatenate([z, condition], axis=-1), config.layer_norm_eps
+        params["decoder"],
+        jnp.concatenate([z, condition], axis=-1),
+        config.layer_norm_eps,
+        precision,
     )
 
 

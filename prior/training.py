@@ -12,6 +12,7 @@ from jaxclip.chunked import mean_over_batches
 from jaxclip.clip_training import make_optimizer, samples_per_epoch
 from jaxclip.config import TrainConfig, config_to_dict, train_config_from_dict
 from jaxclip.data import fingerprint
+from jaxclip.devices import batch_sharding, check_batch_divisible, data_mesh
 from jaxclip.epoch import recipe_epoch_fn
 from jaxclip.optim import apply_updates
 from jaxclip.rundir import configs_of, load_finished_run, load_run_checkpoint
@@ -35,20 +36,26 @@ def init_prior_train_state(config: PriorConfig, train_config: TrainConfig) -> di
     }
 
 
-def prior_train_step(state, batch, key, *, config, objective, optimizer, mask=None):
+def prior_train_step(
+    state, batch, key, *, config, objective, optimizer, mask=None, precision="float32"
+):
     """One AdamW step on ``beta * KL + MSE`` with a reparameterised z drawn from ``key``.
 
-    ``mask`` (B,) marks the real rows of a padded partial batch (``--recipe original``).
+    ``mask`` (B,) marks the real rows of a padded partial batch (``--recipe original``);
+    ``precision`` is what the matmuls read (``TrainConfig.precision``).
     """
     grads, metrics = jax.grad(
-        lambda params: cvae_loss(params, batch, key, config, objective, mask), has_aux=True
+        lambda params: cvae_loss(params, batch, key, config, objective, mask, precision),
+        has_aux=True,
     )(state["params"])
     updates, opt_state = optimizer.update(grads, state["opt_state"], state["params"])
     params = apply_updates(state["params"], updates)
     return {**state, "params": params, "opt_state": opt_state}, metrics
 
 
-def make_prior_epoch_fn(config, objective, train_config: TrainConfig, *, jitted: bool = True):
+def make_prior_epoch_fn(
+    config, objective, train_config: TrainConfig, *, jitted: bool = True, batch_sharding=None
+):
     """The epoch; under ``--recipe original`` a masked step trains the partial batch, as the
     original's DataLoader (drop_last=False) does."""
     step = functools.partial(
@@ -56,8 +63,9 @@ def make_prior_epoch_fn(config, objective, train_config: TrainConfig, *, jitted:
         config=config,
         objective=objective,
         optimizer=make_optimizer(train_config.optim),
+        precision=train_config.precision,
     )
-    return recipe_epoch_fn(step, train_config, jitted=jitted)
+    return recipe_epoch_fn(step, train_config, jitted=jitted, batch_sharding=batch_sharding)
 
 
 @functools.partial(jax.jit, static_argnames=("config", "objective"))
@@ -161,9 +169,13 @@ def train_prior_run(
     checkpoint_every: int,
     resume: bool,
     on_epoch_end=None,
+    devices: int | None = None,
 ) -> dict:
     """Trains (or resumes) a prior run. With validation data, ``best`` keeps the epoch of the
-    lowest validation loss; without it, ``best`` is the lowest training loss."""
+    lowest validation loss; without it, ``best`` is the lowest training loss. ``devices``:
+    data parallel over that many local devices (default: all of them)."""
+    mesh = data_mesh(devices)
+    check_batch_divisible(train_config.batch_size, mesh)
     record = run_record(config, objective, train_config, train_data)
     spec = prior_fit_spec(
         run_dir,
@@ -181,9 +193,10 @@ def train_prior_run(
         spec,
         record,
         lambda: init_prior_train_state(config, train_config),
-        make_prior_epoch_fn(config, objective, train_config),
+        make_prior_epoch_fn(config, objective, train_config, batch_sharding=batch_sharding(mesh)),
         train_data,
         resume=resume,
+        mesh=mesh,
     )
 
 

@@ -137,8 +137,8 @@ TRAIN = TrainConfig(batch_size=32, optim=OptimConfig(learning_rate=3e-3))
 
 def test_best_checkpoint_is_the_epoch_of_lowest_validation_loss(tmp_path):
     train, val = small_prior_data(1), small_prior_data(2)
-    # A high learning rate makes the validation loss go up and down, so "best" != "last".
-    noisy = dataclasses.replace(TRAIN, optim=OptimConfig(learning_rate=0.05))
+    # At this learning rate the validation loss goes up and down, so "best" != "last".
+    noisy = dataclasses.replace(TRAIN, optim=OptimConfig(learning_rate=0.2))
     train_prior_run(
         tmp_path,
         CONFIG,
@@ -152,10 +152,52 @@ def test_best_checkpoint_is_the_epoch_of_lowest_validation_loss(tmp_path):
     )
     records = read_metrics(tmp_path)
     best_epoch = min(records, key=lambda r: r["val_loss"])["epoch"]
+    assert best_epoch != 12
     _, meta = read_checkpoint(checkpoint_path(tmp_path, "best"))
     assert meta["epoch"] == best_epoch
     _, last_meta = read_checkpoint(checkpoint_path(tmp_path, "last"))
     assert last_meta["best"]["epoch"] == best_epoch
+
+
+def test_best_is_written_with_last_and_is_the_best_epochs_state(tmp_path):
+    train, val = small_prior_data(1), small_prior_data(2)
+    # At this learning rate the validation loss goes up and down (best at epochs 1, 7, 11).
+    noisy = dataclasses.replace(TRAIN, optim=OptimConfig(learning_rate=0.2))
+    best_file = checkpoint_path(tmp_path / "long", "best")
+    seen = {}  # epoch -> the epoch best.npz holds after it (None: no file yet)
+
+    def look(epoch):
+        seen[epoch] = read_checkpoint(best_file)[1]["epoch"] if best_file.is_file() else None
+
+    def train_run(run_dir, epochs, checkpoint_every, on_epoch_end=None):
+        train_prior_run(
+            run_dir,
+            CONFIG,
+            PriorObjective(),
+            noisy,
+            train,
+            val,
+            epochs=epochs,
+            checkpoint_every=checkpoint_every,
+            resume=False,
+            on_epoch_end=on_epoch_end,
+        )
+
+    train_run(tmp_path / "long", 12, 4, look)
+    losses = {r["epoch"]: r["val_loss"] for r in read_metrics(tmp_path / "long")}
+    best_by = {end: min(range(1, end + 1), key=losses.get) for end in (4, 8, 12)}
+    # The case that matters: a best epoch that is no checkpoint epoch is held until one.
+    assert any(epoch % 4 for epoch in best_by.values()), best_by
+    # Between checkpoints the file is untouched; at each checkpoint it is the best so far.
+    expected = {e: (best_by[4 * (e // 4)] if e >= 4 else None) for e in range(1, 13)}
+    assert seen == expected
+    # Its content: the state of that epoch, as a run stopped there has it in ``last``.
+    train_run(tmp_path / "stopped", best_by[12], 100)
+    best_arrays = read_checkpoint(best_file)[0]
+    stopped_arrays = read_checkpoint(checkpoint_path(tmp_path / "stopped", "last"))[0]
+    assert best_arrays.keys() == stopped_arrays.keys()
+    for key in best_arrays:
+        np.testing.assert_array_equal(best_arrays[key], stopped_arrays[key], err_msg=key)
 
 
 def test_prior_resume_is_bitwise_identical(tmp_path):

@@ -282,3 +282,34 @@ def test_resume_with_a_changed_spec_is_refused(cli, clip_sweep, data_dir, tmp_pa
     changed = write_spec(data_dir, CLIP_SPEC.replace("3e-3", "2e-3"), name="changed.toml")
     result = cli("sweep", changed, "--out", clip_sweep["out"], "--resume")
     assert_clean_failure(result, "changed spec")
+
+
+def test_a_bf16_sweep_trains_its_trials_in_bf16(cli, data_dir, tmp_path):
+    from jaxclip.data import load_pairs
+
+    spec = write_spec(tmp_path, CLIP_SPEC.replace('"train.npz"', f'"{data_dir}/train.npz"'))
+    spec.write_text(spec.read_text().replace('"val.npz"', f'"{data_dir}/val.npz"'))
+    out = tmp_path / "sweep"
+    result = cli("sweep", spec, "--out", out, "--precision", "bf16")
+    assert result.code == 0, result.err
+    name, settings = "t000", load_spec(spec)["trials"]["t000"]
+    record = json.loads((out / "trials" / name / "run.json").read_text())
+    assert record["config"]["train"]["precision"] == "bf16"
+    config, train_config = clip_configs({**settings, "precision": "bf16"})
+    alone = tmp_path / "alone"
+    train_clip_run(
+        alone,
+        config,
+        train_config,
+        load_pairs(data_dir / "train.npz", audio_dim=527),
+        load_pairs(data_dir / "val.npz", audio_dim=527),
+        epochs=settings["epochs"],
+        checkpoint_every=1,
+        resume=False,
+    )
+    assert json.loads((alone / "run.json").read_text()) == record
+    # bf16 rounds each matmul's inputs, so a batched product's different float32 summation
+    # order can move a value across a bf16 step: the trial matches its single run loosely.
+    assert_close_params(params_of(out / "trials" / name), params_of(alone), rtol=1e-3)
+    result = cli("sweep", spec, "--out", out, "--resume")  # float32 now: a changed spec.
+    assert_clean_failure(result, "changed spec")

@@ -1,0 +1,51 @@
+"""Data parallelism over a process's devices: a 1-D mesh whose ``data`` axis splits the batch.
+
+Parameters, optimizer state and a device-resident dataset are replicated on every device; each
+step's global batch is gathered by the same global permutation as on one device and then
+sharded over the mesh, so XLA's partitioner (GSPMD) inserts the collectives: the contrastive
+loss sees every audio against every video of the global batch, and BatchNorm's statistics are
+over the global batch. The math does not depend on the device count.
+"""
+
+import jax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from jaxclip.errors import UserInputError
+
+DATA_AXIS = "data"
+
+
+def data_mesh(num_devices: int | None = None) -> Mesh:
+    """The mesh over the first ``num_devices`` local devices (all of them by default)."""
+    devices = jax.local_devices()
+    if num_devices is None:
+        num_devices = len(devices)
+    if num_devices > len(devices):
+        raise UserInputError(
+            f"--devices {num_devices}: only {len(devices)} {devices[0].platform} device"
+            f"{'s are' if len(devices) > 1 else ' is'} present"
+        )
+    return Mesh(devices[:num_devices], (DATA_AXIS,))
+
+
+def replicated(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, PartitionSpec())
+
+
+def batch_sharding(mesh: Mesh) -> NamedSharding | None:
+    """How a step's (B, ...) batch is laid out: split by rows; None on a single device, where
+    the step compiles exactly as it always did."""
+    if mesh.size == 1:
+        return None
+    return NamedSharding(mesh, PartitionSpec(DATA_AXIS))
+
+
+def check_batch_divisible(batch_size: int, mesh: Mesh) -> None:
+    count = mesh.size
+    if batch_size % count:
+        below, above = batch_size - batch_size % count, batch_size - batch_size % count + count
+        options = f"{below} or {above}" if below else f"{above}"
+        raise UserInputError(
+            f"--batch-size {batch_size} is not divisible by the {count} devices; use a multiple "
+            f"of {count}, such as {options} (or fewer --devices)"
+        )

@@ -1,0 +1,162 @@
+"""Data parallel over devices: 4 CPU devices train what one device trains."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jaxclip.checkpoint import META_KEY
+from jaxclip.rundir import checkpoint_path
+from tests.conftest import SMALL_NET, SMALL_PRIOR, assert_clean_failure
+
+ROOT = Path(__file__).resolve().parents[1]
+FOUR_DEVICES = {"XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+# Runs CLI invocations one after another in one process; prints their exit codes as JSON.
+RUNNER = """
+import json, sys
+from jaxclip.cli import main
+codes = []
+for args in json.loads(sys.argv[1]):
+    try:
+        codes.append(main(args))
+    except SystemExit as exit_:
+        codes.append(exit_.code)
+print(json.dumps(codes))
+"""
+
+
+def run_python(code: str, *arguments: str, env_extra=FOUR_DEVICES) -> tuple:
+    """Runs ``code`` in a fresh interpreter (the device count is fixed at JAX's start); returns
+    the JSON its last stdout line prints, and its stderr."""
+    env = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2", **env_extra}
+    result = subprocess.run(
+        [sys.executable, "-c", code, *arguments],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stderr
+    return json.loads(result.stdout.strip().splitlines()[-1]), result.stderr
+
+
+def run_in_process(invocations):
+    return run_python(RUNNER, json.dumps([[str(a) for a in args] for args in invocations]))
+
+
+def params_of(run_dir) -> dict:
+    """Parameters, BatchNorm statistics, the key and the epoch; not the optimizer moments
+    (the second moment of a near-zero gradient amplifies rounding far beyond the params)."""
+    with np.load(checkpoint_path(run_dir)) as checkpoint:
+        return {
+            k: checkpoint[k]
+            for k in checkpoint.files
+            if k != META_KEY and not k.startswith("['opt_state']")
+        }
+
+
+def assert_close(ours: dict, theirs: dict, rtol=1e-5):
+    assert ours.keys() == theirs.keys()
+    for key in ours:
+        if ours[key].dtype.kind != "f":
+            np.testing.assert_array_equal(ours[key], theirs[key], err_msg=key)
+            continue
+        scale = max(float(np.linalg.norm(theirs[key])), 1e-12)
+        error = float(np.linalg.norm(ours[key].astype(np.float64) - theirs[key]))
+        assert error <= rtol * scale, (key, error / scale)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory, synthetic_files):
+    """train-clip and train-prior, each on 1 and 4 of 4 devices, and resumed across counts."""
+    root = tmp_path_factory.mktemp("devices")
+    train = synthetic_files["train"]
+
+    def clip(out, devices, epochs, *extra):
+        return [
+            "train-clip", "--train", train, "--out", root / out, "--epochs", epochs,
+            "--batch-size", "64", *SMALL_NET, "--devices", devices, "--checkpoint-every", "1",
+            *extra,
+        ]  # fmt: skip
+
+    def prior(out, devices, epochs, *extra):
+        return [
+            "train-prior", "--train", root / "pairs.npz", "--out", root / out,
+            "--epochs", epochs, *SMALL_PRIOR, "--devices", devices, *extra,
+        ]  # fmt: skip
+
+    original = ["--recipe", "original", "--batch-size", "96"]  # 512 rows: a 32-row tail.
+    invocations = [
+        clip("clip1", 1, 2),
+        clip("clip4", 4, 2),
+        clip("clip_orig1", 1, 2, *original),
+        clip("clip_orig4", 4, 2, *original),
+        clip("clip_moved", 4, 1),
+        clip("clip_moved", 2, 2, "--resume"),
+        ["prior-data", "--clip", root / "clip1", "--data", train, "--out", root / "pairs.npz"],
+        prior("prior1", 1, 2),
+        prior("prior4", 4, 2),
+        prior("prior_moved", 4, 1),
+        prior("prior_moved", 1, 2, "--resume"),
+    ]
+    codes, stderr = run_in_process(invocations)
+    assert codes == [0] * len(invocations), stderr
+    return root
+
+
+@pytest.mark.parametrize("kind", ["clip", "clip_orig", "prior"])
+def test_four_devices_train_what_one_device_trains(runs, kind):
+    assert_close(params_of(runs / f"{kind}4"), params_of(runs / f"{kind}1"))
+
+
+@pytest.mark.parametrize("kind", ["clip", "prior"])
+def test_resume_works_across_a_change_of_device_count(runs, kind):
+    assert_close(params_of(runs / f"{kind}_moved"), params_of(runs / f"{kind}1"))
+    lines = (runs / f"{kind}_moved" / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(line)["epoch"] for line in lines] == [1, 2]
+
+
+def test_bad_device_counts_are_refused(cli, synthetic_files, tmp_path):
+    base = ["train-clip", "--train", synthetic_files["train"], *SMALL_NET, "--batch-size", "64"]
+    result = cli(*base, "--out", tmp_path / "a", "--devices", "2")
+    assert_clean_failure(result, "--devices 2", "only 1 cpu device is present")
+    assert not (tmp_path / "a").exists()
+    invocation = [*base, "--out", tmp_path / "b", "--devices", "4", "--batch-size", "66"]
+    codes, stderr = run_in_process([invocation])
+    assert codes == [2]
+    errors = [line for line in stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "Traceback" not in stderr, stderr
+    assert "--batch-size 66 is not divisible by the 4 devices" in errors[0]
+    assert "64 or 68" in errors[0]
+    assert not (tmp_path / "b").exists()
+
+
+SHARDED_PROGRAM = """
+import json
+import jax.numpy as jnp
+from jaxclip.clip_run import small_variant
+from jaxclip.clip_training import init_clip_train_state, make_clip_epoch_fn
+from jaxclip.config import ClipConfig, TrainConfig
+from jaxclip.devices import batch_sharding, data_mesh
+mesh = data_mesh(4)
+config = small_variant(ClipConfig(), hidden_dim=32, num_layers=3)
+train_config = TrainConfig(batch_size=64)
+state = init_clip_train_state(config, train_config)
+data = {"audio": jnp.ones((128, 527)), "video": jnp.ones((128, 512))}
+epoch = make_clip_epoch_fn(config, train_config, batch_sharding=batch_sharding(mesh))
+text = epoch.lower(state, data).compile().as_text()
+print(json.dumps({"all_reduce": "all-reduce" in text, "quarter_batch": "f32[16,527]" in text,
+                  "whole_batch": "f32[64,527]" in text}))
+"""
+
+
+def test_the_batch_is_split_over_the_devices():
+    # The oracle above is the math; this checks that the work really is split: XLA's SPMD
+    # program holds a quarter of the batch per device and all-reduces across them.
+    found, _ = run_python(SHARDED_PROGRAM)
+    assert found == {"all_reduce": True, "quarter_batch": True, "whole_batch": False}, found
