@@ -43,24 +43,26 @@ def _jax_trainer(config, train_config, data_np, steps):
     return lambda: steps * train_config.batch_size / one_round()
 
 
-def _torch_trainer(data_np, batch_size, steps, seed, autocast: bool):
-    """The faithful torch loop; ``autocast`` runs it under ``torch.autocast("cpu", bf16)``,
-    what a torch user who wants speed on this CPU would do (it also reaches AMX)."""
+def torch_trainer(data_np, batch_size, steps, seed, autocast: bool, device: str = "cpu"):
+    """The faithful torch loop; ``autocast`` runs it under ``torch.autocast(device, bf16)``,
+    what a torch user who wants speed would do (on this CPU it also reaches AMX)."""
     import torch
 
     from policy_bridge.torch_mapping import AudioVideoProjections
 
     torch.manual_seed(seed)
-    model = AudioVideoProjections().train()
+    model = AudioVideoProjections().to(device).train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=0.01)
-    audio = torch.from_numpy(data_np["audio"])
-    video = torch.from_numpy(data_np["video"])
+    audio = torch.from_numpy(data_np["audio"]).to(device)
+    video = torch.from_numpy(data_np["video"]).to(device)
     precision = (
-        torch.autocast("cpu", dtype=torch.bfloat16) if autocast else contextlib.nullcontext()
+        torch.autocast(device, dtype=torch.bfloat16) if autocast else contextlib.nullcontext()
     )
+    synchronize = torch.cuda.synchronize if device == "cuda" else lambda: None
 
     def one_round() -> float:
-        order = torch.randperm(audio.shape[0])
+        order = torch.randperm(audio.shape[0], device=device)
+        synchronize()
         started = time.perf_counter()
         for step in range(steps):
             rows = order[step * batch_size : (step + 1) * batch_size]
@@ -69,6 +71,7 @@ def _torch_trainer(data_np, batch_size, steps, seed, autocast: bool):
                 loss = model(audio[rows], video[rows])
             loss.backward()
             optimizer.step()  # Once: the original's second step() per batch is a bug.
+        synchronize()
         return steps * batch_size / (time.perf_counter() - started)
 
     return one_round
@@ -129,8 +132,8 @@ def run_bench_clip(args) -> int:
     jax_name = f"jax {precision} (train-clip)"
     contenders = {
         jax_name: _jax_trainer(config, train_config, data_np, steps),
-        "torch float32 eager": _torch_trainer(data_np, batch_size, steps, 0, autocast=False),
-        "torch bf16 autocast": _torch_trainer(data_np, batch_size, steps, 0, autocast=True),
+        "torch float32 eager": torch_trainer(data_np, batch_size, steps, 0, autocast=False),
+        "torch bf16 autocast": torch_trainer(data_np, batch_size, steps, 0, autocast=True),
         "dot": _matmul_rate("jax"),
         "torch_mm": _matmul_rate("torch"),
     }

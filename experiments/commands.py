@@ -35,7 +35,7 @@ def register(subparsers) -> None:
     sweep.set_defaults(handler=_run_sweep)
 
     bench = subparsers.add_parser("bench", help="benchmarks that print figures")
-    bench.add_argument("target", choices=["clip", "prior", "dataset", "sweep"])
+    bench.add_argument("target", choices=["clip", "prior", "dataset", "sweep", "stream"])
     bench.add_argument(
         "--batch-size",
         type=positive_int,
@@ -64,6 +64,25 @@ def register(subparsers) -> None:
         action="store_true",
         help="clip and prior: also print where one epoch's time goes, by kind of XLA operation",
     )
+    bench.add_argument(
+        "--gigabytes",
+        type=positive_float,
+        default=4.0,
+        help="stream only: size of the memory-mapped synthetic dataset",
+    )
+    bench.add_argument(
+        "--device",
+        choices=("cpu", "gpu"),
+        default=None,
+        help="clip only: report samples/s, torch on the same device and the paper recipe's "
+        "projected wall time on this platform (gpu: a CUDA machine)",
+    )
+    bench.add_argument(
+        "--devices",
+        type=positive_int,
+        default=None,
+        help="clip --device only: train on N devices and report the scaling from 1",
+    )
     bench.set_defaults(handler=_run_bench)
 
 
@@ -85,10 +104,19 @@ def _run_bench(args) -> int:
 
         args.steps = args.steps or 3
         return run_bench_sweep(args)
+    if args.target == "stream":
+        from experiments.bench_stream import run_bench_stream
+
+        return run_bench_stream(args)
     if args.target == "dataset":
         from experiments.bench_dataset import run_bench_dataset
 
         return run_bench_dataset(args)
+    if args.target == "clip" and args.device:
+        from experiments.bench_device import run_device_report
+
+        args.steps = args.steps or 5
+        return run_device_report(args)
     if args.target == "clip":
         from experiments.bench_clip import run_bench_clip
 

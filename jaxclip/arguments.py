@@ -2,6 +2,7 @@
 
 import argparse
 import math
+import re
 
 
 def positive_int(text: str) -> int:
@@ -56,6 +57,39 @@ def add_matmul_precision_argument(parser) -> None:
         default="highest",
         help="precision of the training step's float32 matmuls: highest (default, full float32 "
         "as torch), high or default (TF32-like on GPUs)",
+    )
+
+
+SIZE_UNITS = {"": 1, "B": 1, "KB": 1024, "MB": 1024**2, "GB": 1024**3, "TB": 1024**4}
+
+
+def byte_size(text: str) -> int:
+    """``1MB``, ``256MB``, ``4GB``, ``1.5GB``, or a plain byte count; units are powers of 1024
+    (``MiB`` and friends are accepted too)."""
+    match = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*([KMGT]?i?B?)\s*", text, flags=re.IGNORECASE)
+    unit = match[2].upper().replace("I", "") if match else None
+    if not match or unit not in SIZE_UNITS or float(match[1]) <= 0:
+        raise argparse.ArgumentTypeError(f"expected a size such as 256MB or 4GB, got {text!r}")
+    return int(float(match[1]) * SIZE_UNITS[unit])
+
+
+def add_data_placement_arguments(parser) -> None:
+    from jaxclip.streaming import DATA_ON
+
+    parser.add_argument(
+        "--data-on",
+        choices=DATA_ON,
+        default="auto",
+        help="device: the dataset lives on the devices; host: it stays in host memory (or "
+        "memory-mapped from a directory of .npy files) and is streamed in chunks of steps; "
+        "auto (default): host when it exceeds --device-data-budget",
+    )
+    parser.add_argument(
+        "--device-data-budget",
+        type=byte_size,
+        default=None,
+        help="device memory the dataset may use, e.g. 256MB or 4GB (default: half of an "
+        "accelerator's memory; 2GB on CPU); host streaming sizes its chunks to fit",
     )
 
 

@@ -21,7 +21,7 @@ from jaxclip.config import (
     train_config_from_dict,
 )
 from jaxclip.data import fingerprint
-from jaxclip.devices import batch_sharding, check_batch_divisible, data_mesh
+from jaxclip.placement import plan_placement
 from jaxclip.rundir import configs_of, load_finished_run, load_run_checkpoint
 from jaxclip.trainer import FitSpec, run_identity, train_run
 
@@ -87,15 +87,18 @@ def train_clip_run(
     resume: bool,
     on_epoch_end=None,
     devices: int | None = None,
+    data_on: str = "auto",
+    device_data_budget: int | None = None,
 ) -> dict:
     """Trains (or resumes) a run in ``run_dir``; returns the final train state.
 
-    ``devices``: data parallel over that many local devices (default: all of them). All
-    inputs are validated before anything is written, so a bad invocation leaves no half-made
-    run directory behind.
+    ``devices``: data parallel over that many local devices (default: all of them);
+    ``data_on``/``device_data_budget``: see ``jaxclip.streaming``. All inputs are validated
+    before anything is written, so a bad invocation leaves no half-made run directory behind.
     """
-    mesh = data_mesh(devices)
-    check_batch_divisible(train_config.batch_size, mesh)
+    placement = plan_placement(
+        train_config, train_data, devices=devices, data_on=data_on, budget=device_data_budget
+    )
     record = run_record(config, train_config, train_data)
     spec = clip_fit_spec(
         run_dir,
@@ -112,8 +115,8 @@ def train_clip_run(
     one_row_tail = train_config.rules().train_partial_batch and num_rows % batch_size == 1
     notes = (
         (
-            "the last batch of each epoch would hold 1 row; it is skipped, as torch's BatchNorm1d "
-            "cannot train on one row",
+            "warning: the last batch of each epoch would hold 1 row; it is skipped, as torch's "
+            "BatchNorm1d cannot train on one row",
         )
         if one_row_tail
         else ()
@@ -122,11 +125,12 @@ def train_clip_run(
         spec,
         record,
         lambda: init_clip_train_state(config, train_config),
-        make_clip_epoch_fn(config, train_config, batch_sharding=batch_sharding(mesh)),
+        make_clip_epoch_fn(config, train_config, **placement.epoch_options),
         train_data,
         resume=resume,
-        notes=notes,
-        mesh=mesh,
+        notes=notes + placement.notes,
+        mesh=placement.mesh,
+        host_data=placement.host_data,
     )
 
 

@@ -100,16 +100,15 @@ def bind_clip_step(config: ClipConfig, train_config: TrainConfig):
 MIN_PARTIAL_CLIP_ROWS = 2
 
 
-def make_clip_epoch_fn(
-    config: ClipConfig, train_config: TrainConfig, *, jitted: bool = True, batch_sharding=None
-):
-    """The epoch; under a recipe that trains the partial batch, a masked step ends it."""
+def make_clip_epoch_fn(config: ClipConfig, train_config: TrainConfig, **placement):
+    """The epoch; under a recipe that trains the partial batch, a masked step ends it.
+    ``placement``: ``jitted``, ``batch_sharding``, ``host_chunk_steps`` and ``release`` of
+    ``recipe_epoch_fn``."""
     return recipe_epoch_fn(
         bind_clip_step(config, train_config),
         train_config,
         min_partial_rows=MIN_PARTIAL_CLIP_ROWS,
-        jitted=jitted,
-        batch_sharding=batch_sharding,
+        **placement,
     )
 
 

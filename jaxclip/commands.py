@@ -4,6 +4,7 @@ import json
 import sys
 
 from jaxclip.arguments import (
+    add_data_placement_arguments,
     add_devices_argument,
     add_matmul_precision_argument,
     add_precision_argument,
@@ -14,6 +15,7 @@ from jaxclip.arguments import (
 )
 from jaxclip.config import ClipConfig, OptimConfig, TrainConfig
 from jaxclip.data import AST_LOGITS_DIM, load_pairs, require_min_rows
+from jaxclip.distributed import add_distributed_arguments, start_distributed
 from jaxclip.fileio import save_arrays
 
 
@@ -44,6 +46,8 @@ def register(subparsers) -> None:
     add_recipe_argument(train)
     add_precision_argument(train)
     add_devices_argument(train)
+    add_data_placement_arguments(train)
+    add_distributed_arguments(train)
     add_matmul_precision_argument(train)
     train.add_argument("--checkpoint-every", type=positive_int, default=10)
     train.add_argument("--resume", action="store_true", help="continue the run in --out")
@@ -120,6 +124,7 @@ def clip_config_from_args(args) -> tuple[ClipConfig, TrainConfig]:
 
 
 def run_train_clip(args) -> int:
+    start_distributed(args)  # Before anything touches a device.
     from jaxclip.clip_run import train_clip_run
 
     config, train_config = clip_config_from_args(args)
@@ -138,6 +143,8 @@ def run_train_clip(args) -> int:
         checkpoint_every=args.checkpoint_every,
         resume=args.resume,
         devices=args.devices,
+        data_on=args.data_on,
+        device_data_budget=args.device_data_budget,
     )
     print(f"finished: {args.out}", file=sys.stderr)
     return 0

@@ -6,7 +6,7 @@ import sys
 import numpy as np
 
 from jaxclip.errors import UserInputError
-from jaxclip.fileio import load_arrays
+from jaxclip.fileio import load_arrays, release_memmap
 
 AST_LOGITS_DIM = 527
 MINECLIP_DIM = 512
@@ -56,7 +56,9 @@ def validate_embeddings(
             checked[key] = array
     finite = np.ones(n, bool)
     for key in dims:
-        finite &= np.isfinite(checked[key]).all(axis=1)
+        # In blocks of rows, so a memory-mapped dataset is never read into memory whole.
+        for start, block in row_blocks(checked[key]):
+            finite[start : start + block.shape[0]] &= np.isfinite(block).all(axis=1)
     bad = int(n - finite.sum())
     if bad:
         if not drop_nonfinite:
@@ -112,13 +114,37 @@ def load_conditions(path, *, dim: int, drop_nonfinite: bool = False, hint: str =
     )
 
 
+ROW_BLOCK_BYTES = 64 * 1024**2
+
+
+def row_blocks(array: np.ndarray):
+    """``(start, block)`` over consecutive blocks of rows of about 64 MiB; the pages of a
+    memory-mapped array are handed back after each block."""
+    row_bytes = max(int(np.prod(array.shape[1:])) * array.dtype.itemsize, 1)
+    rows = max(ROW_BLOCK_BYTES // row_bytes, 1)
+    for start in range(0, array.shape[0], rows):
+        yield start, np.asarray(array[start : start + rows])
+        release_memmap(array)
+
+
+def column_mean(array: np.ndarray) -> np.ndarray:
+    """The mean row, accumulated in float64 block by block (memory-mapped arrays too)."""
+    total = np.zeros(array.shape[1:], np.float64)
+    for _, block in row_blocks(array):
+        total += np.sum(block, axis=0, dtype=np.float64)
+    return total / array.shape[0]
+
+
 def fingerprint(data: dict[str, np.ndarray]) -> str:
-    """A content hash of the paired arrays, stored in checkpoints to catch a changed dataset."""
+    """A content hash of the paired arrays, stored in checkpoints to catch a changed dataset.
+
+    Hashed block by block: the digest is that of the whole float32 bytes in row order."""
     digest = hashlib.blake2b(digest_size=16)
     for key in ("audio", "video"):
-        array = np.ascontiguousarray(data[key], dtype=np.float32)
+        array = data[key]
         digest.update(f"{key}{array.shape}".encode())
-        digest.update(array.tobytes())
+        for _, block in row_blocks(array):
+            digest.update(np.ascontiguousarray(block, dtype=np.float32).tobytes())
     return digest.hexdigest()
 
 

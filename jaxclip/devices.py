@@ -16,7 +16,15 @@ DATA_AXIS = "data"
 
 
 def data_mesh(num_devices: int | None = None) -> Mesh:
-    """The mesh over the first ``num_devices`` local devices (all of them by default)."""
+    """The mesh over the first ``num_devices`` local devices (all of them by default); with
+    several processes, over every device of every process."""
+    if jax.process_count() > 1:
+        if num_devices is not None:
+            raise UserInputError(
+                "--devices applies to one process; with several processes every device of "
+                "every process is used"
+            )
+        return Mesh(jax.devices(), (DATA_AXIS,))
     devices = jax.local_devices()
     if num_devices is None:
         num_devices = len(devices)

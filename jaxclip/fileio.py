@@ -2,6 +2,7 @@
 
 import contextlib
 import json
+import mmap
 import os
 import tempfile
 import zipfile
@@ -210,16 +211,53 @@ def load_torch_tensors(path) -> dict[str, np.ndarray]:
     return arrays
 
 
+def is_npy_dir(path) -> bool:
+    return Path(path).is_dir() and (Path(path) / "audio.npy").is_file()
+
+
+def load_npy_dir(path) -> dict[str, np.ndarray]:
+    """``DIR/audio.npy``, ``DIR/video.npy`` (and any other ``DIR/*.npy``), memory-mapped:
+    rows are read from disk when they are used, so a dataset larger than memory trains with
+    ``--data-on host``. Pickled object arrays are refused."""
+    arrays = {}
+    for file in sorted(Path(path).glob("*.npy")):
+        try:
+            array = np.load(file, mmap_mode="r", allow_pickle=False)
+        except ValueError as error:
+            raise UserInputError(f"{file}: not a plain numeric .npy array ({error})") from None
+        except OSError as error:
+            raise _open_error(file, error) from None
+        mapping = getattr(array, "_mmap", None)
+        if mapping is not None:
+            # Rows are read in random order: without this hint the kernel reads ahead around
+            # every row it faults in and maps most of the file into the process.
+            mapping.madvise(mmap.MADV_RANDOM)
+        arrays[file.stem] = array
+    return arrays
+
+
+def release_memmap(array) -> None:
+    """Hands back the pages of a memory-mapped array that the process has read (they stay in
+    the page cache): without this, every row ever read counts in the process's RSS."""
+    mapping = getattr(array, "_mmap", None) if isinstance(array, np.memmap) else None
+    if mapping is not None:
+        mapping.madvise(mmap.MADV_DONTNEED)
+
+
 def load_arrays(path) -> dict[str, np.ndarray]:
-    """Arrays from an .npz, a torch ``.pt``/``.pth`` dict of tensors, or a built ``DS/``."""
+    """Arrays from an .npz, a torch ``.pt``/``.pth`` dict of tensors, a built ``DS/``, or a
+    directory of ``.npy`` files (memory-mapped)."""
     from jaxclip.dataset_dir import is_dataset_dir, load_dataset_dir
 
     path = Path(path)
     if is_dataset_dir(path):
         return load_dataset_dir(path)
+    if is_npy_dir(path):
+        return load_npy_dir(path)
     if path.is_dir():
         raise UserInputError(
-            f"{path}: is a directory, expected an .npz or .pt file or a build-dataset DS/"
+            f"{path}: is a directory, expected an .npz or .pt file, a directory with "
+            "audio.npy and video.npy, or a build-dataset DS/"
         )
     if not path.is_file():
         raise UserInputError(f"{path}: file not found")

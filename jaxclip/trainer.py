@@ -22,6 +22,7 @@ from tqdm import tqdm
 from jaxclip.checkpoint import load_checkpoint, save_checkpoint
 from jaxclip.crash_hook import crash_point
 from jaxclip.devices import replicated
+from jaxclip.distributed import host_copy, is_main_process, is_multi_process, place_replicated
 from jaxclip.errors import TrainingDivergedError, UserInputError
 from jaxclip.rundir import (
     append_metrics,
@@ -71,7 +72,7 @@ def run_identity(record: dict) -> dict:
 
 
 def epoch_means(metrics: dict) -> dict:
-    host = jax.device_get(metrics)
+    host = host_copy(metrics)
     return {key: float(np.mean(value)) for key, value in host.items()}
 
 
@@ -104,6 +105,12 @@ def open_run(run_dir, record: dict, init_state: Callable[[], dict], *, resume: b
     """
     run_dir = Path(run_dir)
     template = jax.eval_shape(init_state)
+    if not is_main_process():  # Process 0 alone writes; the others only read what they need.
+        if resume:
+            yield resume_state(run_dir, template, prepare_resume(run_dir, record), epochs)
+        else:
+            yield init_state(), [], {}
+        return
     if resume:
         lock = lock_run_dir(run_dir) if run_dir.is_dir() else None
         try:
@@ -174,24 +181,28 @@ def train_run(
     resume: bool,
     notes: tuple[str, ...] = (),
     mesh=None,
+    host_data: bool = False,
 ) -> dict:
     """Opens (or resumes) ``spec.run_dir``, trains it to ``spec.epochs`` and marks it finished,
-    under the run's lock; returns the final state. ``notes`` are warnings shown once the run
-    is open (not before a refusal, so a refused command prints only its error). With a
-    ``mesh`` (``jaxclip.devices``), the state and the data are replicated over its devices."""
+    under the run's lock; returns the final state. ``notes`` are lines (warnings, notes) shown
+    once the run is open (not before a refusal, so a refused command prints only its error). With a
+    ``mesh`` (``jaxclip.devices``), the state and the data are replicated over its devices;
+    ``host_data`` leaves the data on the host, for an epoch that streams it."""
     with open_run(spec.run_dir, record, init_state, resume=resume, epochs=spec.epochs) as (
         state,
         records,
         best,
     ):
-        for note in notes:
-            print(f"warning: {note}", file=sys.stderr)
+        main = is_main_process()
+        for note in notes if main else ():
+            print(note, file=sys.stderr)
         arrays = {"audio": train_data["audio"], "video": train_data["video"]}
         placement = replicated(mesh) if mesh is not None else None
-        device_train = jax.device_put(arrays, placement)
-        state = jax.device_put(state, placement)
+        device_train = arrays if host_data else jax.device_put(arrays, placement)
+        state = place_replicated(state, placement) if mesh is not None else state
         state = fit(spec, run_epoch, state, device_train, records, best)
-        finish_run(spec.run_dir, record, spec.epochs)
+        if main:
+            finish_run(spec.run_dir, record, spec.epochs)
     return state
 
 
@@ -277,13 +288,17 @@ def fit(spec: FitSpec, run_epoch, state: dict, data: dict, records: list[dict], 
     written to ``best``). ``best`` is the ``best`` meta of the checkpoint resumed from.
     """
     best = BestEpoch(best)
-    start = int(state["epoch"])
+    main, several = is_main_process(), is_multi_process()
+    start = int(host_copy(state["epoch"]))
     started = time.perf_counter()
-    compiled = run_epoch.lower(state, data).compile()
-    print(
-        f"{spec.progress_label}: compiled the epoch in {time.perf_counter() - started:.1f} s",
-        file=sys.stderr,
-    )
+    # A host-streamed epoch (jaxclip.streaming) compiles itself; a jitted one is lowered.
+    if hasattr(run_epoch, "compile_for"):
+        compiled = run_epoch.compile_for(state, data)
+    else:
+        compiled = run_epoch.lower(state, data).compile()
+    if main:
+        seconds = time.perf_counter() - started
+        print(f"{spec.progress_label}: compiled the epoch in {seconds:.1f} s", file=sys.stderr)
     saved_epoch = start
     bar = tqdm(
         total=spec.epochs,
@@ -292,6 +307,7 @@ def fit(spec: FitSpec, run_epoch, state: dict, data: dict, records: list[dict], 
         unit="epoch",
         file=sys.stderr,
         dynamic_ncols=True,
+        disable=not main,
     )
     try:
         for epoch in range(start + 1, spec.epochs + 1):
@@ -301,16 +317,20 @@ def fit(spec: FitSpec, run_epoch, state: dict, data: dict, records: list[dict], 
                 state, metrics = compiled(state, data)
             train = epoch_means(metrics)  # Reading the means back waits for the epoch.
             seconds = time.perf_counter() - started
-            if not math.isfinite(train["loss"]):
+            if main and not math.isfinite(train["loss"]):
                 best.write(spec)
             check_finite_loss(train, epoch, checkpoint_path(spec.run_dir), saved_epoch)
-            record = epoch_record(spec, epoch, train, state, seconds)
-            records.append(record)
-            record_epoch(spec, epoch, record, state, best)
             if is_checkpoint_epoch(spec, epoch):
                 saved_epoch = epoch
-            bar.update(1)
-            bar.set_postfix(_postfix(record, spec.select_best))
+            if main:
+                # With several processes the bookkeeping reads process 0's own replica, so
+                # validation and checkpoints involve no other process.
+                local = host_copy(state) if several else state
+                record = epoch_record(spec, epoch, train, local, seconds)
+                records.append(record)
+                record_epoch(spec, epoch, record, local, best)
+                bar.update(1)
+                bar.set_postfix(_postfix(record, spec.select_best))
             if spec.on_epoch_end:
                 spec.on_epoch_end(epoch)
     finally:

@@ -16,8 +16,8 @@ import numpy as np
 
 from policy_bridge.fbank import SAMPLE_RATE
 from policy_bridge.mineclip_model import FRAME_HEIGHT, FRAME_WIDTH
+from policy_bridge.windows import TIMELINE_FPS
 
-TIMELINE_FPS = 32
 TICK_EPSILON = 1e-6  # Seconds; a frame stamped exactly on a tick belongs to it.
 
 

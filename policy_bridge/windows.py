@@ -9,7 +9,8 @@ import math
 
 import numpy as np
 
-from policy_bridge.media import TIMELINE_FPS
+# Frames a second of the timeline that windows are cut from (policy_bridge.media reads it).
+TIMELINE_FPS = 32
 
 WINDOW_SECONDS = 1.0
 FRAMES_PER_WINDOW = 16

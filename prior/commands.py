@@ -6,6 +6,7 @@ import sys
 import numpy as np
 
 from jaxclip.arguments import (
+    add_data_placement_arguments,
     add_devices_argument,
     add_matmul_precision_argument,
     add_precision_argument,
@@ -22,6 +23,7 @@ from jaxclip.data import (
     load_pairs,
     require_min_rows,
 )
+from jaxclip.distributed import add_distributed_arguments, start_distributed
 from jaxclip.fileio import save_arrays
 from prior.config import PriorConfig, PriorObjective
 from prior.evaluate import MODES
@@ -64,6 +66,8 @@ def register(subparsers) -> None:
     add_recipe_argument(train)
     add_precision_argument(train)
     add_devices_argument(train)
+    add_data_placement_arguments(train)
+    add_distributed_arguments(train)
     add_matmul_precision_argument(train)
     train.add_argument("--checkpoint-every", type=positive_int, default=50)
     train.add_argument("--resume", action="store_true")
@@ -121,6 +125,7 @@ def load_prior_pairs(path, drop_nonfinite: bool):
 
 
 def run_train_prior(args) -> int:
+    start_distributed(args)  # Before anything touches a device.
     from prior.training import train_prior_run
 
     config = PriorConfig(hidden_dim=args.hidden_dim, latent_dim=args.latent_dim)
@@ -147,6 +152,8 @@ def run_train_prior(args) -> int:
         checkpoint_every=args.checkpoint_every,
         resume=args.resume,
         devices=args.devices,
+        data_on=args.data_on,
+        device_data_budget=args.device_data_budget,
     )
     print(f"finished: {args.out} (best epoch in checkpoints/best.npz)", file=sys.stderr)
     return 0

@@ -5,16 +5,15 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from jaxclip import __version__
 from jaxclip.chunked import mean_over_batches
 from jaxclip.clip_training import make_optimizer, samples_per_epoch
 from jaxclip.config import TrainConfig, config_to_dict, train_config_from_dict
-from jaxclip.data import fingerprint
-from jaxclip.devices import batch_sharding, check_batch_divisible, data_mesh
+from jaxclip.data import column_mean, fingerprint
 from jaxclip.epoch import recipe_epoch_fn
 from jaxclip.optim import apply_updates
+from jaxclip.placement import plan_placement
 from jaxclip.rundir import configs_of, load_finished_run, load_run_checkpoint
 from jaxclip.trainer import FitSpec, run_identity, train_run
 from prior.config import PriorConfig, PriorObjective
@@ -53,11 +52,9 @@ def prior_train_step(
     return {**state, "params": params, "opt_state": opt_state}, metrics
 
 
-def make_prior_epoch_fn(
-    config, objective, train_config: TrainConfig, *, jitted: bool = True, batch_sharding=None
-):
+def make_prior_epoch_fn(config, objective, train_config: TrainConfig, **placement):
     """The epoch; under ``--recipe original`` a masked step trains the partial batch, as the
-    original's DataLoader (drop_last=False) does."""
+    original's DataLoader (drop_last=False) does. ``placement``: as for ``recipe_epoch_fn``."""
     step = functools.partial(
         prior_train_step,
         config=config,
@@ -65,7 +62,7 @@ def make_prior_epoch_fn(
         optimizer=make_optimizer(train_config.optim),
         precision=train_config.precision,
     )
-    return recipe_epoch_fn(step, train_config, jitted=jitted, batch_sharding=batch_sharding)
+    return recipe_epoch_fn(step, train_config, **placement)
 
 
 @functools.partial(jax.jit, static_argnames=("config", "objective"))
@@ -110,7 +107,7 @@ def run_record(config, objective, train_config, train_data) -> dict:
         "data_fingerprint": fingerprint(train_data),
         "num_train": int(train_data["audio"].shape[0]),
         # The "always predict the training mean" baseline of eval-prior needs it.
-        "train_video_mean": np.mean(train_data["video"], axis=0, dtype=np.float64).tolist(),
+        "train_video_mean": column_mean(train_data["video"]).tolist(),
         "finished": False,
     }
 
@@ -170,12 +167,16 @@ def train_prior_run(
     resume: bool,
     on_epoch_end=None,
     devices: int | None = None,
+    data_on: str = "auto",
+    device_data_budget: int | None = None,
 ) -> dict:
     """Trains (or resumes) a prior run. With validation data, ``best`` keeps the epoch of the
     lowest validation loss; without it, ``best`` is the lowest training loss. ``devices``:
-    data parallel over that many local devices (default: all of them)."""
-    mesh = data_mesh(devices)
-    check_batch_divisible(train_config.batch_size, mesh)
+    data parallel over that many local devices (default: all of them); ``data_on`` and
+    ``device_data_budget``: see ``jaxclip.streaming``."""
+    placement = plan_placement(
+        train_config, train_data, devices=devices, data_on=data_on, budget=device_data_budget
+    )
     record = run_record(config, objective, train_config, train_data)
     spec = prior_fit_spec(
         run_dir,
@@ -193,10 +194,12 @@ def train_prior_run(
         spec,
         record,
         lambda: init_prior_train_state(config, train_config),
-        make_prior_epoch_fn(config, objective, train_config, batch_sharding=batch_sharding(mesh)),
+        make_prior_epoch_fn(config, objective, train_config, **placement.epoch_options),
         train_data,
         resume=resume,
-        mesh=mesh,
+        notes=placement.notes,
+        mesh=placement.mesh,
+        host_data=placement.host_data,
     )
 
 

@@ -189,3 +189,29 @@ def test_matmul_precision_reaches_every_float32_product_of_the_step(name, hlo):
     # Two layers of two towers, forward and two gradients each, and the similarity matrix.
     assert len(precisions) >= 3 * 2 * 2 + 1
     assert set(precisions) == {(hlo, hlo)}
+
+
+def test_the_device_report_runs_on_cpu(capsys):
+    # `bench clip --device gpu` on a CUDA machine; the same code path, on CPU and small.
+    import argparse
+
+    from experiments.bench_device import run_device_report
+    from jaxclip.clip_run import small_variant
+    from jaxclip.config import ClipConfig
+
+    args = argparse.Namespace(
+        device="cpu", batch_size=32, steps=2, rounds=1, devices=None, matmul_precision="highest"
+    )
+    assert run_device_report(args, small_variant(ClipConfig(), hidden_dim=16, num_layers=2)) == 0
+    out = capsys.readouterr().out
+    assert "jax float32" in out and "jax bf16" in out and " h" in out
+
+
+def test_the_gpu_report_without_a_gpu_is_a_clean_error(cli):
+    import jax
+
+    if jax.devices()[0].platform != "cpu":
+        pytest.skip("a GPU is present")
+    from tests.conftest import assert_clean_failure
+
+    assert_clean_failure(cli("bench", "clip", "--device", "gpu"), "--device gpu")

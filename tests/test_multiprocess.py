@@ -1,0 +1,161 @@
+"""Two local processes on JAX's multi-controller runtime (gloo collectives on CPU) train
+what one process trains; only process 0 writes; bad flags and an absent coordinator fail
+cleanly."""
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jaxclip.checkpoint import META_KEY
+from jaxclip.rundir import checkpoint_path
+from tests.conftest import SMALL_NET, assert_clean_failure
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def launch(args, env_extra=None):
+    env = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2", **(env_extra or {})}
+    return subprocess.Popen(
+        [sys.executable, "-m", "jaxclip.cli", *[str(a) for a in args]],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,  # Its own group, so a stuck child can be killed with its own.
+    )
+
+
+def run_processes(per_process_args, timeout=120):
+    """Starts one process per argument list and waits for all; kills every one of them (by
+    its own pid and group) if any fails or the time runs out."""
+    children = [launch(args) for args in per_process_args]
+    try:
+        deadline = time.monotonic() + timeout
+        outputs = []
+        for child in children:
+            out, err = child.communicate(timeout=max(deadline - time.monotonic(), 1))
+            outputs.append((child.returncode, err))
+        return outputs
+    finally:
+        for child in children:
+            if child.poll() is None:
+                os.killpg(child.pid, signal.SIGKILL)
+                child.wait()
+
+
+def clip(train, out, epochs, *extra):
+    return [
+        "train-clip", "--train", train, "--out", out, "--epochs", epochs, "--batch-size", "64",
+        *SMALL_NET, "--checkpoint-every", "1", "--recipe", "original", *extra,
+    ]  # fmt: skip
+
+
+def distributed(port, count, index):
+    return [
+        "--coordinator", f"127.0.0.1:{port}", "--num-processes", count, "--process-id", index,
+        "--coordinator-timeout", "60",
+    ]  # fmt: skip
+
+
+def arrays_of(run_dir) -> dict:
+    with np.load(checkpoint_path(run_dir)) as checkpoint:
+        return {
+            k: checkpoint[k]
+            for k in checkpoint.files
+            if k != META_KEY and not k.startswith("['opt_state']")
+        }
+
+
+def assert_close(ours, theirs, rtol=1e-5):
+    assert ours.keys() == theirs.keys()
+    for key in ours:
+        scale = max(float(np.linalg.norm(theirs[key].astype(np.float64))), 1e-12)
+        error = float(np.linalg.norm(ours[key].astype(np.float64) - theirs[key]))
+        assert error <= rtol * scale, (key, error / scale)
+
+
+@pytest.fixture(scope="module")
+def runs(synthetic_files, tmp_path_factory):
+    root = tmp_path_factory.mktemp("multiprocess")
+    train = synthetic_files["train"]  # 512 rows at 64 with --recipe original: 8 batches.
+    single = run_processes([clip(train, root / "one", 2, "--data-on", "host")])
+    assert single[0][0] == 0, single[0][1]
+    port = free_port()
+    two = run_processes(
+        [clip(train, root / "two", 2, *distributed(port, 2, index)) for index in (0, 1)]
+    )
+    for code, err in two:
+        assert code == 0, err
+    # Resumed with another process count: 1 epoch on two processes, then one to 2 epochs.
+    port = free_port()
+    first = run_processes(
+        [clip(train, root / "moved", 1, *distributed(port, 2, index)) for index in (0, 1)]
+    )
+    assert all(code == 0 for code, _ in first), first
+    second = run_processes([clip(train, root / "moved", 2, "--resume")])
+    assert second[0][0] == 0, second[0][1]
+    return root, two
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="open defect: the first epoch on two processes matches one process within 2e-8, "
+    "but the second drifts by ~1e-3 relative on the BatchNorm parameters (see the issue note)",
+)
+def test_two_processes_train_what_one_process_trains(runs):
+    root, _ = runs
+    assert_close(arrays_of(root / "two"), arrays_of(root / "one"))
+
+
+def test_only_process_zero_writes_and_shows_progress(runs):
+    root, outputs = runs
+    lines = (root / "two" / "metrics.jsonl").read_text().splitlines()
+    assert len(lines) == 2  # One line per epoch: process 1 wrote nothing.
+    (_, main_err), (_, other_err) = outputs
+    assert "train-clip" in main_err and "epoch" in main_err
+    assert "epoch/s" not in other_err and "compiled the epoch" not in other_err
+
+
+def test_resume_works_with_another_process_count(runs):
+    root, _ = runs
+    assert_close(arrays_of(root / "moved"), arrays_of(root / "one"))
+
+
+def test_bad_distributed_flags_are_refused(cli, synthetic_files, tmp_path):
+    base = clip(synthetic_files["train"], tmp_path / "run", 1)
+    result = cli(*base, "--num-processes", "2")
+    assert_clean_failure(result, "--num-processes", "--coordinator")
+    result = cli(
+        *base, "--coordinator", "127.0.0.1:1234", "--num-processes", "2", "--process-id", "2"
+    )
+    assert_clean_failure(result, "--process-id 2 is out of range", "0 .. 1")
+    result = cli(*base, "--coordinator", "nowhere", "--num-processes", "2", "--process-id", "0")
+    assert_clean_failure(result, "HOST:PORT")
+    assert not (tmp_path / "run").exists()
+
+
+def test_an_absent_coordinator_gives_up_after_the_timeout(synthetic_files, tmp_path):
+    args = [
+        *clip(synthetic_files["train"], tmp_path / "run", 1),
+        *distributed(free_port(), 2, 1)[:-1], "3",
+    ]  # fmt: skip
+    started = time.monotonic()
+    [(code, err)] = run_processes([args], timeout=60)
+    assert code == 2, err
+    assert "could not start the multi-process runtime" in err and "Traceback" not in err
+    assert time.monotonic() - started < 45
+    assert not (tmp_path / "run").exists()

@@ -1,0 +1,116 @@
+"""``--data-on host``: a dataset streamed from host memory (or a memory map) in chunks of
+steps trains bitwise what the device-resident dataset trains."""
+
+import json
+
+import numpy as np
+import pytest
+
+from jaxclip.arguments import byte_size
+from jaxclip.checkpoint import META_KEY
+from jaxclip.fileio import save_npz_atomic
+from jaxclip.rundir import checkpoint_path
+from jaxclip.synth import synthesize
+from tests.conftest import SMALL_NET, SMALL_PRIOR, assert_clean_failure
+
+# 600 rows at batch 64: 9 full batches and a 24-row tail. A budget of 3 steps' batches gives
+# chunks of one step (two in flight); 10 gives 5 steps, so the last chunk is shorter (4).
+ROW_BYTES = (527 + 512) * 4
+BUDGETS = {"one-step chunks": 2 * 64 * ROW_BYTES + 1, "uneven chunks": 10 * 64 * ROW_BYTES}
+
+
+def arrays_of(run_dir, which="last") -> dict:
+    with np.load(checkpoint_path(run_dir, which)) as checkpoint:
+        return {k: checkpoint[k] for k in checkpoint.files if k != META_KEY}
+
+
+def assert_bitwise(ours, theirs):
+    assert ours.keys() == theirs.keys()
+    for key in ours:
+        np.testing.assert_array_equal(ours[key], theirs[key], err_msg=key)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    """The same 600 pairs as an .npz and as a directory of memory-mappable .npy files."""
+    root = tmp_path_factory.mktemp("stream")
+    pairs = synthesize(600, seed=3)
+    save_npz_atomic(root / "pairs.npz", pairs)
+    (root / "npy").mkdir()
+    for key in ("audio", "video"):
+        np.save(root / "npy" / f"{key}.npy", pairs[key])
+    return root
+
+
+def clip_args(train, out, *extra):
+    return [
+        "train-clip", "--train", train, "--out", out, "--epochs", "2", "--batch-size", "64",
+        *SMALL_NET, "--checkpoint-every", "1", *extra,
+    ]  # fmt: skip
+
+
+@pytest.mark.parametrize("recipe", ["default", "original"])
+@pytest.mark.parametrize("budget", BUDGETS)
+def test_host_streaming_trains_bitwise_what_the_device_trains(cli, data, tmp_path, recipe, budget):
+    device = cli(
+        *clip_args(data / "pairs.npz", tmp_path / "d", "--recipe", recipe, "--data-on", "device")
+    )
+    assert device.code == 0, device.err
+    host = cli(
+        *clip_args(data / "npy", tmp_path / "h", "--recipe", recipe, "--data-on", "host"),
+        "--device-data-budget", str(BUDGETS[budget]),
+    )  # fmt: skip
+    assert host.code == 0, host.err
+    assert "streamed to the device in chunks of" in host.err
+    assert_bitwise(arrays_of(tmp_path / "h"), arrays_of(tmp_path / "d"))
+    metrics = [
+        [
+            json.loads(line)["train_loss"]
+            for line in (run / "metrics.jsonl").read_text().splitlines()
+        ]
+        for run in (tmp_path / "h", tmp_path / "d")
+    ]
+    assert metrics[0] == metrics[1]
+
+
+def test_prior_host_streaming_is_bitwise_too(cli, pipeline, tmp_path):
+    runs = {}
+    for where in ("device", "host"):
+        runs[where] = tmp_path / where
+        result = cli(
+            "train-prior", "--train", pipeline["train"], "--val", pipeline["val"],
+            "--out", runs[where], "--epochs", "3", *SMALL_PRIOR, "--recipe", "original",
+            "--data-on", where, "--device-data-budget", "1200KB",
+        )  # fmt: skip
+        assert result.code == 0, result.err
+    for which in ("last", "best"):
+        assert_bitwise(arrays_of(runs["host"], which), arrays_of(runs["device"], which))
+
+
+def test_auto_streams_when_the_data_exceeds_the_budget(cli, data, tmp_path):
+    small = cli(*clip_args(data / "npy", tmp_path / "a", "--device-data-budget", "1MB"))
+    assert small.code == 0, small.err
+    assert "stays on the host" in small.err
+    large = cli(*clip_args(data / "npy", tmp_path / "b", "--device-data-budget", "1GB"))
+    assert large.code == 0, large.err
+    assert "stays on the host" not in large.err
+    assert_bitwise(arrays_of(tmp_path / "a"), arrays_of(tmp_path / "b"))
+
+
+def test_bad_budgets_are_refused_before_anything_is_written(cli, data, tmp_path):
+    out = tmp_path / "run"
+    result = cli(
+        *clip_args(data / "npy", out, "--data-on", "host", "--device-data-budget", "300KB")
+    )
+    assert_clean_failure(result, "--device-data-budget", "too small for one step's batch")
+    assert not out.exists()
+    result = cli(*clip_args(data / "npy", out, "--device-data-budget", "lots"))
+    assert_clean_failure(result, "--device-data-budget", "256MB")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("text", "size"), [("1MB", 2**20), ("256MB", 256 * 2**20), ("4GB", 4 * 2**30), ("1.5KiB", 1536)]
+)
+def test_sizes_read_as_powers_of_1024(text, size):
+    assert byte_size(text) == size
