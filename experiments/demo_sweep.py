@@ -31,5 +31,6 @@ def run_sweep_demo(out: Path) -> None:
             out=sweep_dir,
             resume=(sweep_dir / SWEEP_FILE).is_file(),
             max_parallel=None,
+            precision=None,
         )
     )
