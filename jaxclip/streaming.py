@@ -94,8 +94,8 @@ class HostEpoch:
     """``run_epoch`` for a host-resident dataset; ``fit`` compiles it with ``compile_for``.
 
     ``step_fn``, ``partial_step_fn`` and ``min_partial_rows`` are those of ``epoch_body``.
-    ``release`` (optional) is called after each chunk is gathered: a memory-mapped dataset
-    gives back the pages it read, so the process's resident memory stays near two chunks.
+    ``release`` (optional) is called after every block of rows a gather reads: a memory-mapped
+    dataset gives back the pages it read, so they do not pile up beside the chunks.
     """
 
     def __init__(
@@ -223,7 +223,7 @@ class HostEpoch:
                 return self._put(data, rows), steps
 
             ready = prepare(starts[0]) if starts else None
-            for index, _ in enumerate(starts):
+            for index in range(len(starts)):
                 chunk_batches, chunk_steps_ = ready
                 state, chunk_metrics = self._chunk(state, chunk_batches, chunk_steps_, step_key)
                 metrics.append(chunk_metrics)
