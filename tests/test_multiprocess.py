@@ -2,6 +2,7 @@
 what one process trains; only process 0 writes; bad flags and an absent coordinator fail
 cleanly."""
 
+import json
 import os
 import signal
 import socket
@@ -16,6 +17,7 @@ import pytest
 from jaxclip.checkpoint import META_KEY
 from jaxclip.rundir import checkpoint_path
 from tests.conftest import SMALL_NET, assert_clean_failure
+from tests.test_devices import RUNNER
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -27,9 +29,12 @@ def free_port() -> int:
 
 
 def launch(args, env_extra=None):
+    """A ``steve-audio`` process (``args`` are its command line), or any Python one when
+    ``args`` starts with ``-c``."""
     env = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2", **(env_extra or {})}
+    program = [] if args[0] == "-c" else ["-m", "jaxclip.cli"]
     return subprocess.Popen(
-        [sys.executable, "-m", "jaxclip.cli", *[str(a) for a in args]],
+        [sys.executable, *program, *[str(a) for a in args]],
         cwd=ROOT,
         env=env,
         stdout=subprocess.PIPE,
@@ -39,10 +44,10 @@ def launch(args, env_extra=None):
     )
 
 
-def run_processes(per_process_args, timeout=120):
+def run_processes(per_process_args, timeout=120, env_extra=None):
     """Starts one process per argument list and waits for all; kills every one of them (by
     its own pid and group) if any fails or the time runs out."""
-    children = [launch(args) for args in per_process_args]
+    children = [launch(args, env_extra) for args in per_process_args]
     try:
         deadline = time.monotonic() + timeout
         outputs = []
@@ -60,7 +65,7 @@ def run_processes(per_process_args, timeout=120):
 def clip(train, out, epochs, *extra):
     return [
         "train-clip", "--train", train, "--out", out, "--epochs", epochs, "--batch-size", "64",
-        *SMALL_NET, "--checkpoint-every", "1", "--recipe", "original", *extra,
+        *SMALL_NET, "--checkpoint-every", "1", *extra,
     ]  # fmt: skip
 
 
@@ -91,34 +96,45 @@ def assert_close(ours, theirs, rtol=1e-5):
 @pytest.fixture(scope="module")
 def runs(synthetic_files, tmp_path_factory):
     root = tmp_path_factory.mktemp("multiprocess")
-    train = synthetic_files["train"]  # 512 rows at 64 with --recipe original: 8 batches.
-    single = run_processes([clip(train, root / "one", 2, "--data-on", "host")])
-    assert single[0][0] == 0, single[0][1]
+    train = synthetic_files["train"]  # 512 rows at 64: 8 batches an epoch.
     port = free_port()
-    two = run_processes(
-        [clip(train, root / "two", 2, *distributed(port, 2, index)) for index in (0, 1)]
-    )
+    two = run_processes([clip(train, root / "two", 2, *distributed(port, 2, i)) for i in (0, 1)])
     for code, err in two:
         assert code == 0, err
-    # Resumed with another process count: 1 epoch on two processes, then one to 2 epochs.
-    port = free_port()
+    port = free_port()  # 1 epoch on two processes, resumed below on one.
     first = run_processes(
-        [clip(train, root / "moved", 1, *distributed(port, 2, index)) for index in (0, 1)]
+        [clip(train, root / "moved", 1, *distributed(port, 2, i)) for i in (0, 1)]
     )
     assert all(code == 0 for code, _ in first), first
-    second = run_processes([clip(train, root / "moved", 2, "--resume")])
-    assert second[0][0] == 0, second[0][1]
+    # The references, in one process with two CPU devices: one device, both devices (the
+    # same SPMD program the two processes run), and the resume to 2 epochs.
+    invocations = [
+        clip(train, root / "one", 2, "--data-on", "host", "--devices", "1"),
+        clip(train, root / "one_two_devices", 2, "--data-on", "host", "--devices", "2"),
+        clip(train, root / "moved", 2, "--resume", "--devices", "1"),
+    ]
+    runner = run_processes(
+        [["-c", RUNNER, json.dumps([[str(a) for a in args] for args in invocations])]],
+        env_extra={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"},
+    )
+    assert runner[0][0] == 0, runner[0][1]
     return root, two
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="open defect: the first epoch on two processes matches one process within 2e-8, "
-    "but the second drifts by ~1e-3 relative on the BatchNorm parameters (see the issue note)",
-)
 def test_two_processes_train_what_one_process_trains(runs):
     root, _ = runs
     assert_close(arrays_of(root / "two"), arrays_of(root / "one"))
+
+
+def test_two_processes_run_the_program_of_two_local_devices_bitwise(runs):
+    # Two processes, each with one device, compute exactly what one process computes over
+    # two devices: the same global batches, the same all-reduces, the same rounding. What
+    # separates either from one device is the order of the batch sums alone.
+    root, _ = runs
+    ours, theirs = arrays_of(root / "two"), arrays_of(root / "one_two_devices")
+    assert ours.keys() == theirs.keys()
+    for key in ours:
+        np.testing.assert_array_equal(ours[key], theirs[key], err_msg=key)
 
 
 def test_only_process_zero_writes_and_shows_progress(runs):
