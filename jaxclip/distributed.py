@@ -64,8 +64,10 @@ def start_distributed(args) -> None:
             f"--process-id {args.process_id} is out of range for --num-processes "
             f"{args.num_processes} (0 .. {args.num_processes - 1})"
         )
-    if args.process_id != 0:
-        _wait_for_coordinator(host, int(port), args.coordinator_timeout)
+    if args.process_id == 0:
+        _gather_processes(int(port), args.num_processes, args.coordinator_timeout)
+    else:
+        _join_coordinator(host, int(port), args.process_id, args.coordinator_timeout)
     _initialize(
         args.coordinator_timeout,
         coordinator_address=args.coordinator,
@@ -74,23 +76,87 @@ def start_distributed(args) -> None:
     )
 
 
-def _wait_for_coordinator(host: str, port: int, timeout: int) -> None:
-    """Waits until process 0's coordinator accepts connections, at most ``timeout`` seconds.
+# XLA's coordination service aborts the whole process (a C++ fatal error, no exception) when
+# a peer cannot connect or when peers are missing at its timeout. So the processes first meet
+# on the coordinator's port over a plain socket: process 0 listens, every other process says
+# who it is, and only when all are there does process 0 close the socket, answer "go" and
+# start the runtime's own service on that port. Anyone missing is then a clean error.
+_GO = b"go\n"
 
-    XLA's coordination client aborts the whole process (a C++ fatal error, no exception)
-    when it cannot connect, so the address is probed here first, for a clean error."""
+
+def _gather_processes(port: int, count: int, timeout: int) -> None:
+    """Process 0: waits at most ``timeout`` seconds for processes 1 .. count-1 to check in."""
     deadline = time.monotonic() + timeout
-    while True:
+    family = socket.AF_INET6 if socket.has_dualstack_ipv6() else socket.AF_INET
+    joined = {}
+    try:
+        with socket.create_server(
+            ("", port), family=family, dualstack_ipv6=family == socket.AF_INET6
+        ) as server:
+            while len(joined) < count - 1:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    missing = sorted(set(range(1, count)) - joined.keys())
+                    raise UserInputError(
+                        f"could not start the multi-process runtime: process(es) "
+                        f"{', '.join(map(str, missing))} of {count} did not join the "
+                        f"coordinator on port {port} within {timeout} s"
+                    )
+                server.settimeout(remaining)
+                try:
+                    connection, _ = server.accept()
+                    connection.settimeout(max(deadline - time.monotonic(), 1))
+                    line = connection.makefile("rb").readline().strip()
+                except OSError:  # A timeout, or a peer that hung up mid-hello: look again.
+                    continue
+                if line.isdigit() and 0 < int(line) < count:
+                    joined[int(line)] = connection
+                else:
+                    connection.close()
+        for connection in joined.values():
+            with connection:
+                connection.sendall(_GO)
+                connection.recv(1)  # The peer hangs up first, so its side holds TIME_WAIT.
+    except OSError as error:
+        raise UserInputError(
+            f"could not start the multi-process runtime: port {port} ({error.strerror or error})"
+        ) from None
+    finally:
+        for connection in joined.values():
+            connection.close()
+
+
+def _join_coordinator(host: str, port: int, process_id: int, timeout: int) -> None:
+    """Any other process: checks in with process 0, waits for its "go", then for the runtime's
+    service on the same port; gives up with a clean error after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+
+    def connect():
+        while True:
+            try:
+                return socket.create_connection((host, port), timeout=2)
+            except OSError as error:
+                if time.monotonic() >= deadline:
+                    raise UserInputError(
+                        f"could not start the multi-process runtime: the coordinator "
+                        f"{host}:{port} did not answer within {timeout} s "
+                        f"({error.strerror or error})"
+                    ) from None
+                time.sleep(0.5)
+
+    with connect() as connection:
         try:
-            with socket.create_connection((host, port), timeout=2):
-                return
-        except OSError as error:
-            if time.monotonic() >= deadline:
-                raise UserInputError(
-                    f"could not start the multi-process runtime: the coordinator "
-                    f"{host}:{port} did not answer within {timeout} s ({error.strerror or error})"
-                ) from None
-            time.sleep(0.5)
+            connection.settimeout(max(deadline - time.monotonic(), 1))
+            connection.sendall(f"{process_id}\n".encode())
+            answer = connection.recv(len(_GO))
+        except OSError:
+            answer = b""
+    if answer != _GO:
+        raise UserInputError(
+            f"could not start the multi-process runtime: the coordinator {host}:{port} did "
+            f"not gather every process within {timeout} s"
+        )
+    connect().close()  # The runtime's own service is up once its port accepts again.
 
 
 def _initialize(timeout: int, **where) -> None:

@@ -175,3 +175,18 @@ def test_an_absent_coordinator_gives_up_after_the_timeout(synthetic_files, tmp_p
     assert "could not start the multi-process runtime" in err and "Traceback" not in err
     assert time.monotonic() - started < 45
     assert not (tmp_path / "run").exists()
+
+
+def test_a_coordinator_whose_peers_never_come_gives_up_after_the_timeout(synthetic_files, tmp_path):
+    args = [
+        *clip(synthetic_files["train"], tmp_path / "run", 1),
+        *distributed(free_port(), 3, 0)[:-1], "3",
+    ]  # fmt: skip
+    started = time.monotonic()
+    [(code, err)] = run_processes([args], timeout=60)
+    assert code == 2, err
+    lines = [line for line in err.splitlines() if line.startswith("error:")]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert "process(es) 1, 2 of 3 did not join" in lines[0] and "within 3 s" in lines[0]
+    assert time.monotonic() - started < 45
+    assert not (tmp_path / "run").exists()
