@@ -5,6 +5,10 @@ A synthetic dataset of ``--gigabytes`` is written as ``audio.npy``/``video.npy``
 rows), then ``train-clip`` runs on it twice, each in its own process so that each peak RSS is
 its own: ``--data-on host --device-data-budget 256MB`` and ``--data-on device``. Printed: the
 steady-state (second) epoch's samples/s of each, their ratio and each process's peak RSS.
+
+The peak is the process's own high-water mark (``VmHWM``), which it prints as it exits. Not
+``ru_maxrss``: Linux carries a parent's high-water mark into a forked child through exec, and
+this parent has just written the dataset, so every child would report at least that.
 """
 
 import json
@@ -35,22 +39,35 @@ def write_dataset(folder: Path, rows: int) -> None:
         del array
 
 
+# ``steve-audio`` as a user runs it, then its own peak RSS in KiB, as stderr's last line.
+RUN_AND_REPORT_PEAK = """
+import sys
+from jaxclip.cli import main
+try:
+    code = main(sys.argv[1:])
+finally:
+    with open("/proc/self/status") as status:
+        peak = next(line.split()[1] for line in status if line.startswith("VmHWM:"))
+    print(f"peak-rss-kib {peak}", file=sys.stderr)
+sys.exit(code)
+"""
+
+
 def _train(data: Path, out: Path, extra: list[str], args) -> tuple[float, float]:
     """(steady-state samples/s, peak RSS in GiB) of one ``train-clip`` process."""
     command = [
-        sys.executable, "-m", "jaxclip.cli", "train-clip", "--train", str(data), "--out",
+        sys.executable, "-c", RUN_AND_REPORT_PEAK, "train-clip", "--train", str(data), "--out",
         str(out), "--epochs", "2", "--batch-size", str(args.batch_size), "--hidden-dim", "256",
         "--num-layers", "4", "--checkpoint-every", "1000", *extra,
     ]  # fmt: skip
     env = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2"}
     process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     stderr = process.stderr.read().decode(errors="replace")
-    _, status, usage = os.wait4(process.pid, 0)
-    process.returncode = os.waitstatus_to_exitcode(status)
-    if process.returncode != 0:
+    if process.wait() != 0:
         raise SystemExit(f"train-clip {' '.join(extra)} failed:\n{stderr[-2000:]}")
+    peak_kib = int(stderr.strip().splitlines()[-1].split()[-1])
     last = json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])
-    return last["samples_per_s"], usage.ru_maxrss / 1024**2  # ru_maxrss is in KiB.
+    return last["samples_per_s"], peak_kib / 1024**2
 
 
 def run_bench_stream(args) -> int:

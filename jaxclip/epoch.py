@@ -121,12 +121,11 @@ def recipe_epoch_fn(
     jitted: bool = True,
     batch_sharding=None,
     host_chunk_steps: int | None = None,
-    release=None,
 ):
     """The epoch of a run's recipe: its partial batch trained by ``step_fn(..., mask=)`` when
     the recipe keeps it. ``jitted=False`` gives the body, for a sweep to vmap.
     ``host_chunk_steps`` streams a host-resident dataset in chunks of that many steps
-    (``jaxclip.streaming.HostEpoch``; ``release`` frees a memory map's pages after a chunk)."""
+    (``jaxclip.streaming.HostEpoch``)."""
     step_fn = with_matmul_precision(step_fn, train_config.matmul_precision)
     partial_step = None
     if train_config.rules().train_partial_batch:
@@ -144,7 +143,6 @@ def recipe_epoch_fn(
             partial_step_fn=partial_step,
             min_partial_rows=min_partial_rows,
             batch_sharding=batch_sharding,
-            release=release,
         )
     build = make_epoch_fn if jitted else epoch_body
     return build(

@@ -244,6 +244,46 @@ def release_memmap(array) -> None:
         mapping.madvise(mmap.MADV_DONTNEED)
 
 
+def read_rows(array: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """``array[rows]`` as float32; a memory-mapped array's rows are read from its file.
+
+    Through the mapping, one row read at random maps far more than the row: the page cache
+    holds a file in large folios (up to 2 MiB) and a fault maps the whole folio into the
+    process (measured: 16 random rows of a 1 GiB file, 26 MiB of RSS; 4,096 rows, 967 MiB).
+    ``pread`` copies just the row's bytes and leaves the pages in the cache, out of RSS."""
+    source = _mapped_file_position(array)
+    if source is None:
+        return np.asarray(array[rows], np.float32)
+    path, position = source
+    out = np.empty((rows.size, *array.shape[1:]), array.dtype)
+    row_bytes = out[0].nbytes if rows.size else 0
+    view = memoryview(out.reshape(-1).view(np.uint8))
+    descriptor = os.open(path, os.O_RDONLY)
+    try:
+        offsets = (position + rows.astype(np.int64) * array.strides[0]).tolist()
+        for index, offset in enumerate(offsets):
+            target = view[index * row_bytes : (index + 1) * row_bytes]
+            if os.preadv(descriptor, [target], offset) != row_bytes:
+                raise UserInputError(f"{path}: the file is shorter than its array (truncated?)")
+    except OSError as error:
+        raise _open_error(Path(path), error) from None
+    finally:
+        os.close(descriptor)
+    return out.astype(np.float32, copy=False)
+
+
+def _mapped_file_position(array: np.ndarray):
+    """``(file, offset of row 0)`` of a memory-mapped array whose rows are contiguous; None
+    for anything else. The offset comes from the data pointer, so row slices work too."""
+    mapping = getattr(array, "_mmap", None) if isinstance(array, np.memmap) else None
+    row = array[0] if array.ndim >= 1 and array.shape[0] else None
+    if mapping is None or array.filename is None or row is None or not row.flags.c_contiguous:
+        return None
+    mapped_from = array.offset - array.offset % mmap.ALLOCATIONGRANULARITY  # As numpy maps.
+    base = np.frombuffer(mapping, np.uint8).ctypes.data
+    return array.filename, mapped_from + (array.ctypes.data - base)
+
+
 def load_arrays(path) -> dict[str, np.ndarray]:
     """Arrays from an .npz, a torch ``.pt``/``.pth`` dict of tensors, a built ``DS/``, or a
     directory of ``.npy`` files (memory-mapped)."""

@@ -12,7 +12,6 @@ from jaxclip.streaming import (
     chunk_steps,
     dataset_bytes,
     format_size,
-    release_pages,
 )
 
 
@@ -45,7 +44,6 @@ def plan_placement(
         num_batches = train_data["audio"].shape[0] // batch_size
         steps = chunk_steps(train_data, batch_size, budget, num_batches)
         options["host_chunk_steps"] = steps
-        options["release"] = release_pages(train_data)
         notes = (
             f"note: the dataset ({format_size(dataset_bytes(train_data))}) stays on the host "
             f"and is streamed to the device in chunks of {steps} steps",

@@ -16,12 +16,11 @@ from jax.sharding import PartitionSpec
 from jaxclip.distributed import host_copy, is_multi_process
 from jaxclip.epoch import epoch_order, partial_batch_rows
 from jaxclip.errors import UserInputError
-from jaxclip.fileio import release_memmap
+from jaxclip.fileio import read_rows
 
 DATA_ON = ("auto", "device", "host")
 DEFAULT_CPU_BUDGET = 2 * 1024**3  # What ``auto`` lets a CPU "device" hold: 2 GiB.
 GPU_BUDGET_SHARE = 0.5  # ``auto`` on an accelerator: half its memory for the dataset.
-GATHER_BLOCK_ROWS = 4096  # Rows read from a memory map between two hand-backs of its pages.
 
 
 def dataset_bytes(data: dict) -> int:
@@ -69,20 +68,6 @@ def chunk_steps(data: dict, batch_size: int, budget: int | None, num_batches: in
     return int(min(steps, max(num_batches, 1)))
 
 
-def release_pages(data: dict):
-    """A function that hands back the pages a memory-mapped dataset has read (None when no
-    column is memory-mapped): without it, every row ever read stays in the process's RSS."""
-    mapped = [data[key] for key in ("audio", "video") if isinstance(data[key], np.memmap)]
-    if not mapped:
-        return None
-
-    def release():
-        for array in mapped:
-            release_memmap(array)
-
-    return release
-
-
 def format_size(num_bytes: int) -> str:
     for unit, scale in (("GiB", 1024**3), ("MiB", 1024**2), ("KiB", 1024)):
         if num_bytes >= scale:
@@ -94,8 +79,8 @@ class HostEpoch:
     """``run_epoch`` for a host-resident dataset; ``fit`` compiles it with ``compile_for``.
 
     ``step_fn``, ``partial_step_fn`` and ``min_partial_rows`` are those of ``epoch_body``.
-    ``release`` (optional) is called after every block of rows a gather reads: a memory-mapped
-    dataset gives back the pages it read, so they do not pile up beside the chunks.
+    A memory-mapped dataset's rows are read from its files (``fileio.read_rows``), so only
+    the chunks count in the process's memory, never the pages of the map.
     """
 
     def __init__(
@@ -107,11 +92,10 @@ class HostEpoch:
         partial_step_fn=None,
         min_partial_rows: int = 1,
         batch_sharding=None,
-        release=None,
     ):
         self.batch_size, self.steps_per_chunk = batch_size, steps_per_chunk
         self.partial_step_fn, self.min_partial_rows = partial_step_fn, min_partial_rows
-        self.batch_sharding, self.release = batch_sharding, release
+        self.batch_sharding = batch_sharding
 
         def keep_replicated(state):
             # The state leaves every chunk laid out as it came in (replicated), so every
@@ -176,22 +160,12 @@ class HostEpoch:
         }
 
     def _gather(self, data: dict, rows: np.ndarray) -> dict:
-        """The rows ``rows`` (steps, batch) of each column, as (steps, batch, ...) arrays.
-
-        Gathered a block of rows at a time, with a memory map's pages handed back after each
-        block, so the pages a chunk touches never pile up beside the chunk itself."""
+        """The rows ``rows`` (steps, batch) of each column, as (steps, batch, ...) arrays."""
         flat = rows.reshape(-1)
-        batches = {}
-        for key in ("audio", "video"):
-            column = data[key]
-            out = np.empty((flat.size, *column.shape[1:]), np.float32)
-            for start in range(0, flat.size, GATHER_BLOCK_ROWS):
-                block = flat[start : start + GATHER_BLOCK_ROWS]
-                out[start : start + block.size] = column[block]
-                if self.release:
-                    self.release()
-            batches[key] = out.reshape(*rows.shape, *column.shape[1:])
-        return batches
+        return {
+            key: read_rows(data[key], flat).reshape(*rows.shape, *data[key].shape[1:])
+            for key in ("audio", "video")
+        }
 
     def compile_for(self, state, data):
         """Compiles the full-chunk program now (so ``fit`` reports it) and returns the epoch."""

@@ -2,13 +2,14 @@
 steps trains bitwise what the device-resident dataset trains."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from jaxclip.arguments import byte_size
 from jaxclip.checkpoint import META_KEY
-from jaxclip.fileio import save_npz_atomic
+from jaxclip.fileio import load_npy_dir, read_rows, save_npz_atomic
 from jaxclip.rundir import checkpoint_path
 from jaxclip.synth import synthesize
 from tests.conftest import SMALL_NET, SMALL_PRIOR, assert_clean_failure
@@ -114,3 +115,36 @@ def test_bad_budgets_are_refused_before_anything_is_written(cli, data, tmp_path)
 )
 def test_sizes_read_as_powers_of_1024(text, size):
     assert byte_size(text) == size
+
+
+def mapped_kib(path) -> int:
+    """KiB of ``path``'s pages mapped into this process (its memory maps' Rss)."""
+    total, current = 0, None
+    with open("/proc/self/smaps") as smaps:
+        for line in smaps:
+            fields = line.split()
+            if fields and "-" in fields[0] and not fields[0].endswith(":"):
+                current = fields[5] if len(fields) > 5 else None
+            elif fields and fields[0] == "Rss:" and current == str(path):
+                total += int(fields[1])
+    return total
+
+
+@pytest.mark.skipif(not Path("/proc/self/smaps").exists(), reason="needs Linux's /proc")
+def test_rows_of_a_memory_map_are_read_without_mapping_its_pages(tmp_path):
+    rng = np.random.default_rng(0)
+    rows_in_memory = rng.standard_normal((20_000, 48), np.float32)
+    np.save(tmp_path / "audio.npy", rows_in_memory)
+    mapped = load_npy_dir(tmp_path)["audio"]
+    wanted = rng.permutation(20_000)[:3_000]
+    # The oracle is numpy's own indexing of the array in memory, slices and strides included.
+    np.testing.assert_array_equal(read_rows(mapped, wanted), rows_in_memory[wanted])
+    part = np.array([0, 7, 4_999, 3])
+    np.testing.assert_array_equal(
+        read_rows(mapped[5_000:10_000], part), rows_in_memory[5_000:10_000][part]
+    )
+    np.testing.assert_array_equal(read_rows(mapped[1::3], part), rows_in_memory[1::3][part])
+    assert read_rows(mapped, np.array([], np.int64)).shape == (0, 48)
+    assert mapped_kib(tmp_path / "audio.npy") == 0  # Not one page of the map was touched...
+    mapped[wanted]  # ...where indexing through the map faults its pages in.
+    assert mapped_kib(tmp_path / "audio.npy") > 0
