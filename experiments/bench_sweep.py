@@ -2,6 +2,10 @@
 trained one after another, at the paper's size (1024 wide, 10 layers) and at a small one (256
 wide, 4 layers). Each contender times whole epochs of ``--steps`` steps at ``--batch-size``,
 after compiling; rounds alternate, medians are reported. A trial here is one epoch.
+
+Each sequential config compiles its own program (its hyperparameters are constants of its
+trace), where the group compiles once, so the compile times are measured too, and a second
+table projects whole trials of ``TRIAL_EPOCHS`` epochs: compile plus that many epochs.
 """
 
 import statistics
@@ -17,6 +21,7 @@ from jaxclip.sweep import group_epoch_fn
 from jaxclip.synth import synthesize
 
 LEARNING_RATES = (3e-4, 1e-3, 2e-3, 3e-3)
+TRIAL_EPOCHS = 20  # As in the sweep spec's example.
 SIZES = {"paper (1024 x 10)": (1024, 10), "small (256 x 4)": (256, 4)}
 
 
@@ -35,12 +40,15 @@ def _settings(lr, hidden, layers, batch_size, precision):
 
 
 def _sequential(trials, data):
+    """``(one_round, compile seconds)``: every config compiles its own epoch."""
     runs = []
+    started = time.perf_counter()
     for settings in trials:
         config, train_config = clip_configs(settings)
         state = init_clip_train_state(config, train_config)
         run_epoch = make_clip_epoch_fn(config, train_config)
         runs.append([run_epoch.lower(state, data).compile(), state])
+    compile_seconds = time.perf_counter() - started
 
     def one_round() -> float:
         started = time.perf_counter()
@@ -49,10 +57,12 @@ def _sequential(trials, data):
             jax.block_until_ready(metrics)
         return time.perf_counter() - started
 
-    return one_round
+    return one_round, compile_seconds
 
 
 def _vmapped(trials, data):
+    """``(one_round, compile seconds)``: the group compiles one program."""
+    started = time.perf_counter()
     states = [init_clip_train_state(*clip_configs(s)) for s in trials]
     stacked = jax.tree.map(lambda *leaves: jnp.stack(leaves), *states)
     hyper = {k: jnp.asarray([s[k] for s in trials]) for k in CLIP_TRACED}
@@ -60,6 +70,7 @@ def _vmapped(trials, data):
     step = jax.jit(group_epoch_fn(clip_group_body(trials[0])), donate_argnums=0)
     holder = {"state": stacked, "epoch": 1}
     compiled = step.lower(stacked, hyper, limits, jnp.int32(1), data).compile()
+    compile_seconds = time.perf_counter() - started
 
     def one_round() -> float:
         started = time.perf_counter()
@@ -70,7 +81,7 @@ def _vmapped(trials, data):
         holder["epoch"] += 1
         return time.perf_counter() - started
 
-    return one_round
+    return one_round, compile_seconds
 
 
 def run_bench_sweep(args) -> int:
@@ -83,18 +94,35 @@ def run_bench_sweep(args) -> int:
         f"{jax.devices()[0].platform}"
     )
     print(f"  {'size':<18} {'sequential trials/h':>20} {'vmapped trials/h':>17} {'ratio':>7}")
+    whole = []
     for label, (hidden, layers) in SIZES.items():
         trials = [
             _settings(lr, hidden, layers, batch_size, args.precision) for lr in LEARNING_RATES
         ]
-        contenders = {"sequential": _sequential(trials, data), "vmapped": _vmapped(trials, data)}
-        times = {name: [] for name in contenders}
+        built = {"sequential": _sequential(trials, data), "vmapped": _vmapped(trials, data)}
+        times = {name: [] for name in built}
         for _ in range(args.rounds):
-            for name, one_round in contenders.items():
+            for name, (one_round, _) in built.items():
                 times[name].append(one_round())
-        rates = {name: 3600 * len(trials) / statistics.median(t) for name, t in times.items()}
+        epoch = {name: statistics.median(t) for name, t in times.items()}
+        rates = {name: 3600 * len(trials) / seconds for name, seconds in epoch.items()}
         print(
             f"  {label:<18} {rates['sequential']:>20.0f} {rates['vmapped']:>17.0f} "
+            f"{rates['vmapped'] / rates['sequential']:>6.2f}x"
+        )
+        whole.append((label, {name: (built[name][1], epoch[name]) for name in built}))
+    print(
+        f"whole trials of {TRIAL_EPOCHS} epochs, projected as compile + {TRIAL_EPOCHS} x the "
+        "median epoch:"
+    )
+    header = ("compile s, seq / vmap", "seq trials/h", "vmap trials/h", "ratio")
+    print(f"  {'size':<18} {header[0]:>22} {header[1]:>13} {header[2]:>14} {header[3]:>7}")
+    for label, parts in whole:
+        hours = {name: (c + TRIAL_EPOCHS * e) / 3600 for name, (c, e) in parts.items()}
+        rates = {name: len(LEARNING_RATES) / h for name, h in hours.items()}
+        compiles = f"{parts['sequential'][0]:.1f} / {parts['vmapped'][0]:.1f}"
+        print(
+            f"  {label:<18} {compiles:>22} {rates['sequential']:>13.0f} {rates['vmapped']:>14.0f} "
             f"{rates['vmapped'] / rates['sequential']:>6.2f}x"
         )
     return 0

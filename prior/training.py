@@ -35,16 +35,32 @@ def init_prior_train_state(config: PriorConfig, train_config: TrainConfig) -> di
     }
 
 
+# Row groups of the prior's step on one CPU device (prior.loss.cvae_loss): two slices of the
+# batch side by side keep both cores of the development VM busy (a step of 2048 rows: 113 ms
+# as one chain, 86 ms as two, 97 ms as four).
+CPU_ROW_GROUPS = 2
+
+
+def row_groups_for(batch_sharding=None) -> int:
+    """How many row slices the step runs side by side: ``CPU_ROW_GROUPS`` on a single CPU
+    device, else one (an accelerator runs one kernel at a time; a sharded batch is already
+    split over devices)."""
+    mesh = getattr(batch_sharding, "mesh", None)
+    single = mesh is None or mesh.size == 1
+    return CPU_ROW_GROUPS if single and jax.default_backend() == "cpu" else 1
+
+
 def prior_train_step(
-    state, batch, key, *, config, objective, optimizer, mask=None, precision="float32"
+    state, batch, key, *, config, objective, optimizer, mask=None, precision="float32", groups=1
 ):
     """One AdamW step on ``beta * KL + MSE`` with a reparameterised z drawn from ``key``.
 
     ``mask`` (B,) marks the real rows of a padded partial batch (``--recipe original``);
-    ``precision`` is what the matmuls read (``TrainConfig.precision``).
+    ``precision`` is what the matmuls read (``TrainConfig.precision``); ``groups``: the row
+    slices the networks run on side by side (``cvae_loss``).
     """
     grads, metrics = jax.grad(
-        lambda params: cvae_loss(params, batch, key, config, objective, mask, precision),
+        lambda params: cvae_loss(params, batch, key, config, objective, mask, precision, groups),
         has_aux=True,
     )(state["params"])
     updates, opt_state = optimizer.update(grads, state["opt_state"], state["params"])
@@ -61,6 +77,7 @@ def make_prior_epoch_fn(config, objective, train_config: TrainConfig, **placemen
         objective=objective,
         optimizer=make_optimizer(train_config.optim),
         precision=train_config.precision,
+        groups=row_groups_for(placement.get("batch_sharding")),
     )
     return recipe_epoch_fn(step, train_config, **placement)
 

@@ -60,15 +60,21 @@ def params_of(run_dir) -> dict:
         }
 
 
-def assert_close(ours: dict, theirs: dict, rtol=1e-5):
+def assert_close(ours: dict, theirs: dict, rtol=1e-5, leaf_rtol=None):
+    """All float parameters together within ``rtol`` (relative), each leaf within
+    ``leaf_rtol`` (default ``rtol``); everything else equal."""
     assert ours.keys() == theirs.keys()
+    errors, scales = [], []
     for key in ours:
         if ours[key].dtype.kind != "f":
             np.testing.assert_array_equal(ours[key], theirs[key], err_msg=key)
             continue
         scale = max(float(np.linalg.norm(theirs[key])), 1e-12)
         error = float(np.linalg.norm(ours[key].astype(np.float64) - theirs[key]))
-        assert error <= rtol * scale, (key, error / scale)
+        assert error <= (leaf_rtol or rtol) * scale, (key, error / scale)
+        errors.append(error**2)
+        scales.append(scale**2)
+    assert sum(errors) ** 0.5 <= rtol * sum(scales) ** 0.5
 
 
 @pytest.fixture(scope="module")
@@ -109,14 +115,23 @@ def runs(tmp_path_factory, synthetic_files):
     return root
 
 
+# One CPU device runs the prior's step on two row groups side by side (prior.training), a
+# batch split over devices does not: the same sums, rounded in other orders. Adam normalises
+# the near-zero gradients of the LayerNorm biases (norms ~6e-3), which then differ by ~3e-5
+# of their own size, while the parameters as a whole stay within ~2e-7.
+LEAF_RTOL = {"prior": 1e-4}
+
+
 @pytest.mark.parametrize("kind", ["clip", "clip_orig", "prior"])
 def test_four_devices_train_what_one_device_trains(runs, kind):
-    assert_close(params_of(runs / f"{kind}4"), params_of(runs / f"{kind}1"))
+    ours, theirs = params_of(runs / f"{kind}4"), params_of(runs / f"{kind}1")
+    assert_close(ours, theirs, leaf_rtol=LEAF_RTOL.get(kind))
 
 
 @pytest.mark.parametrize("kind", ["clip", "prior"])
 def test_resume_works_across_a_change_of_device_count(runs, kind):
-    assert_close(params_of(runs / f"{kind}_moved"), params_of(runs / f"{kind}1"))
+    ours, theirs = params_of(runs / f"{kind}_moved"), params_of(runs / f"{kind}1")
+    assert_close(ours, theirs, leaf_rtol=LEAF_RTOL.get(kind))
     lines = (runs / f"{kind}_moved" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(line)["epoch"] for line in lines] == [1, 2]
 

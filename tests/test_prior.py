@@ -56,12 +56,14 @@ def test_kl_matches_monte_carlo_estimate():
     np.testing.assert_allclose(gaussian_kl(mu, logvar), np.mean(log_q - log_p), rtol=2e-2)
 
 
-def test_loss_matches_numpy_reference():
+@pytest.mark.parametrize("groups", [1, 2, 4])  # 9 rows: 4 groups are uneven (2, 2, 2, 3).
+def test_loss_matches_numpy_reference(groups):
     params = init_cvae(jax.random.PRNGKey(0), CONFIG)
     visual, condition = random_inputs()
     key = jax.random.PRNGKey(3)
     objective = PriorObjective(beta=0.5)
-    loss, metrics = cvae_loss(params, {"video": visual, "audio": condition}, key, CONFIG, objective)
+    batch = {"video": visual, "audio": condition}
+    loss, metrics = cvae_loss(params, batch, key, CONFIG, objective, groups=groups)
     module = to_torch(params)
     mu, logvar = (
         t.detach().numpy() for t in module.encode(torch.tensor(visual), torch.tensor(condition))
@@ -74,6 +76,33 @@ def test_loss_matches_numpy_reference():
     np.testing.assert_allclose(metrics["mse"], mse, rtol=1e-5)
     np.testing.assert_allclose(metrics["kl"], kl, rtol=1e-5)
     np.testing.assert_allclose(loss, 0.5 * kl + mse, rtol=1e-5)
+
+
+@pytest.mark.parametrize("groups", [1, 3])
+@pytest.mark.parametrize("masked", [False, True])
+def test_gradients_match_torch_autograd_in_row_groups(groups, masked):
+    params = with_nontrivial_layer_norms(init_cvae(jax.random.PRNGKey(1), CONFIG))
+    visual, condition = random_inputs(seed=4)
+    key, objective = jax.random.PRNGKey(5), PriorObjective(beta=0.3, kl_reduction="mean")
+    mask = np.arange(9) < 7 if masked else None
+    grads = jax.grad(
+        lambda p: cvae_loss(
+            p, {"video": visual, "audio": condition}, key, CONFIG, objective, mask, groups=groups
+        )[0]
+    )(params)
+    module = to_torch(params)
+    real = slice(0, 7) if masked else slice(None)  # The padded rows must not count.
+    video, audio = torch.tensor(visual[real]), torch.tensor(condition[real])
+    mu, logvar = module.encode(video, audio)
+    eps = torch.tensor(np.asarray(jax.random.normal(key, (9, CONFIG.latent_dim)))[real])
+    reconstruction = module.decode(mu + torch.exp(0.5 * logvar) * eps, audio)
+    kl = torch.mean(-0.5 * torch.sum(1 + logvar - mu**2 - torch.exp(logvar), dim=-1))
+    (0.3 * kl + torch.mean((reconstruction - video) ** 2)).backward()
+    ours = to_torch_state_dict(prior_key_table(grads))
+    for name, parameter in module.named_parameters():
+        np.testing.assert_allclose(
+            ours[name].numpy(), parameter.grad.numpy(), rtol=1e-4, atol=1e-6, err_msg=name
+        )
 
 
 def with_nontrivial_layer_norms(params, seed=0):
