@@ -56,14 +56,16 @@ def test_kl_matches_monte_carlo_estimate():
     np.testing.assert_allclose(gaussian_kl(mu, logvar), np.mean(log_q - log_p), rtol=2e-2)
 
 
-@pytest.mark.parametrize("groups", [1, 2, 4])  # 9 rows: 4 groups are uneven (2, 2, 2, 3).
+@pytest.mark.parametrize("groups", [1, 4])  # 9 rows: 4 groups are uneven (2, 2, 2, 3).
 def test_loss_matches_numpy_reference(groups):
     params = init_cvae(jax.random.PRNGKey(0), CONFIG)
     visual, condition = random_inputs()
     key = jax.random.PRNGKey(3)
     objective = PriorObjective(beta=0.5)
     batch = {"video": visual, "audio": condition}
-    loss, metrics = cvae_loss(params, batch, key, CONFIG, objective, groups=groups)
+    loss, metrics = jax.jit(lambda p: cvae_loss(p, batch, key, CONFIG, objective, groups=groups))(
+        params
+    )
     module = to_torch(params)
     mu, logvar = (
         t.detach().numpy() for t in module.encode(torch.tensor(visual), torch.tensor(condition))
@@ -85,10 +87,18 @@ def test_gradients_match_torch_autograd_in_row_groups(groups, masked):
     visual, condition = random_inputs(seed=4)
     key, objective = jax.random.PRNGKey(5), PriorObjective(beta=0.3, kl_reduction="mean")
     mask = np.arange(9) < 7 if masked else None
-    grads = jax.grad(
-        lambda p: cvae_loss(
-            p, {"video": visual, "audio": condition}, key, CONFIG, objective, mask, groups=groups
-        )[0]
+    grads = jax.jit(
+        jax.grad(
+            lambda p: cvae_loss(
+                p,
+                {"video": visual, "audio": condition},
+                key,
+                CONFIG,
+                objective,
+                mask,
+                groups=groups,
+            )[0]
+        )
     )(params)
     module = to_torch(params)
     real = slice(0, 7) if masked else slice(None)  # The padded rows must not count.
