@@ -128,7 +128,9 @@ def run_train_clip(args) -> int:
     from jaxclip.clip_run import train_clip_run
 
     config, train_config = clip_config_from_args(args)
-    train = load_pairs(args.train, audio_dim=AST_LOGITS_DIM, drop_nonfinite=args.drop_nonfinite)
+    train = load_pairs(
+        args.train, audio_dim=AST_LOGITS_DIM, drop_nonfinite=args.drop_nonfinite, mapped=True
+    )
     require_min_rows(train, train_config.batch_size, args.train)
     val = None
     if args.val:

@@ -92,10 +92,13 @@ def validate_pairs(
     )
 
 
-def load_pairs(path, *, audio_dim: int, drop_nonfinite: bool = False, audio_hint: str = ""):
-    """Loads and validates ``audio`` (N, audio_dim) / ``video`` (N, 512) pairs from a file."""
+def load_pairs(
+    path, *, audio_dim: int, drop_nonfinite: bool = False, audio_hint: str = "", mapped=False
+):
+    """Loads and validates ``audio`` (N, audio_dim) / ``video`` (N, 512) pairs from a file;
+    ``mapped``: a ``DS/`` stays memory-mapped (``fileio.load_arrays``)."""
     return validate_pairs(
-        load_arrays(path),
+        load_arrays(path, mapped),
         str(path),
         audio_dim=audio_dim,
         drop_nonfinite=drop_nonfinite,

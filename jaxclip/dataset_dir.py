@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from jaxclip.errors import UserInputError
-from jaxclip.fileio import load_npz, read_json
+from jaxclip.fileio import load_npz, memmap_npz, read_json
+from jaxclip.row_shards import RowShards
 
 MANIFEST_FILE = "manifest.json"
 SHARDS_DIR = "shards"
@@ -33,15 +34,19 @@ def read_manifest(dataset_dir) -> dict:
     return manifest
 
 
-def load_dataset_dir(dataset_dir) -> dict[str, np.ndarray]:
-    """Every finished shard of ``DS/``, concatenated; an error if there is none."""
+def load_dataset_dir(dataset_dir, mapped: bool = False) -> dict[str, np.ndarray]:
+    """Every finished shard of ``DS/``, concatenated; an error if there is none. ``mapped``:
+    the shards are memory-mapped and read as one (``RowShards``), never loaded whole."""
     manifest = read_manifest(dataset_dir)
+    load = memmap_npz if mapped else load_npz
     shards = [
-        load_npz(shard_path(dataset_dir, source["episode"]))
+        load(shard_path(dataset_dir, source["episode"]))
         for source in manifest["sources"]
         if source.get("status") == DONE
     ]
     if not shards:
         raise UserInputError(f"{dataset_dir}: the dataset has no finished video yet")
     keys = sorted(set.intersection(*(set(shard) for shard in shards)))
+    if mapped:
+        return {key: RowShards([shard[key] for shard in shards]) for key in keys}
     return {key: np.concatenate([shard[key] for shard in shards]) for key in keys}

@@ -4,6 +4,7 @@ import contextlib
 import json
 import mmap
 import os
+import struct
 import tempfile
 import zipfile
 from pathlib import Path
@@ -11,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxclip.errors import UserInputError
+from jaxclip.row_shards import RowShards
 
 TORCH_SUFFIXES = (".pt", ".pth")
 
@@ -236,9 +238,51 @@ def load_npy_dir(path) -> dict[str, np.ndarray]:
     return arrays
 
 
+def memmap_npz(path) -> dict[str, np.ndarray]:
+    """The arrays of an .npz, memory-mapped: np.savez stores its members uncompressed, each a
+    plain .npy at a fixed offset of the zip. A compressed or unusual archive is read whole."""
+    arrays = {}
+    try:
+        with zipfile.ZipFile(path) as archive, open(path, "rb") as raw:
+            for info in archive.infolist():
+                array = _memmap_member(path, raw, info)
+                if array is None:
+                    return load_npz(path)
+                arrays[info.filename[: -len(".npy")]] = array
+    except (OSError, zipfile.BadZipFile, ValueError):
+        return load_npz(path)  # Which names the problem.
+    return arrays
+
+
+def _memmap_member(path, raw, info):
+    if not info.filename.endswith(".npy") or info.compress_type != zipfile.ZIP_STORED:
+        return None
+    raw.seek(info.header_offset)
+    local_header = raw.read(30)  # The zip's local file header: sizes of the name and extra.
+    name_size, extra_size = struct.unpack("<HH", local_header[26:30])
+    raw.seek(info.header_offset + 30 + name_size + extra_size)
+    version = np.lib.format.read_magic(raw)
+    if version == (1, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_1_0(raw)
+    elif version == (2, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_2_0(raw)
+    else:
+        return None
+    if dtype.hasobject:
+        raise UserInputError(f"{path}: holds pickled objects, which are refused")
+    if not int(np.prod(shape)):
+        return np.zeros(shape, dtype)
+    order = "F" if fortran else "C"
+    return np.memmap(path, dtype, "r", offset=raw.tell(), shape=shape, order=order)
+
+
 def release_memmap(array) -> None:
     """Hands back the pages of a memory-mapped array that the process has read (they stay in
     the page cache): without this, every row ever read counts in the process's RSS."""
+    if isinstance(array, RowShards):
+        for part in array.parts:
+            release_memmap(part)
+        return
     mapping = getattr(array, "_mmap", None) if isinstance(array, np.memmap) else None
     if mapping is not None:
         mapping.madvise(mmap.MADV_DONTNEED)
@@ -251,6 +295,8 @@ def read_rows(array: np.ndarray, rows: np.ndarray) -> np.ndarray:
     holds a file in large folios (up to 2 MiB) and a fault maps the whole folio into the
     process (measured: 16 random rows of a 1 GiB file, 26 MiB of RSS; 4,096 rows, 967 MiB).
     ``pread`` copies just the row's bytes and leaves the pages in the cache, out of RSS."""
+    if isinstance(array, RowShards):
+        return array.take(rows, read_rows).astype(np.float32, copy=False)
     source = _mapped_file_position(array)
     if source is None:
         return np.asarray(array[rows], np.float32)
@@ -284,14 +330,15 @@ def _mapped_file_position(array: np.ndarray):
     return array.filename, mapped_from + (array.ctypes.data - base)
 
 
-def load_arrays(path) -> dict[str, np.ndarray]:
+def load_arrays(path, mapped: bool = False) -> dict[str, np.ndarray]:
     """Arrays from an .npz, a torch ``.pt``/``.pth`` dict of tensors, a built ``DS/``, or a
-    directory of ``.npy`` files (memory-mapped)."""
+    directory of ``.npy`` files (memory-mapped). ``mapped``: a ``DS/``'s shards stay
+    memory-mapped, not concatenated (``RowShards``), for a dataset streamed from the host."""
     from jaxclip.dataset_dir import is_dataset_dir, load_dataset_dir
 
     path = Path(path)
     if is_dataset_dir(path):
-        return load_dataset_dir(path)
+        return load_dataset_dir(path, mapped)
     if is_npy_dir(path):
         return load_npy_dir(path)
     if path.is_dir():

@@ -196,7 +196,9 @@ def train_run(
         main = is_main_process()
         for note in notes if main else ():
             print(note, file=sys.stderr)
-        arrays = {"audio": train_data["audio"], "video": train_data["video"]}
+        # A memory-mapped DS/ (RowShards) becomes one array only when it goes to the devices.
+        arrays = {key: train_data[key] for key in ("audio", "video")}
+        arrays = arrays if host_data else {key: np.asarray(v) for key, v in arrays.items()}
         placement = replicated(mesh) if mesh is not None else None
         device_train = arrays if host_data else jax.device_put(arrays, placement)
         state = place_replicated(state, placement) if mesh is not None else state

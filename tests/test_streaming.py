@@ -9,7 +9,9 @@ import pytest
 
 from jaxclip.arguments import byte_size
 from jaxclip.checkpoint import META_KEY
-from jaxclip.fileio import load_npy_dir, read_rows, save_npz_atomic
+from jaxclip.dataset_dir import DONE, MANIFEST_FILE, shard_path
+from jaxclip.fileio import load_arrays, load_npy_dir, read_rows, save_npz_atomic
+from jaxclip.row_shards import RowShards
 from jaxclip.rundir import checkpoint_path
 from jaxclip.synth import synthesize
 from tests.conftest import SMALL_NET, SMALL_PRIOR, assert_clean_failure
@@ -148,3 +150,46 @@ def test_rows_of_a_memory_map_are_read_without_mapping_its_pages(tmp_path):
     assert mapped_kib(tmp_path / "audio.npy") == 0  # Not one page of the map was touched...
     mapped[wanted]  # ...where indexing through the map faults its pages in.
     assert mapped_kib(tmp_path / "audio.npy") > 0
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(data):
+    """The same 600 pairs as a build-dataset DS/ of three shards (200, 150 and 250 rows)."""
+    root = data / "DS"
+    with np.load(data / "pairs.npz") as archive:
+        pairs = {key: archive[key] for key in archive.files}
+    bounds = [(0, 200), (200, 350), (350, 600)]
+    for episode, (start, stop) in enumerate(bounds):
+        rows = {key: value[start:stop] for key, value in pairs.items()}
+        shard_path(root, episode).parent.mkdir(parents=True, exist_ok=True)
+        save_npz_atomic(shard_path(root, episode), rows)
+    sources = [{"episode": episode, "status": DONE} for episode in range(len(bounds))]
+    (root / MANIFEST_FILE).write_text(json.dumps({"sources": sources}))
+    return root
+
+
+def test_a_dataset_dir_streams_from_its_mapped_shards_bitwise(cli, data, dataset_dir, tmp_path):
+    budget = ["--device-data-budget", str(BUDGETS["uneven chunks"])]
+    streamed = cli(*clip_args(dataset_dir, tmp_path / "ds", "--data-on", "host", *budget))
+    assert streamed.code == 0, streamed.err
+    on_device = cli(*clip_args(data / "pairs.npz", tmp_path / "npz", "--data-on", "device"))
+    assert on_device.code == 0, on_device.err
+    assert_bitwise(arrays_of(tmp_path / "ds"), arrays_of(tmp_path / "npz"))
+
+
+@pytest.mark.skipif(not Path("/proc/self/smaps").exists(), reason="needs Linux's /proc")
+def test_a_mapped_dataset_dir_is_read_without_loading_or_mapping_it(data, dataset_dir):
+    mapped = load_arrays(dataset_dir, mapped=True)
+    with np.load(data / "pairs.npz") as archive:
+        whole = archive["audio"]
+    audio = mapped["audio"]
+    assert isinstance(audio, RowShards) and all(isinstance(p, np.memmap) for p in audio.parts)
+    assert audio.shape == whole.shape and audio.nbytes == whole.nbytes
+    rows = np.random.default_rng(1).permutation(600)[:300]  # Across all three shards.
+    np.testing.assert_array_equal(read_rows(audio, rows), whole[rows])
+    for episode in range(3):  # The gather read the shards' files, not their maps.
+        assert mapped_kib(shard_path(dataset_dir, episode)) == 0
+    # What validation, fingerprints and a device placement read: slices, masks, the whole.
+    np.testing.assert_array_equal(audio[190:360], whole[190:360])
+    np.testing.assert_array_equal(audio[whole[:, 0] > 0], whole[whole[:, 0] > 0])
+    np.testing.assert_array_equal(np.asarray(audio), whole)
