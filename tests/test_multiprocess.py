@@ -164,29 +164,26 @@ def test_bad_distributed_flags_are_refused(cli, synthetic_files, tmp_path):
     assert not (tmp_path / "run").exists()
 
 
-def test_an_absent_coordinator_gives_up_after_the_timeout(synthetic_files, tmp_path):
+@pytest.mark.parametrize(
+    "count, index, expected",
+    [
+        (2, 1, "the coordinator 127.0.0.1:"),  # A peer whose coordinator never starts.
+        (3, 0, "process(es) 1, 2 of 3 did not join"),  # A coordinator whose peers never come.
+    ],
+)
+def test_a_missing_process_is_given_up_on_after_the_timeout(
+    synthetic_files, tmp_path, count, index, expected
+):
     args = [
         *clip(synthetic_files["train"], tmp_path / "run", 1),
-        *distributed(free_port(), 2, 1)[:-1], "3",
-    ]  # fmt: skip
-    started = time.monotonic()
-    [(code, err)] = run_processes([args], timeout=60)
-    assert code == 2, err
-    assert "could not start the multi-process runtime" in err and "Traceback" not in err
-    assert time.monotonic() - started < 45
-    assert not (tmp_path / "run").exists()
-
-
-def test_a_coordinator_whose_peers_never_come_gives_up_after_the_timeout(synthetic_files, tmp_path):
-    args = [
-        *clip(synthetic_files["train"], tmp_path / "run", 1),
-        *distributed(free_port(), 3, 0)[:-1], "3",
+        *distributed(free_port(), count, index)[:-1], "3",
     ]  # fmt: skip
     started = time.monotonic()
     [(code, err)] = run_processes([args], timeout=60)
     assert code == 2, err
     lines = [line for line in err.splitlines() if line.startswith("error:")]
     assert len(lines) == 1 and "Traceback" not in err, err
-    assert "process(es) 1, 2 of 3 did not join" in lines[0] and "within 3 s" in lines[0]
+    assert "could not start the multi-process runtime" in lines[0] and expected in lines[0]
+    assert "within 3 s" in lines[0]
     assert time.monotonic() - started < 45
     assert not (tmp_path / "run").exists()
