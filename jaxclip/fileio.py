@@ -229,11 +229,6 @@ def load_npy_dir(path) -> dict[str, np.ndarray]:
             raise UserInputError(f"{file}: not a plain numeric .npy array ({error})") from None
         except OSError as error:
             raise _open_error(file, error) from None
-        mapping = getattr(array, "_mmap", None)
-        if mapping is not None:
-            # Rows are read in random order: without this hint the kernel reads ahead around
-            # every row it faults in and maps most of the file into the process.
-            mapping.madvise(mmap.MADV_RANDOM)
         arrays[file.stem] = array
     return arrays
 

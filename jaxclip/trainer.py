@@ -196,13 +196,12 @@ def train_run(
         main = is_main_process()
         for note in notes if main else ():
             print(note, file=sys.stderr)
-        # A memory-mapped DS/ (RowShards) becomes one array only when it goes to the devices.
-        arrays = {key: train_data[key] for key in ("audio", "video")}
-        arrays = arrays if host_data else {key: np.asarray(v) for key, v in arrays.items()}
         placement = replicated(mesh) if mesh is not None else None
-        device_train = arrays if host_data else jax.device_put(arrays, placement)
+        arrays = {key: train_data[key] for key in ("audio", "video")}
+        if not host_data:  # A memory-mapped DS/ (RowShards) becomes one array only here.
+            arrays = jax.device_put({k: np.asarray(v) for k, v in arrays.items()}, placement)
         state = place_replicated(state, placement) if mesh is not None else state
-        state = fit(spec, run_epoch, state, device_train, records, best)
+        state = fit(spec, run_epoch, state, arrays, records, best)
         if main:
             finish_run(spec.run_dir, record, spec.epochs)
     return state
