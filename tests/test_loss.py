@@ -68,3 +68,20 @@ def test_gradients_match_finite_differences_and_are_finite():
         audio.astype(np.float32), video.astype(np.float32), jnp.float32(2.6)
     )
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in grads)
+
+
+def test_diagonal_is_argmax_agrees_with_numpy_argmax_ties_included():
+    # Oracle: NumPy's argmax, which picks the first of tied maxima. Rows and columns get ties
+    # before, at and after the diagonal, as duplicated embeddings produce them.
+    from jaxclip.loss import diagonal_is_argmax
+
+    rng = np.random.default_rng(7)
+    logits = rng.integers(-3, 4, size=(64, 64)).astype(np.float32)  # Many exact ties.
+    np.fill_diagonal(logits, rng.integers(2, 4, size=64))
+    logits[5, :] = -np.inf
+    logits[5, 5] = 0.0  # A row whose only finite entry is its diagonal.
+    for axis in (0, 1):
+        expected = np.argmax(logits, axis=axis) == np.arange(64)
+        assert 0 < expected.sum() < 64
+        ours = np.asarray(diagonal_is_argmax(jnp.asarray(logits), axis))
+        np.testing.assert_array_equal(ours, expected)
