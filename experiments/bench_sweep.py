@@ -1,6 +1,8 @@
-"""``steve-audio bench sweep``: K = 4 AV-CLIP configs vmapped in one program against the same 4
+"""``steve-audio bench sweep``: K = 4 AV-CLIP configs trained in one program against the same 4
 trained one after another, at the paper's size (1024 wide, 10 layers) and at a small one (256
-wide, 4 layers). Each contender times whole epochs of ``--steps`` steps at ``--batch-size``,
+wide, 4 layers). The group's program is timed in both layouts of ``jaxclip.sweep``: vmapped
+(what a sweep runs on accelerators and sharded over devices) and side by side (what it runs on
+one CPU device). Each contender times whole epochs of ``--steps`` steps at ``--batch-size``,
 after compiling; rounds alternate, medians are reported. A trial here is one epoch.
 
 Each sequential config compiles its own program (its hyperparameters are constants of its
@@ -60,14 +62,15 @@ def _sequential(trials, data):
     return one_round, compile_seconds
 
 
-def _vmapped(trials, data):
+def _group(trials, data, side_by_side: bool):
     """``(one_round, compile seconds)``: the group compiles one program."""
     started = time.perf_counter()
     states = [init_clip_train_state(*clip_configs(s)) for s in trials]
     stacked = jax.tree.map(lambda *leaves: jnp.stack(leaves), *states)
     hyper = {k: jnp.asarray([s[k] for s in trials]) for k in CLIP_TRACED}
     limits = jnp.full((len(trials),), 10**9, jnp.int32)
-    step = jax.jit(group_epoch_fn(clip_group_body(trials[0])), donate_argnums=0)
+    body = group_epoch_fn(clip_group_body(trials[0]), side_by_side=side_by_side)
+    step = jax.jit(body, donate_argnums=0)
     holder = {"state": stacked, "epoch": 1}
     compiled = step.lower(stacked, hyper, limits, jnp.int32(1), data).compile()
     compile_seconds = time.perf_counter() - started
@@ -84,6 +87,9 @@ def _vmapped(trials, data):
     return one_round, compile_seconds
 
 
+GROUPS = {"vmapped": False, "side by side": True}  # Layout name -> ``side_by_side``.
+
+
 def run_bench_sweep(args) -> int:
     batch_size, steps = args.batch_size, args.steps
     raw = synthesize(batch_size * steps, seed=0)
@@ -91,38 +97,37 @@ def run_bench_sweep(args) -> int:
     print(
         f"bench sweep: K = {len(LEARNING_RATES)} configs, batch {batch_size}, {steps} steps an "
         f"epoch, {args.rounds} rounds, --precision {args.precision}, "
-        f"{jax.devices()[0].platform}"
+        f"{jax.devices()[0].platform}; a sweep on one CPU device runs its groups side by side"
     )
-    print(f"  {'size':<18} {'sequential trials/h':>20} {'vmapped trials/h':>17} {'ratio':>7}")
+    columns = ("sequential", *GROUPS)
+    print(f"  {'trials/h':<18}" + "".join(f"{name:>14}" for name in columns) + "   ratios")
     whole = []
     for label, (hidden, layers) in SIZES.items():
         trials = [
             _settings(lr, hidden, layers, batch_size, args.precision) for lr in LEARNING_RATES
         ]
-        built = {"sequential": _sequential(trials, data), "vmapped": _vmapped(trials, data)}
+        built = {"sequential": _sequential(trials, data)}
+        built.update({name: _group(trials, data, flag) for name, flag in GROUPS.items()})
         times = {name: [] for name in built}
         for _ in range(args.rounds):
             for name, (one_round, _) in built.items():
                 times[name].append(one_round())
         epoch = {name: statistics.median(t) for name, t in times.items()}
         rates = {name: 3600 * len(trials) / seconds for name, seconds in epoch.items()}
-        print(
-            f"  {label:<18} {rates['sequential']:>20.0f} {rates['vmapped']:>17.0f} "
-            f"{rates['vmapped'] / rates['sequential']:>6.2f}x"
-        )
+        print(f"  {label:<18}" + "".join(f"{rates[n]:>14.0f}" for n in columns) + _ratios(rates))
         whole.append((label, {name: (built[name][1], epoch[name]) for name in built}))
     print(
         f"whole trials of {TRIAL_EPOCHS} epochs, projected as compile + {TRIAL_EPOCHS} x the "
-        "median epoch:"
+        "median epoch (compile seconds in brackets):"
     )
-    header = ("compile s, seq / vmap", "seq trials/h", "vmap trials/h", "ratio")
-    print(f"  {'size':<18} {header[0]:>22} {header[1]:>13} {header[2]:>14} {header[3]:>7}")
     for label, parts in whole:
         hours = {name: (c + TRIAL_EPOCHS * e) / 3600 for name, (c, e) in parts.items()}
         rates = {name: len(LEARNING_RATES) / h for name, h in hours.items()}
-        compiles = f"{parts['sequential'][0]:.1f} / {parts['vmapped'][0]:.1f}"
-        print(
-            f"  {label:<18} {compiles:>22} {rates['sequential']:>13.0f} {rates['vmapped']:>14.0f} "
-            f"{rates['vmapped'] / rates['sequential']:>6.2f}x"
-        )
+        cells = "".join(f"{rates[n]:>8.0f} ({parts[n][0]:>4.1f})" for n in columns)
+        print(f"  {label:<18}{cells}{_ratios(rates)}")
     return 0
+
+
+def _ratios(rates: dict) -> str:
+    """Each group layout's rate over the sequential one's."""
+    return "   " + ", ".join(f"{name} {rates[name] / rates['sequential']:.2f}x" for name in GROUPS)

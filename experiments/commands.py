@@ -20,7 +20,7 @@ def register(subparsers) -> None:
     demo.set_defaults(handler=_run_demo)
 
     sweep = subparsers.add_parser(
-        "sweep", help="train a grid of configs, each group of equal shapes as one vmapped program"
+        "sweep", help="train a grid of configs, each group of equal shapes as one compiled program"
     )
     sweep.add_argument("spec", help="SPEC.toml: kind, train, val, base settings, [grid], [zip]")
     sweep.add_argument("--out", required=True, help="sweep directory")

@@ -2,7 +2,7 @@
 
 Builds a small dataset from generated videos with random-init encoders (the plumbing of the
 first stage), synthesises train/val/test splits with disjoint episodes, trains the AV-CLIP,
-evaluates it on the held-out split, sweeps six small configs as vmapped groups, trains the
+evaluates it on the held-out split, sweeps six small configs as grouped programs, trains the
 prior on its embeddings, exports both to
 torch, turns demo audio prompts into STEVE-1 goals, prints tables and writes ``curves.png``.
 """

@@ -1,4 +1,4 @@
-"""The demo's sweep: six small AV-CLIP configs on the demo data, two vmapped groups' worth of
+"""The demo's sweep: six small AV-CLIP configs on the demo data, two groups' worth of
 learning rates and weight decays, printed as a ranked table."""
 
 import argparse

@@ -1,5 +1,5 @@
 """``steve-audio sweep SPEC.toml --out SWEEP``: a grid of training configs, each group of equal
-shapes trained as one vmapped program, with a results table and plots.
+shapes trained as one compiled program, with a results table and plots.
 
 ``SWEEP/`` holds ``sweep.json`` (the validated spec and the data's fingerprints, for
 ``--resume``), ``spec.toml`` (a copy), ``trials/<id>/`` (ordinary run directories),

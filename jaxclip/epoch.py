@@ -55,7 +55,7 @@ def epoch_body(
     min_partial_rows: int = 1,
     batch_sharding=None,
 ):
-    """Builds ``run_epoch(state, data) -> (state, metrics)``, unjitted, so a sweep can vmap it.
+    """Builds ``run_epoch(state, data) -> (state, metrics)``, unjitted, so a sweep can group it.
 
     ``state`` must hold ``key`` (the run's PRNG key) and ``epoch`` (finished epochs, int32);
     ``data`` is a dict of (N, ...) device arrays. Each epoch draws a fresh permutation on the
@@ -123,7 +123,7 @@ def recipe_epoch_fn(
     host_chunk_steps: int | None = None,
 ):
     """The epoch of a run's recipe: its partial batch trained by ``step_fn(..., mask=)`` when
-    the recipe keeps it. ``jitted=False`` gives the body, for a sweep to vmap.
+    the recipe keeps it. ``jitted=False`` gives the body, for a sweep's group.
     ``host_chunk_steps`` streams a host-resident dataset in chunks of that many steps
     (``jaxclip.streaming.HostEpoch``)."""
     step_fn = with_matmul_precision(step_fn, train_config.matmul_precision)

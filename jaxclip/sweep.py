@@ -1,10 +1,19 @@
-"""Many runs of one shape trained as one compiled program: ``vmap`` over a leading trial axis.
+"""Many runs of one shape trained as one compiled program over a leading trial axis.
 
 Every trial is an ordinary run directory: it is opened, initialised, checkpointed, logged and
 finished by the same code as a single run (``jaxclip.trainer``), so its ``run.json``,
 ``metrics.jsonl`` and checkpoints are those of the equivalent single run. Only the epoch is
 shared: the trials' states are stacked, their hyperparameters are arrays with a leading trial
-axis (never Python constants baked into the trace), and one jitted epoch advances them all.
+axis (never Python constants baked into the trace), and one jitted epoch advances them all,
+``vmap``-ped over the trial axis.
+
+On a single CPU device the group's program holds its trials side by side instead: the same
+per-trial epoch, written once per trial (a Python loop at trace time), its hyperparameters still
+read from the arrays. XLA's CPU runtime runs the batched products of a vmapped step through a
+slower path than single products (at paper size a vmapped group of 4 trained each trial at
+0.82-0.94x the speed of the 4 runs one after another); side by side, every trial runs its single
+run's products, and independent trials can share the two cores. Accelerators and a trial axis
+sharded over devices keep ``vmap``, which is what fills a GPU with small networks.
 
 A trial advances only when it is at the group's previous epoch and below its own epoch count,
 so a trial with fewer epochs keeps its state from its last epoch, and a resumed group whose
@@ -62,11 +71,12 @@ def is_finished(trial: Trial) -> bool:
     return bool(finished) and record.get("epochs") == trial.epochs
 
 
-def group_epoch_fn(make_body: Callable[[dict], Callable]):
-    """``(states, hyper, limits, epoch, data) -> (states, metrics)``, vmapped over trials.
+def group_epoch_fn(make_body: Callable[[dict], Callable], *, side_by_side: bool = False):
+    """``(states, hyper, limits, epoch, data) -> (states, metrics)`` over stacked trials.
 
     ``make_body(hyper)`` returns the unjitted epoch of one trial whose hyperparameters are the
-    traced scalars in ``hyper``.
+    traced scalars in ``hyper``. The trials are vmapped, or with ``side_by_side`` written out
+    one by one (see the module's notes); both compute each trial's own epoch.
     """
 
     def one_trial(state, hyper, limit, epoch, data):
@@ -75,12 +85,27 @@ def group_epoch_fn(make_body: Callable[[dict], Callable]):
         new_state = jax.tree.map(lambda new, old: jnp.where(active, new, old), new_state, state)
         return new_state, metrics
 
-    def group(states, hyper, limits, epoch, data):
+    def vmapped(states, hyper, limits, epoch, data):
         return jax.vmap(one_trial, in_axes=(0, 0, 0, None, None))(
             states, hyper, limits, epoch, data
         )
 
-    return group
+    def trial_by_trial(states, hyper, limits, epoch, data):
+        lanes = range(limits.shape[0])
+        return _stack(
+            [one_trial(_lane(states, i), _lane(hyper, i), limits[i], epoch, data) for i in lanes]
+        )
+
+    return trial_by_trial if side_by_side else vmapped
+
+
+def side_by_side_for(devices) -> bool:
+    """Whether a group on ``devices`` holds its trials side by side: on one CPU device."""
+    return len(devices) == 1 and devices[0].platform == "cpu"
+
+
+def _lane(tree, index: int):
+    return jax.tree.map(lambda leaf: leaf[index], tree)
 
 
 def _stack(trees):
@@ -153,11 +178,13 @@ def train_trials(
             devices,
         )
         stacked, hyper, limits, data = placed
-        step = jax.jit(group_epoch_fn(make_body), donate_argnums=0)
+        side_by_side = side_by_side_for(devices)
+        step = jax.jit(group_epoch_fn(make_body, side_by_side=side_by_side), donate_argnums=0)
         started = time.perf_counter()
         compiled = step.lower(stacked, hyper, limits, jnp.int32(1), data).compile()
         print(
-            f"{label}: compiled one epoch of {len(todo)} trials in "
+            f"{label}: compiled one epoch of {len(todo)} trials "
+            f"({'side by side' if side_by_side else 'vmapped'}) in "
             f"{time.perf_counter() - started:.1f} s",
             file=sys.stderr,
         )
@@ -182,7 +209,7 @@ def train_trials(
                             file=sys.stderr,
                         )
                         continue
-                    state = jax.tree.map(lambda leaf, i=lane: leaf[i], stacked)
+                    state = _lane(stacked, lane)
                     record = epoch_record(trial.spec, epoch, train, state, seconds)
                     record_epoch(trial.spec, epoch, record, state, bests[lane])
                     scores[lane] = min(scores[lane], record.get("val_loss", record["train_loss"]))

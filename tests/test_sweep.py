@@ -1,7 +1,9 @@
-"""Sweeps: each vmapped trial equals the same config trained alone; resume, devices, bad specs."""
+"""Sweeps: each trial of a group equals the same config trained alone; resume, devices, layouts,
+bad specs."""
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -235,10 +237,10 @@ lr = [1e-4, 1e-3]
         checkpoint_every=50,
         resume=False,
     )
-    # The prior amplifies rounding: its summed KL makes early gradients ~100x the MSE's, and
-    # Adam turns near-zero ones into +-lr steps. A batched (vmapped) matmul rounds differently
-    # from a single one, so single leaves drift to ~2e-5; the whole tree stays within 1e-5.
-    assert_close_params(params_of(out / "trials" / "t002"), params_of(alone), leaf_rtol=1e-4)
+    # Side by side (one CPU device), the trial runs its single run's products: every leaf
+    # within 1e-5 (on this CPU it is bitwise). A vmapped group's batched products round
+    # differently, which the prior amplifies: single leaves drifted to ~2e-5 that way.
+    assert_close_params(params_of(out / "trials" / "t002"), params_of(alone))
     assert_same_metrics(read_metrics(out / "trials" / "t002"), read_metrics(alone))
     assert (out / "trials" / "t002" / "checkpoints" / "best.npz").is_file()
 
@@ -308,8 +310,44 @@ def test_a_bf16_sweep_trains_its_trials_in_bf16(cli, data_dir, tmp_path):
         resume=False,
     )
     assert json.loads((alone / "run.json").read_text()) == record
-    # bf16 rounds each matmul's inputs, so a batched product's different float32 summation
-    # order can move a value across a bf16 step: the trial matches its single run loosely.
-    assert_close_params(params_of(out / "trials" / name), params_of(alone), rtol=1e-3)
+    # Side by side, the trial's bf16 products are its single run's: as close as in float32.
+    assert_close_params(params_of(out / "trials" / name), params_of(alone))
     result = cli("sweep", spec, "--out", out, "--resume")  # float32 now: a changed spec.
     assert_clean_failure(result, "changed spec")
+
+
+def _group_program_text(side_by_side: bool) -> str:
+    import jax
+    import jax.numpy as jnp
+
+    from experiments.sweep_kinds import CLIP_TRACED, clip_group_body
+    from experiments.sweep_spec import BASE_ONLY, CLIP_SETTINGS
+    from jaxclip.clip_training import init_clip_train_state
+    from jaxclip.sweep import group_epoch_fn
+
+    base = {k: default for k, (_, default) in {**CLIP_SETTINGS, **BASE_ONLY["clip"]}.items()}
+    small = {**base, "batch_size": 32, "hidden_dim": 16, "num_layers": 3}
+    trials = [{**small, "lr": lr} for lr in (1e-3, 3e-3)]
+    states = [init_clip_train_state(*clip_configs(s)) for s in trials]
+    stacked = jax.tree.map(lambda *leaves: jnp.stack(leaves), *states)
+    hyper = {k: jnp.asarray([s[k] for s in trials]) for k in CLIP_TRACED}
+    data = {k: v[:64] for k, v in synthesize(64, seed=0).items() if k in ("audio", "video")}
+    body = group_epoch_fn(clip_group_body(small), side_by_side=side_by_side)
+    limits = jnp.full((2,), 5, jnp.int32)
+    return jax.jit(body).lower(stacked, hyper, limits, jnp.int32(1), data).compile().as_text()
+
+
+def test_a_group_side_by_side_runs_single_products_and_vmapped_batched_ones():
+    # On one CPU device a sweep runs side by side: every product of the compiled group is the
+    # single run's unbatched dot; vmapped, the products carry the trial axis as a batch axis.
+    import jax
+
+    from jaxclip.sweep import side_by_side_for
+
+    batched_dot = re.compile(r" dot\([^\n]*lhs_batch_dims=\{0\}")
+    dots = re.compile(r" dot\(")
+    side_by_side, vmapped = _group_program_text(True), _group_program_text(False)
+    assert len(dots.findall(side_by_side)) > 0 and not batched_dot.search(side_by_side)
+    assert batched_dot.search(vmapped)
+    assert side_by_side_for(jax.devices()[:1]) is (jax.devices()[0].platform == "cpu")
+    assert side_by_side_for(jax.devices()[:1] * 2) is False
