@@ -12,8 +12,8 @@ per-trial epoch, written once per trial (a Python loop at trace time), its hyper
 read from the arrays. XLA's CPU runtime runs the batched products of a vmapped step through a
 slower path than single products (at paper size a vmapped group of 4 trained each trial at
 0.82-0.94x the speed of the 4 runs one after another); side by side, every trial runs its single
-run's products, and independent trials can share the two cores. Accelerators and a trial axis
-sharded over devices keep ``vmap``, which is what fills a GPU with small networks.
+run's products (1.02-1.03x). Accelerators, a trial axis sharded over devices and groups of more
+than ``MAX_SIDE_BY_SIDE`` trials keep ``vmap``, which is what fills a GPU with small networks.
 
 A trial advances only when it is at the group's previous epoch and below its own epoch count,
 so a trial with fewer epochs keeps its state from its last epoch, and a resumed group whose
@@ -99,9 +99,17 @@ def group_epoch_fn(make_body: Callable[[dict], Callable], *, side_by_side: bool 
     return trial_by_trial if side_by_side else vmapped
 
 
-def side_by_side_for(devices) -> bool:
-    """Whether a group on ``devices`` holds its trials side by side: on one CPU device."""
-    return len(devices) == 1 and devices[0].platform == "cpu"
+# Side by side, the program holds one copy of the epoch per trial, so its compile grows with
+# the group (small size: 12 trials compiled 4x as long as 4), where a vmapped group's compile
+# does not. Larger groups stay vmapped; ``--max-parallel`` can chunk them instead.
+MAX_SIDE_BY_SIDE = 8
+
+
+def side_by_side_for(devices, trials: int) -> bool:
+    """Whether a group of ``trials`` on ``devices`` holds them side by side: on one CPU device,
+    up to ``MAX_SIDE_BY_SIDE`` trials."""
+    single_cpu = len(devices) == 1 and devices[0].platform == "cpu"
+    return single_cpu and trials <= MAX_SIDE_BY_SIDE
 
 
 def _lane(tree, index: int):
@@ -178,7 +186,7 @@ def train_trials(
             devices,
         )
         stacked, hyper, limits, data = placed
-        side_by_side = side_by_side_for(devices)
+        side_by_side = side_by_side_for(devices, len(todo))
         step = jax.jit(group_epoch_fn(make_body, side_by_side=side_by_side), donate_argnums=0)
         started = time.perf_counter()
         compiled = step.lower(stacked, hyper, limits, jnp.int32(1), data).compile()

@@ -342,12 +342,14 @@ def test_a_group_side_by_side_runs_single_products_and_vmapped_batched_ones():
     # single run's unbatched dot; vmapped, the products carry the trial axis as a batch axis.
     import jax
 
-    from jaxclip.sweep import side_by_side_for
+    from jaxclip.sweep import MAX_SIDE_BY_SIDE, side_by_side_for
 
     batched_dot = re.compile(r" dot\([^\n]*lhs_batch_dims=\{0\}")
     dots = re.compile(r" dot\(")
     side_by_side, vmapped = _group_program_text(True), _group_program_text(False)
     assert len(dots.findall(side_by_side)) > 0 and not batched_dot.search(side_by_side)
     assert batched_dot.search(vmapped)
-    assert side_by_side_for(jax.devices()[:1]) is (jax.devices()[0].platform == "cpu")
-    assert side_by_side_for(jax.devices()[:1] * 2) is False
+    one = jax.devices()[:1]
+    assert side_by_side_for(one, MAX_SIDE_BY_SIDE) is (one[0].platform == "cpu")
+    assert side_by_side_for(one, MAX_SIDE_BY_SIDE + 1) is False  # Its compile would grow.
+    assert side_by_side_for(one * 2, 2) is False
