@@ -128,6 +128,20 @@ def with_nontrivial_layer_norms(params, seed=0):
     return params
 
 
+def test_row_groups_split_the_batch_only_on_a_single_cpu_device():
+    # The grouped step's math is checked against torch above; this is the choice of when to
+    # use it. The sharding stand-ins carry only what the choice reads: their mesh's size.
+    from types import SimpleNamespace
+
+    from prior.training import CPU_ROW_GROUPS, row_groups_for
+
+    on_cpu = jax.default_backend() == "cpu"
+    assert row_groups_for(None) == (CPU_ROW_GROUPS if on_cpu else 1) and CPU_ROW_GROUPS == 2
+    one_device = SimpleNamespace(mesh=SimpleNamespace(size=1))
+    assert row_groups_for(one_device) == row_groups_for(None)
+    assert row_groups_for(SimpleNamespace(mesh=SimpleNamespace(size=2))) == 1
+
+
 def test_encoder_and_decoder_match_torch_layout():
     params = with_nontrivial_layer_norms(init_cvae(jax.random.PRNGKey(1), CONFIG))
     module = to_torch(params)
