@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from experiments.sweep_kinds import CLIP_TRACED, clip_configs, clip_group_body
 from experiments.sweep_spec import CLIP_SETTINGS
 from jaxclip.clip_training import init_clip_train_state, make_clip_epoch_fn
-from jaxclip.sweep import group_epoch_fn
+from jaxclip.sweep import MAX_SIDE_BY_SIDE, group_epoch_fn
 from jaxclip.synth import synthesize
 
 LEARNING_RATES = (3e-4, 1e-3, 2e-3, 3e-3)
@@ -97,7 +97,8 @@ def run_bench_sweep(args) -> int:
     print(
         f"bench sweep: K = {len(LEARNING_RATES)} configs, batch {batch_size}, {steps} steps an "
         f"epoch, {args.rounds} rounds, --precision {args.precision}, "
-        f"{jax.devices()[0].platform}; a sweep on one CPU device runs its groups side by side"
+        f"{jax.devices()[0].platform}; a sweep on one CPU device holds up to "
+        f"{MAX_SIDE_BY_SIDE} trials side by side"
     )
     columns = ("sequential", *GROUPS)
     print(f"  {'trials/h':<18}" + "".join(f"{name:>14}" for name in columns) + "   ratios")
