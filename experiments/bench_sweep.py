@@ -1,9 +1,11 @@
 """``steve-audio bench sweep``: K = 4 AV-CLIP configs trained in one program against the same 4
 trained one after another, at the paper's size (1024 wide, 10 layers) and at a small one (256
-wide, 4 layers). The group's program is timed in both layouts of ``jaxclip.sweep``: vmapped
-(what a sweep runs on accelerators and sharded over devices) and side by side (what it runs on
-one CPU device). Each contender times whole epochs of ``--steps`` steps at ``--batch-size``,
-after compiling; rounds alternate, medians are reported. A trial here is one epoch.
+wide, 4 layers). The group's program is timed in the layouts of ``jaxclip.sweep``: vmapped
+(what a sweep runs on accelerators) and side by side on one device, and, where the CPU is split
+into several devices as the ``sweep`` command splits it (one per core), side by side on each of
+them: what the sweep command runs here. Each contender times whole epochs of ``--steps`` steps
+at ``--batch-size``, after compiling; rounds alternate, medians are reported. A trial here is
+one epoch. The sequential runs use one device, as ``train-clip`` does.
 
 Each sequential config compiles its own program (its hyperparameters are constants of its
 trace), where the group compiles once, so the compile times are measured too, and a second
@@ -19,7 +21,13 @@ import jax.numpy as jnp
 from experiments.sweep_kinds import CLIP_TRACED, clip_configs, clip_group_body
 from experiments.sweep_spec import CLIP_SETTINGS
 from jaxclip.clip_training import init_clip_train_state, make_clip_epoch_fn
-from jaxclip.sweep import MAX_SIDE_BY_SIDE, group_epoch_fn
+from jaxclip.sweep import (
+    MAX_SIDE_BY_SIDE,
+    group_devices,
+    group_epoch_fn,
+    place_group,
+    trial_mesh,
+)
 from jaxclip.synth import synthesize
 
 LEARNING_RATES = (3e-4, 1e-3, 2e-3, 3e-3)
@@ -62,14 +70,19 @@ def _sequential(trials, data):
     return one_round, compile_seconds
 
 
-def _group(trials, data, side_by_side: bool):
-    """``(one_round, compile seconds)``: the group compiles one program."""
+def _group(trials, data, side_by_side: bool, devices):
+    """``(one_round, compile seconds)``: the group compiles one program, over ``devices``."""
     started = time.perf_counter()
     states = [init_clip_train_state(*clip_configs(s)) for s in trials]
-    stacked = jax.tree.map(lambda *leaves: jnp.stack(leaves), *states)
-    hyper = {k: jnp.asarray([s[k] for s in trials]) for k in CLIP_TRACED}
-    limits = jnp.full((len(trials),), 10**9, jnp.int32)
-    body = group_epoch_fn(clip_group_body(trials[0]), side_by_side=side_by_side)
+    mesh = trial_mesh(group_devices(devices, len(trials)))
+    stacked, hyper, limits, data = place_group(
+        jax.tree.map(lambda *leaves: jnp.stack(leaves), *states),
+        {k: jnp.asarray([s[k] for s in trials]) for k in CLIP_TRACED},
+        jnp.full((len(trials),), 10**9, jnp.int32),
+        data,
+        mesh,
+    )
+    body = group_epoch_fn(clip_group_body(trials[0]), side_by_side=side_by_side, mesh=mesh)
     step = jax.jit(body, donate_argnums=0)
     holder = {"state": stacked, "epoch": 1}
     compiled = step.lower(stacked, hyper, limits, jnp.int32(1), data).compile()
@@ -87,20 +100,27 @@ def _group(trials, data, side_by_side: bool):
     return one_round, compile_seconds
 
 
-GROUPS = {"vmapped": False, "side by side": True}  # Layout name -> ``side_by_side``.
+def _layouts() -> dict:
+    """Layout name -> (``side_by_side``, devices)."""
+    devices = jax.devices()
+    layouts = {"vmapped": (False, devices[:1]), "side by side": (True, devices[:1])}
+    if len(devices) > 1:
+        layouts[f"{len(devices)} devices"] = (True, devices)
+    return layouts
 
 
 def run_bench_sweep(args) -> int:
     batch_size, steps = args.batch_size, args.steps
     raw = synthesize(batch_size * steps, seed=0)
     data = jax.device_put({"audio": raw["audio"], "video": raw["video"]})
+    layouts = _layouts()
     print(
         f"bench sweep: K = {len(LEARNING_RATES)} configs, batch {batch_size}, {steps} steps an "
         f"epoch, {args.rounds} rounds, --precision {args.precision}, "
-        f"{jax.devices()[0].platform}; a sweep on one CPU device holds up to "
+        f"{len(jax.devices())} {jax.devices()[0].platform} device(s); a CPU device holds up to "
         f"{MAX_SIDE_BY_SIDE} trials side by side"
     )
-    columns = ("sequential", *GROUPS)
+    columns = ("sequential", *layouts)
     print(f"  {'trials/h':<18}" + "".join(f"{name:>14}" for name in columns) + "   ratios")
     whole = []
     for label, (hidden, layers) in SIZES.items():
@@ -108,7 +128,7 @@ def run_bench_sweep(args) -> int:
             _settings(lr, hidden, layers, batch_size, args.precision) for lr in LEARNING_RATES
         ]
         built = {"sequential": _sequential(trials, data)}
-        built.update({name: _group(trials, data, flag) for name, flag in GROUPS.items()})
+        built.update({name: _group(trials, data, *layout) for name, layout in layouts.items()})
         times = {name: [] for name in built}
         for _ in range(args.rounds):
             for name, (one_round, _) in built.items():
@@ -131,4 +151,5 @@ def run_bench_sweep(args) -> int:
 
 def _ratios(rates: dict) -> str:
     """Each group layout's rate over the sequential one's."""
-    return "   " + ", ".join(f"{name} {rates[name] / rates['sequential']:.2f}x" for name in GROUPS)
+    groups = [name for name in rates if name != "sequential"]
+    return "   " + ", ".join(f"{name} {rates[name] / rates['sequential']:.2f}x" for name in groups)

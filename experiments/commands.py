@@ -31,6 +31,13 @@ def register(subparsers) -> None:
         default=None,
         help="train at most K trials of a group at once (memory); default: the whole group",
     )
+    sweep.add_argument(
+        "--cpu-devices",
+        type=positive_int,
+        default=None,
+        help="on CPU, split the host into N devices that train a group's trials concurrently "
+        "(default: one per usable core; 1 keeps a single device)",
+    )
     add_precision_argument(sweep, default=None)
     sweep.set_defaults(handler=_run_sweep)
 
@@ -94,13 +101,18 @@ def _run_demo(args) -> int:
 
 def _run_sweep(args) -> int:
     from experiments.sweep import run_sweep
+    from jaxclip.devices import split_cpu_into_devices
 
+    split_cpu_into_devices(args.cpu_devices)  # Before the sweep's first JAX operation.
     return run_sweep(args)
 
 
 def _run_bench(args) -> int:
     if args.target == "sweep":
         from experiments.bench_sweep import run_bench_sweep
+        from jaxclip.devices import split_cpu_into_devices
+
+        split_cpu_into_devices()  # As the sweep command does; its single runs use one.
 
         args.steps = args.steps or 3
         return run_bench_sweep(args)

@@ -7,6 +7,8 @@ loss sees every audio against every video of the global batch, and BatchNorm's s
 over the global batch. The math does not depend on the device count.
 """
 
+import os
+
 import jax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
@@ -57,3 +59,30 @@ def check_batch_divisible(batch_size: int, mesh: Mesh) -> None:
             f"--batch-size {batch_size} is not divisible by the {count} devices; use a multiple "
             f"of {count}, such as {options} (or fewer --devices)"
         )
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity, as taskset or a cgroup sets it)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+
+
+def split_cpu_into_devices(count: int | None = None) -> int:
+    """Presents the host CPU as ``count`` JAX devices (default: one per usable core); returns
+    how many CPU devices the process has.
+
+    Several CPU devices run their programs concurrently, each on its own runtime thread, where
+    one device's program keeps the cores busy only as far as its own operations allow. A sweep
+    spreads its trials over them. The split must precede JAX's first operation: once the
+    backend is up (a command run inside a process that already used JAX), or where the user
+    chose a device count (``XLA_FLAGS``, ``JAX_NUM_CPU_DEVICES``), the devices stay as they are.
+    """
+    chosen = count or usable_cores()
+    user_set = "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "")
+    if count is None and (user_set or jax.config.jax_num_cpu_devices != -1):
+        chosen = None
+    if chosen is not None:
+        try:
+            jax.config.update("jax_num_cpu_devices", chosen)
+        except RuntimeError:  # The backend is already initialised.
+            pass
+    return len(jax.devices("cpu"))

@@ -7,19 +7,24 @@ shared: the trials' states are stacked, their hyperparameters are arrays with a 
 axis (never Python constants baked into the trace), and one jitted epoch advances them all,
 ``vmap``-ped over the trial axis.
 
-On a single CPU device the group's program holds its trials side by side instead: the same
-per-trial epoch, written once per trial (a Python loop at trace time), its hyperparameters still
-read from the arrays. XLA's CPU runtime runs the batched products of a vmapped step through a
+On CPU devices the group's program holds its trials side by side instead: the same per-trial
+epoch, written once per trial (a Python loop at trace time), its hyperparameters still read
+from the arrays. XLA's CPU runtime runs the batched products of a vmapped step through a
 slower path than single products (at paper size a vmapped group of 4 trained each trial at
 0.82-0.94x the speed of the 4 runs one after another); side by side, every trial runs its single
-run's products (1.02-1.03x). Accelerators, a trial axis sharded over devices and groups of more
-than ``MAX_SIDE_BY_SIDE`` trials keep ``vmap``, which is what fills a GPU with small networks.
+run's products (1.02-1.03x). The ``sweep`` command splits the CPU into one device per core
+(``jaxclip.devices.split_cpu_into_devices``) and spreads a group's trials over them, each device
+holding its share side by side (``shard_map``): the devices run concurrently, where one
+device's program left the cores partly idle. Accelerators and groups of more than
+``MAX_SIDE_BY_SIDE`` trials a device keep ``vmap``, which is what fills a GPU with small
+networks.
 
 A trial advances only when it is at the group's previous epoch and below its own epoch count,
 so a trial with fewer epochs keeps its state from its last epoch, and a resumed group whose
 trials were checkpointed at different epochs lets the laggards catch up first. With more than
-one device the trial axis is sharded over a 1-D mesh, the data replicated; the group is padded
-with never-active copies to a multiple of the device count.
+one device the trial axis is sharded over a 1-D mesh (``TRIAL_AXIS``), the data replicated; a
+group uses at most one device per trial and is padded with never-active copies to a multiple of
+its device count.
 """
 
 import contextlib
@@ -71,12 +76,19 @@ def is_finished(trial: Trial) -> bool:
     return bool(finished) and record.get("epochs") == trial.epochs
 
 
-def group_epoch_fn(make_body: Callable[[dict], Callable], *, side_by_side: bool = False):
+TRIAL_AXIS = "trials"
+
+
+def group_epoch_fn(
+    make_body: Callable[[dict], Callable], *, side_by_side: bool = False, mesh: Mesh | None = None
+):
     """``(states, hyper, limits, epoch, data) -> (states, metrics)`` over stacked trials.
 
     ``make_body(hyper)`` returns the unjitted epoch of one trial whose hyperparameters are the
     traced scalars in ``hyper``. The trials are vmapped, or with ``side_by_side`` written out
-    one by one (see the module's notes); both compute each trial's own epoch.
+    one by one (see the module's notes); both compute each trial's own epoch. ``mesh``: the
+    devices the trial axis is sharded over. Vmapped, the inputs' shardings carry it (XLA
+    partitions the batched program); side by side, each device writes out its own trials.
     """
 
     def one_trial(state, hyper, limit, epoch, data):
@@ -96,20 +108,39 @@ def group_epoch_fn(make_body: Callable[[dict], Callable], *, side_by_side: bool 
             [one_trial(_lane(states, i), _lane(hyper, i), limits[i], epoch, data) for i in lanes]
         )
 
-    return trial_by_trial if side_by_side else vmapped
+    if not side_by_side:
+        return vmapped
+    if mesh is None or mesh.size == 1:
+        return trial_by_trial
+    by_trial, everywhere = PartitionSpec(TRIAL_AXIS), PartitionSpec()
+    # Each device's trials never meet another device's, so the body holds no collective and
+    # the varying-across-devices check has nothing to verify.
+    return jax.shard_map(
+        trial_by_trial,
+        mesh=mesh,
+        in_specs=(by_trial, by_trial, by_trial, everywhere, everywhere),
+        out_specs=(by_trial, by_trial),
+        check_vma=False,
+    )
 
 
-# Side by side, the program holds one copy of the epoch per trial, so its compile grows with
-# the group (small size: 12 trials compiled 4x as long as 4), where a vmapped group's compile
-# does not. Larger groups stay vmapped; ``--max-parallel`` can chunk them instead.
+# Side by side, the program holds one copy of the epoch per trial of a device, so its compile
+# grows with the group (small size: 12 trials compiled 4x as long as 4), where a vmapped group's
+# compile does not. Larger groups stay vmapped; ``--max-parallel`` can chunk them instead.
 MAX_SIDE_BY_SIDE = 8
 
 
+def group_devices(devices, trials: int) -> list:
+    """The devices a group of ``trials`` uses: one per trial at most, since a padded lane costs
+    a whole trial's work."""
+    return list(devices)[: max(1, min(len(devices), trials))]
+
+
 def side_by_side_for(devices, trials: int) -> bool:
-    """Whether a group of ``trials`` on ``devices`` holds them side by side: on one CPU device,
-    up to ``MAX_SIDE_BY_SIDE`` trials."""
-    single_cpu = len(devices) == 1 and devices[0].platform == "cpu"
-    return single_cpu and trials <= MAX_SIDE_BY_SIDE
+    """Whether a group of ``trials`` on ``devices`` holds them side by side: on CPU devices, up
+    to ``MAX_SIDE_BY_SIDE`` trials a device."""
+    on_cpu = all(device.platform == "cpu" for device in devices)
+    return on_cpu and math.ceil(trials / len(devices)) <= MAX_SIDE_BY_SIDE
 
 
 def _lane(tree, index: int):
@@ -120,16 +151,22 @@ def _stack(trees):
     return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
 
 
+def trial_mesh(devices) -> Mesh | None:
+    """The 1-D mesh over ``devices`` that the trial axis is sharded over; None for one device."""
+    return Mesh(np.array(devices), (TRIAL_AXIS,)) if len(devices) > 1 else None
+
+
 def _hyper_arrays(trials: list[Trial]) -> dict:
     return {key: jnp.asarray([trial.hyper[key] for trial in trials]) for key in trials[0].hyper}
 
 
-def _place(states, hyper, limits, data, devices):
-    if len(devices) <= 1:
+def place_group(states, hyper, limits, data, mesh: Mesh | None):
+    """The group's inputs on its devices: trial-stacked trees split over ``mesh``'s trial axis,
+    the data replicated."""
+    if mesh is None:
         return jax.device_put((states, hyper, limits, data))
-    mesh = Mesh(np.array(devices), ("trials",))
     by_trial, replicated = (
-        NamedSharding(mesh, PartitionSpec("trials")),
+        NamedSharding(mesh, PartitionSpec(TRIAL_AXIS)),
         NamedSharding(mesh, PartitionSpec()),
     )
     return (
@@ -157,7 +194,8 @@ def train_trials(
     todo = [t for t in trials if not (resume and is_finished(t))]
     if not todo:
         return []
-    devices = list(devices or jax.local_devices())
+    devices = group_devices(devices or jax.local_devices(), len(todo))
+    mesh = trial_mesh(devices)
     with contextlib.ExitStack() as stack:
         opened = [
             stack.enter_context(
@@ -178,21 +216,23 @@ def train_trials(
         padding = -len(todo) % len(devices)
         lanes = todo + [todo[0]] * padding  # Padded lanes never advance: their limit is 0.
         limits = jnp.asarray([t.epochs for t in todo] + [0] * padding, jnp.int32)
-        placed = _place(
+        placed = place_group(
             _stack(states + [states[0]] * padding),
             _hyper_arrays(lanes),
             limits,
             {"audio": train_data["audio"], "video": train_data["video"]},
-            devices,
+            mesh,
         )
         stacked, hyper, limits, data = placed
         side_by_side = side_by_side_for(devices, len(todo))
-        step = jax.jit(group_epoch_fn(make_body, side_by_side=side_by_side), donate_argnums=0)
+        body = group_epoch_fn(make_body, side_by_side=side_by_side, mesh=mesh)
+        step = jax.jit(body, donate_argnums=0)
         started = time.perf_counter()
         compiled = step.lower(stacked, hyper, limits, jnp.int32(1), data).compile()
         print(
-            f"{label}: compiled one epoch of {len(todo)} trials "
-            f"({'side by side' if side_by_side else 'vmapped'}) in "
+            f"{label}: compiled one epoch of {_count(todo, 'trial')} "
+            f"({'side by side' if side_by_side else 'vmapped'} on "
+            f"{_count(devices, devices[0].platform + ' device')}) in "
             f"{time.perf_counter() - started:.1f} s",
             file=sys.stderr,
         )
@@ -231,6 +271,10 @@ def train_trials(
         finally:
             bar.close()
     return todo
+
+
+def _count(items, noun: str) -> str:
+    return f"{len(items)} {noun}{'s' if len(items) > 1 else ''}"
 
 
 def _best_so_far(trials: list[Trial], scores: list[float]) -> dict:

@@ -1,17 +1,28 @@
 """Shared fixtures: small configs, synthetic datasets and an in-process CLI runner."""
 
+import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
+import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+
+# The suite's own process has one CPU device, started here, so a sweep run in process leaves
+# it as it is (the sweep command splits a fresh process's CPU into one device per core);
+# tests of several devices run their own processes.
+jax.config.update("jax_num_cpu_devices", 1)
+jax.devices()
 
 from jaxclip.cli import main  # noqa: E402
 from jaxclip.fileio import save_npz_atomic  # noqa: E402
 from jaxclip.synth import synthesize  # noqa: E402
 
+ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 SMALL_NET = ["--hidden-dim", "32", "--num-layers", "3"]
 SMALL_PRIOR = ["--hidden-dim", "32", "--latent-dim", "8", "--batch-size", "64"]
@@ -154,3 +165,20 @@ def exported(pipeline, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("export")
     assert main([str(a) for a in export_args(pipeline, out)]) == 0
     return out
+
+
+def run_python(code: str, *arguments: str, env_extra=None) -> tuple:
+    """Runs ``code`` in a fresh interpreter (a device count is fixed at JAX's start), with
+    ``env_extra`` in its environment; returns the JSON its last stdout line prints, and its
+    stderr."""
+    env = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2", **(env_extra or {})}
+    result = subprocess.run(
+        [sys.executable, "-c", code, *arguments],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stderr
+    return json.loads(result.stdout.strip().splitlines()[-1]), result.stderr

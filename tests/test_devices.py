@@ -2,8 +2,6 @@
 
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -11,10 +9,10 @@ import pytest
 
 from jaxclip.checkpoint import META_KEY
 from jaxclip.rundir import checkpoint_path
-from tests.conftest import SMALL_NET, SMALL_PRIOR, assert_clean_failure
+from tests.conftest import SMALL_NET, SMALL_PRIOR, assert_clean_failure, run_python
 
 ROOT = Path(__file__).resolve().parents[1]
-FOUR_DEVICES = {"XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+FOUR = {"env_extra": {"XLA_FLAGS": "--xla_force_host_platform_device_count=4"}}
 # Runs CLI invocations one after another in one process; prints their exit codes as JSON.
 RUNNER = """
 import json, sys
@@ -29,24 +27,9 @@ print(json.dumps(codes))
 """
 
 
-def run_python(code: str, *arguments: str, env_extra=FOUR_DEVICES) -> tuple:
-    """Runs ``code`` in a fresh interpreter (the device count is fixed at JAX's start); returns
-    the JSON its last stdout line prints, and its stderr."""
-    env = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2", **env_extra}
-    result = subprocess.run(
-        [sys.executable, "-c", code, *arguments],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert result.returncode == 0, result.stderr
-    return json.loads(result.stdout.strip().splitlines()[-1]), result.stderr
-
-
 def run_in_process(invocations):
-    return run_python(RUNNER, json.dumps([[str(a) for a in args] for args in invocations]))
+    invocations = json.dumps([[str(a) for a in args] for args in invocations])
+    return run_python(RUNNER, invocations, **FOUR)
 
 
 def params_of(run_dir) -> dict:
@@ -173,5 +156,38 @@ print(json.dumps({"all_reduce": "all-reduce" in text, "quarter_batch": "f32[16,5
 def test_the_batch_is_split_over_the_devices():
     # The oracle above is the math; this checks that the work really is split: XLA's SPMD
     # program holds a quarter of the batch per device and all-reduces across them.
-    found, _ = run_python(SHARDED_PROGRAM)
+    found, _ = run_python(SHARDED_PROGRAM, **FOUR)
     assert found == {"all_reduce": True, "quarter_batch": True, "whole_batch": False}, found
+
+
+# Pins the process to its first core, then asks for the default split and for 3 devices in
+# fresh interpreters; prints the device counts it got.
+SPLIT = """
+import json, os, subprocess, sys
+code = "from jaxclip.devices import split_cpu_into_devices as s; print(s({}))"
+first_core = lambda: os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+counts = {}
+for count in ("", "3"):
+    out = subprocess.run([sys.executable, "-c", code.format(count)], preexec_fn=first_core,
+                         capture_output=True, text=True, check=True)
+    counts[count or "default"] = int(out.stdout.split()[-1])
+print(json.dumps(counts))
+"""
+SPLIT_BY_DEFAULT = "from jaxclip.devices import split_cpu_into_devices as s; print(s())"
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="needs CPU affinity")
+def test_the_cpu_splits_into_one_device_per_usable_core_or_as_asked():
+    counts, _ = run_python(SPLIT, env_extra={"XLA_FLAGS": ""})
+    assert counts == {"default": 1, "3": 3}
+
+
+def test_a_chosen_device_count_and_a_started_backend_are_left_alone():
+    import jax
+
+    from jaxclip.devices import split_cpu_into_devices
+
+    # This process's backend is up (one CPU device, tests/conftest.py): a split changes nothing.
+    assert split_cpu_into_devices(4) == len(jax.devices("cpu")) == 1
+    count, _ = run_python(SPLIT_BY_DEFAULT, **FOUR)
+    assert count == 4  # XLA_FLAGS's count, not one per core.

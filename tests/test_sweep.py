@@ -20,7 +20,7 @@ from jaxclip.fileio import save_npz_atomic
 from jaxclip.rundir import checkpoint_path, read_metrics
 from jaxclip.synth import synthesize
 from prior.training import train_prior_run
-from tests.conftest import assert_clean_failure
+from tests.conftest import assert_clean_failure, run_python
 
 ROOT = Path(__file__).resolve().parents[1]
 TIMING = ("samples_per_s", "epoch_seconds")
@@ -171,34 +171,71 @@ def sweep_process(spec, out, *extra, env_extra=None):
     )
 
 
-def test_a_killed_sweep_resumes_bitwise(clip_sweep, tmp_path):
+# Split into two CPU devices, as the sweep command splits a two-core host by default. With
+# --max-parallel 3 the first group's chunk (3 trials) spreads over both devices with one
+# never-active padding lane, and the last trial trains on one device.
+TWO_DEVICES = ("--cpu-devices", "2", "--max-parallel", "3")
+
+
+@pytest.fixture(scope="module")
+def two_device_sweep(clip_sweep, tmp_path_factory):
+    out = tmp_path_factory.mktemp("two_devices") / "sweep"
+    result = sweep_process(clip_sweep["spec"], out, *TWO_DEVICES)
+    assert result.returncode == 0, result.stderr
+    assert "3 trials (side by side on 2 cpu devices)" in result.stderr
+    assert "1 trial (side by side on 1 cpu device)" in result.stderr
+    return out
+
+
+def test_a_killed_sweep_resumes_bitwise(clip_sweep, two_device_sweep, tmp_path):
     out = tmp_path / "killed"
     # Killed right after the first trial's epoch-2 checkpoint: the others are at epoch 1.
-    killed = sweep_process(clip_sweep["spec"], out, env_extra={CRASH_ENV: "checkpoint-renamed:2"})
+    crash = {CRASH_ENV: "checkpoint-renamed:2"}
+    killed = sweep_process(clip_sweep["spec"], out, *TWO_DEVICES, env_extra=crash)
     assert killed.returncode == -9, killed.stderr
-    resumed = sweep_process(clip_sweep["spec"], out, "--resume")
+    resumed = sweep_process(clip_sweep["spec"], out, *TWO_DEVICES, "--resume")
     assert resumed.returncode == 0, resumed.stderr
     for name in clip_sweep["trials"]:
-        ours, whole = (
-            params_of(out / "trials" / name),
-            params_of(clip_sweep["out"] / "trials" / name),
-        )
+        ours = params_of(out / "trials" / name)
+        whole = params_of(two_device_sweep / "trials" / name)
         for key in whole:
             np.testing.assert_array_equal(ours[key], whole[key], err_msg=f"{name} {key}")
         assert strip(read_metrics(out / "trials" / name)) == strip(
-            read_metrics(clip_sweep["out"] / "trials" / name)
+            read_metrics(two_device_sweep / "trials" / name)
         )
 
 
-def test_the_trial_axis_shards_over_two_devices(clip_sweep, tmp_path):
-    out = tmp_path / "two_devices"
-    flags = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
-    result = sweep_process(clip_sweep["spec"], out, "--max-parallel", "3", env_extra=flags)
-    assert result.returncode == 0, result.stderr
+def test_the_trial_axis_shards_over_two_devices(clip_sweep, two_device_sweep):
+    # Side by side on each device, a trial still runs its single run's products: it matches
+    # the one-device sweep (and so its single run) within 1e-5, with the same metrics.
     for name in clip_sweep["trials"]:
-        assert_close_params(
-            params_of(out / "trials" / name), params_of(clip_sweep["out"] / "trials" / name)
-        )
+        ours, one_device = two_device_sweep / "trials" / name, clip_sweep["out"] / "trials" / name
+        assert_close_params(params_of(ours), params_of(one_device))
+        assert_same_metrics(read_metrics(ours), read_metrics(one_device))
+
+
+def test_both_layouts_split_the_trial_axis_over_two_devices():
+    # Over two CPU devices (a subprocess of its own), each device trains half of the trials:
+    # vmapped (the layout of accelerators) through XLA's partitioner, side by side through
+    # shard_map with no batched product. Both match one device's side-by-side group.
+    code = "import json; from tests.sweep_groups import report_layouts_over_two_devices as r; "
+    two = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    report, _ = run_python(code + "print(json.dumps(r()))", env_extra=two)
+    for layout in ("vmapped", "side by side"):
+        assert report[layout]["error"] <= 1e-5, report
+        assert report[layout]["shard_trials"] == [2] and report[layout]["devices"] == 2, report
+    assert report["vmapped"]["batched_dot"] and not report["side by side"]["batched_dot"]
+
+
+def test_a_group_uses_at_most_one_device_per_trial():
+    import jax
+
+    from jaxclip.sweep import group_devices
+
+    devices = [jax.devices()[0]] * 4  # Stand-ins: only their count matters.
+    assert len(group_devices(devices, 3)) == 3
+    assert len(group_devices(devices, 9)) == 4
+    assert len(group_devices(devices, 1)) == 1
 
 
 def test_a_prior_sweep_trial_equals_its_single_run(cli, pipeline, tmp_path):
@@ -318,23 +355,10 @@ def test_a_bf16_sweep_trains_its_trials_in_bf16(cli, data_dir, tmp_path):
 
 def _group_program_text(side_by_side: bool) -> str:
     import jax
-    import jax.numpy as jnp
 
-    from experiments.sweep_kinds import CLIP_TRACED, clip_group_body
-    from experiments.sweep_spec import BASE_ONLY, CLIP_SETTINGS
-    from jaxclip.clip_training import init_clip_train_state
-    from jaxclip.sweep import group_epoch_fn
+    from tests.sweep_groups import compiled_group
 
-    base = {k: default for k, (_, default) in {**CLIP_SETTINGS, **BASE_ONLY["clip"]}.items()}
-    small = {**base, "batch_size": 32, "hidden_dim": 16, "num_layers": 3}
-    trials = [{**small, "lr": lr} for lr in (1e-3, 3e-3)]
-    states = [init_clip_train_state(*clip_configs(s)) for s in trials]
-    stacked = jax.tree.map(lambda *leaves: jnp.stack(leaves), *states)
-    hyper = {k: jnp.asarray([s[k] for s in trials]) for k in CLIP_TRACED}
-    data = {k: v[:64] for k, v in synthesize(64, seed=0).items() if k in ("audio", "video")}
-    body = group_epoch_fn(clip_group_body(small), side_by_side=side_by_side)
-    limits = jnp.full((2,), 5, jnp.int32)
-    return jax.jit(body).lower(stacked, hyper, limits, jnp.int32(1), data).compile().as_text()
+    return compiled_group(side_by_side, jax.devices()[:1])[0].as_text()
 
 
 def test_a_group_side_by_side_runs_single_products_and_vmapped_batched_ones():
@@ -343,8 +367,8 @@ def test_a_group_side_by_side_runs_single_products_and_vmapped_batched_ones():
     import jax
 
     from jaxclip.sweep import MAX_SIDE_BY_SIDE, side_by_side_for
+    from tests.sweep_groups import BATCHED_DOT as batched_dot
 
-    batched_dot = re.compile(r" dot\([^\n]*lhs_batch_dims=\{0\}")
     dots = re.compile(r" dot\(")
     side_by_side, vmapped = _group_program_text(True), _group_program_text(False)
     assert len(dots.findall(side_by_side)) > 0 and not batched_dot.search(side_by_side)
@@ -352,4 +376,5 @@ def test_a_group_side_by_side_runs_single_products_and_vmapped_batched_ones():
     one = jax.devices()[:1]
     assert side_by_side_for(one, MAX_SIDE_BY_SIDE) is (one[0].platform == "cpu")
     assert side_by_side_for(one, MAX_SIDE_BY_SIDE + 1) is False  # Its compile would grow.
-    assert side_by_side_for(one * 2, 2) is False
+    assert side_by_side_for(one * 2, 2) is (one[0].platform == "cpu")  # One trial a device.
+    assert side_by_side_for(one * 2, 2 * MAX_SIDE_BY_SIDE + 1) is False
