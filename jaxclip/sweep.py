@@ -16,9 +16,9 @@ run's products (1.02-1.03x). The ``sweep`` command splits the CPU into one devic
 (``jaxclip.devices.split_cpu_into_devices``) and spreads a group's trials over them, each device
 holding its share side by side (``shard_map``): the devices run concurrently, where one
 device's program left the second core mostly idle (4 trials over 2 devices: 1.28x the 4 runs
-one after another at paper size, 1.32x at a small size, against 0.99x and 0.95x on one). Accelerators and groups of more than
-``MAX_SIDE_BY_SIDE`` trials a device keep ``vmap``, which is what fills a GPU with small
-networks.
+one after another at paper size, 1.32x at a small size, against 0.99x and 0.95x on one).
+Accelerators and groups of more than ``MAX_SIDE_BY_SIDE`` trials a device keep ``vmap``, which
+is what fills a GPU with small networks.
 
 A trial advances only when it is at the group's previous epoch and below its own epoch count,
 so a trial with fewer epochs keeps its state from its last epoch, and a resumed group whose
