@@ -18,16 +18,10 @@ import time
 import jax
 import jax.numpy as jnp
 
-from experiments.sweep_kinds import CLIP_TRACED, clip_configs, clip_group_body
+from experiments.sweep_kinds import clip_configs, clip_group_body, clip_group_inputs
 from experiments.sweep_spec import CLIP_SETTINGS
 from jaxclip.clip_training import init_clip_train_state, make_clip_epoch_fn
-from jaxclip.sweep import (
-    MAX_SIDE_BY_SIDE,
-    group_devices,
-    group_epoch_fn,
-    place_group,
-    trial_mesh,
-)
+from jaxclip.sweep import MAX_SIDE_BY_SIDE, group_devices, group_epoch_fn, trial_mesh
 from jaxclip.synth import synthesize
 
 LEARNING_RATES = (3e-4, 1e-3, 2e-3, 3e-3)
@@ -73,15 +67,8 @@ def _sequential(trials, data):
 def _group(trials, data, side_by_side: bool, devices):
     """``(one_round, compile seconds)``: the group compiles one program, over ``devices``."""
     started = time.perf_counter()
-    states = [init_clip_train_state(*clip_configs(s)) for s in trials]
     mesh = trial_mesh(group_devices(devices, len(trials)))
-    stacked, hyper, limits, data = place_group(
-        jax.tree.map(lambda *leaves: jnp.stack(leaves), *states),
-        {k: jnp.asarray([s[k] for s in trials]) for k in CLIP_TRACED},
-        jnp.full((len(trials),), 10**9, jnp.int32),
-        data,
-        mesh,
-    )
+    stacked, hyper, limits, data = clip_group_inputs(trials, data, mesh, limit=10**9)
     body = group_epoch_fn(clip_group_body(trials[0]), side_by_side=side_by_side, mesh=mesh)
     step = jax.jit(body, donate_argnums=0)
     holder = {"state": stacked, "epoch": 1}

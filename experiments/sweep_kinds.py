@@ -3,11 +3,13 @@ its host-loop spec, and the epoch whose hyperparameters are traced arrays."""
 
 import dataclasses
 
+import jax.numpy as jnp
+
 from jaxclip.clip_run import clip_fit_spec, run_record, small_variant
 from jaxclip.clip_training import init_clip_train_state, make_clip_epoch_fn
 from jaxclip.config import ClipConfig, OptimConfig, TrainConfig
 from jaxclip.data import AST_LOGITS_DIM, load_pairs
-from jaxclip.sweep import Trial
+from jaxclip.sweep import Trial, place_group, stack_trials
 from prior.commands import load_prior_pairs
 from prior.config import PriorConfig, PriorObjective
 from prior.training import (
@@ -56,6 +58,20 @@ def clip_configs(settings: dict) -> tuple[ClipConfig, TrainConfig]:
         precision=settings["precision"],
     )
     return config, train_config
+
+
+def clip_group_inputs(trials: list[dict], data: dict, mesh, limit: int):
+    """``(states, hyper, limits, data)`` of a group of ``trials`` (settings) at their initial
+    states, every trial allowed ``limit`` epochs, placed over ``mesh`` (their count a multiple
+    of its devices; a sweep pads its groups): what the group's program takes, for the benches
+    and tests that run a group without run directories."""
+    return place_group(
+        stack_trials([init_clip_train_state(*clip_configs(s)) for s in trials]),
+        {key: jnp.asarray([s[key] for s in trials]) for key in CLIP_TRACED},
+        jnp.full((len(trials),), limit, jnp.int32),
+        data,
+        mesh,
+    )
 
 
 def clip_trial(name, run_dir, settings, train, val) -> Trial:

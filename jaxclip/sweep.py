@@ -105,7 +105,7 @@ def group_epoch_fn(
 
     def trial_by_trial(states, hyper, limits, epoch, data):
         lanes = range(limits.shape[0])
-        return _stack(
+        return stack_trials(
             [one_trial(_lane(states, i), _lane(hyper, i), limits[i], epoch, data) for i in lanes]
         )
 
@@ -148,7 +148,8 @@ def _lane(tree, index: int):
     return jax.tree.map(lambda leaf: leaf[index], tree)
 
 
-def _stack(trees):
+def stack_trials(trees):
+    """Trees of equal structure stacked on a new leading trial axis."""
     return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
 
 
@@ -218,7 +219,7 @@ def train_trials(
         lanes = todo + [todo[0]] * padding  # Padded lanes never advance: their limit is 0.
         limits = jnp.asarray([t.epochs for t in todo] + [0] * padding, jnp.int32)
         placed = place_group(
-            _stack(states + [states[0]] * padding),
+            stack_trials(states + [states[0]] * padding),
             _hyper_arrays(lanes),
             limits,
             {"audio": train_data["audio"], "video": train_data["video"]},

@@ -7,10 +7,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.sweep_kinds import CLIP_TRACED, clip_configs, clip_group_body
+from experiments.sweep_kinds import clip_group_body, clip_group_inputs
 from experiments.sweep_spec import BASE_ONLY, CLIP_SETTINGS
-from jaxclip.clip_training import init_clip_train_state
-from jaxclip.sweep import group_epoch_fn, place_group, trial_mesh
+from jaxclip.sweep import group_epoch_fn, trial_mesh
 from jaxclip.synth import synthesize
 
 LEARNING_RATES = (1e-3, 3e-3, 2e-3, 5e-4)
@@ -25,16 +24,9 @@ def small_trials(count: int) -> list[dict]:
 def compiled_group(side_by_side: bool, devices, trials: int = 2):
     """``(compiled epoch, (states, hyper, limits, data))`` of ``trials`` small configs whose
     trial axis is split over ``devices``."""
-    settings = small_trials(trials)
-    states = [init_clip_train_state(*clip_configs(s)) for s in settings]
-    mesh = trial_mesh(devices)
-    inputs = place_group(
-        jax.tree.map(lambda *leaves: jnp.stack(leaves), *states),
-        {k: jnp.asarray([s[k] for s in settings]) for k in CLIP_TRACED},
-        jnp.full((trials,), 5, jnp.int32),
-        {k: v for k, v in synthesize(64, seed=0).items() if k in ("audio", "video")},
-        mesh,
-    )
+    settings, mesh = small_trials(trials), trial_mesh(devices)
+    data = {k: v for k, v in synthesize(64, seed=0).items() if k in ("audio", "video")}
+    inputs = clip_group_inputs(settings, data, mesh, limit=5)
     body = group_epoch_fn(clip_group_body(settings[0]), side_by_side=side_by_side, mesh=mesh)
     states, hyper, limits, data = inputs
     return jax.jit(body).lower(states, hyper, limits, jnp.int32(1), data).compile(), inputs
