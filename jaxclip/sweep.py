@@ -15,8 +15,9 @@ slower path than single products (at paper size a vmapped group of 4 trained eac
 run's products (1.02-1.03x). The ``sweep`` command splits the CPU into one device per core
 (``jaxclip.devices.split_cpu_into_devices``) and spreads a group's trials over them, each device
 holding its share side by side (``shard_map``): the devices run concurrently, where one
-device's program left the second core mostly idle (4 trials over 2 devices: 1.28x the 4 runs
-one after another at paper size, 1.32x at a small size, against 0.99x and 0.95x on one).
+device's program can leave the second core mostly idle (4 trials over 2 devices: 1.28x the 4
+runs one after another at paper size, 1.32x at a small size, against 0.99x and 0.95x on one,
+on the development VM in its slow state; at parity in its fast state).
 Accelerators and groups of more than ``MAX_SIDE_BY_SIDE`` trials a device keep ``vmap``, which
 is what fills a GPU with small networks.
 
