@@ -12,7 +12,7 @@ from jaxclip.epoch import partial_batch_rows, recipe_epoch_fn
 from jaxclip.errors import UserInputError
 from jaxclip.loss import symmetric_infonce_loss
 from jaxclip.model import apply_clip, embed_audio, embed_video, init_clip
-from jaxclip.optim import adamw, apply_updates
+from jaxclip.optim import adamw, after_every_gradient, apply_updates
 from jaxclip.retrieval import bidirectional_retrieval
 
 
@@ -70,6 +70,10 @@ def clip_train_step(
         return loss, (metrics, model_state)
 
     grads, (metrics, model_state) = jax.grad(loss_fn, has_aux=True)(state["params"])
+    if precision == "float32":
+        # Its backward reads the live weights, which the update then overwrites in place: without
+        # the ordering XLA copies each weight every step. bf16 products read bf16 copies instead.
+        grads = after_every_gradient(grads)
     params, opt_state = state["params"], state["opt_state"]
     for _ in range(optimizer_steps):
         updates, opt_state = optimizer.update(grads, opt_state, params)

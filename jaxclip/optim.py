@@ -144,6 +144,25 @@ def adamw(
     )
 
 
+def after_every_gradient(grads):
+    """``grads``, equal in value, with each leaf made to depend on every other leaf.
+
+    Why: a step inside a ``lax.scan`` updates the loop-carried weights in place, while the
+    backward pass still reads them (``dx = g @ W``). Nothing in the data flow orders the
+    input-gradient product of one layer before the update of that layer's weight, so XLA's
+    copy insertion copies every such weight at the start of each step. Tying all leaves to
+    one scalar computed from all of them puts every update after the whole backward pass, and
+    the copies go away (20 weight copies a step in the float32 AV-CLIP, 80 MB).
+
+    Each leaf is multiplied by ``1 + sum of min(|first element|, 0) over the leaves``, which
+    is exactly 1 for finite or infinite gradients, so the values (signed zeros included) are
+    unchanged; a NaN gradient makes every leaf NaN, as the NaN loss of the next step would.
+    """
+    leaves = [leaf for leaf in jax.tree.leaves(grads) if leaf.size]
+    one = 1.0 + sum(jnp.minimum(jnp.abs(leaf.reshape(-1)[0]), 0.0) for leaf in leaves)
+    return jax.tree.map(lambda leaf: leaf * jnp.asarray(one, leaf.dtype), grads)
+
+
 def apply_updates(params, updates):
     """``params + updates`` leaf by leaf, keeping each leaf's dtype."""
     return jax.tree.map(lambda p, u: (p + u).astype(p.dtype), params, updates)

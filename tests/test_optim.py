@@ -3,7 +3,13 @@ import jax.numpy as jnp
 import numpy as np
 import torch
 
-from jaxclip.optim import adamw, add_decayed_weights, apply_updates, scale_by_adam
+from jaxclip.optim import (
+    adamw,
+    add_decayed_weights,
+    after_every_gradient,
+    apply_updates,
+    scale_by_adam,
+)
 
 
 def small_params(seed=0):
@@ -122,3 +128,24 @@ def test_adamw_converges_on_a_quadratic():
     for _ in range(500):
         params, state = step(params, state)
     np.testing.assert_allclose(params["x"], target, atol=1e-3)
+
+
+def test_after_every_gradient_keeps_every_value_bit_for_bit():
+    # Normal floats only: XLA's CPU arithmetic flushes denormals, in every fusion alike.
+    grads = {
+        "w": jnp.asarray([[-0.0, 0.0], [1e-30, -3.5]], jnp.float32),
+        "b": jnp.asarray([np.inf, -np.inf, 7.0], jnp.float32),
+        "c": jnp.asarray([-np.inf], jnp.float32),  # inf and -inf first elements: no NaN.
+        "scale": jnp.asarray(-2.0, jnp.float32),
+        "empty": jnp.zeros((0, 3), jnp.float32),
+    }
+    ordered = jax.jit(after_every_gradient)(grads)
+    for name, leaf in grads.items():
+        # Bits, not values: -0.0 must stay -0.0.
+        assert np.asarray(ordered[name]).tobytes() == np.asarray(leaf).tobytes(), name
+
+
+def test_after_every_gradient_spreads_a_nan():
+    grads = {"a": jnp.asarray([np.nan, 1.0]), "b": jnp.asarray([2.0, 3.0])}
+    ordered = jax.jit(after_every_gradient)(grads)
+    assert np.isnan(np.asarray(ordered["b"])).all()

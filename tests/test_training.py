@@ -1,4 +1,5 @@
 import dataclasses
+import re
 
 import jax
 import numpy as np
@@ -48,6 +49,24 @@ def test_epoch_runs_under_disallowed_transfers(data):
     with jax.transfer_guard("disallow"):
         state, metrics = run_epoch(state, device_data)
     assert np.isfinite(jax.device_get(metrics["loss"])).all()
+
+
+def _loop_weight_copies(compiled_text: str) -> int:
+    """Copies of a loop-carried (get-tuple-element) matrix in XLA's optimised HLO."""
+    return len(re.findall(r"= f32\[\d+,\d+\]\{[\d,]+\} copy\(%get-tuple-element", compiled_text))
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="the CPU backend's copy insertion")
+def test_float32_epoch_updates_the_weights_in_place(data):
+    # The float32 backward reads the weights that the update overwrites; unless every update
+    # waits for the whole backward (optim.after_every_gradient), XLA copies each weight
+    # every step. A 3-layer net has a weight copy for each layer with an input gradient.
+    run_epoch = make_epoch_fn(bind_clip_step(CONFIG, TRAIN), TRAIN.batch_size)
+    state = init_clip_train_state(CONFIG, TRAIN)
+    device_data = jax.device_put({"audio": data["audio"], "video": data["video"]})
+    text = run_epoch.lower(state, device_data).compile().as_text()
+    assert "while" in text  # The epoch is a loop, so in-place updates are at stake.
+    assert _loop_weight_copies(text) == 0
 
 
 def final_arrays(run_dir):
