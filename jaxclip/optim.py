@@ -156,7 +156,8 @@ def after_every_gradient(grads):
 
     Each leaf is multiplied by ``1 + sum of min(|first element|, 0) over the leaves``, which
     is exactly 1 for finite or infinite gradients, so the values (signed zeros included) are
-    unchanged; a NaN gradient makes every leaf NaN, as the NaN loss of the next step would.
+    unchanged; a NaN first element makes every leaf NaN, as the NaN loss of the next step
+    would (a NaN elsewhere stays where it is, as before).
     """
     leaves = [leaf for leaf in jax.tree.leaves(grads) if leaf.size]
     one = 1.0 + sum(jnp.minimum(jnp.abs(leaf.reshape(-1)[0]), 0.0) for leaf in leaves)
