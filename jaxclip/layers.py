@@ -3,6 +3,7 @@
 Params are nested dicts of arrays with semantic keys, so export can map them by name.
 """
 
+import functools
 import math
 
 import jax
@@ -189,6 +190,46 @@ def init_linear(key, in_dim: int, out_dim: int) -> dict:
 def apply_linear(params: dict, x: jax.Array, precision: str = "float32") -> jax.Array:
     """(B, in) -> (B, out)."""
     return matmul_nt(x, params["weight"], precision) + params["bias"]
+
+
+def apply_linear_to_concat(
+    params: dict, leading: jax.Array, trailing: jax.Array, precision: str = "float32"
+) -> jax.Array:
+    """``apply_linear`` of ``[leading ‖ trailing]`` (B, a + b) -> (B, out), with ``trailing``
+    held constant: no gradient reaches it.
+
+    For a layer whose input is partly data (the prior's condition). Autodiff of the plain
+    form computes the whole (B, a + b) input gradient and then slices it; XLA does not move
+    the slice into the product, so the data columns' share of it is computed and thrown
+    away (the decoder's first layer: 2/3 of its input gradient). Here the backward forms only
+    the leading columns' product. Values and gradients are bitwise those of the plain form.
+    """
+    return _linear_to_concat(params, leading, jax.lax.stop_gradient(trailing), precision)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def _linear_to_concat(params, leading, trailing, precision):
+    return apply_linear(params, jnp.concatenate([leading, trailing], axis=-1), precision)
+
+
+def _linear_to_concat_forward(params, leading, trailing, precision):
+    x = jnp.concatenate([leading, trailing], axis=-1)
+    return apply_linear(params, x, precision), (params, x, leading.shape[-1])
+
+
+def _linear_to_concat_backward(precision, residuals, grad_out):
+    params, x, width = residuals
+    # The weight's and the bias's gradients as autodiff of apply_linear gives them...
+    (grad_params,) = jax.vjp(lambda p: apply_linear(p, x, precision), params)[1](grad_out)
+    # ... and the input's for the leading columns only: the same products, fewer of them.
+    _, pull_leading = jax.vjp(
+        lambda lead: matmul_nt(lead, params["weight"][:, :width], precision), x[:, :width]
+    )
+    (grad_leading,) = pull_leading(grad_out)
+    return grad_params, grad_leading, jnp.zeros_like(x[:, width:])
+
+
+_linear_to_concat.defvjp(_linear_to_concat_forward, _linear_to_concat_backward)
 
 
 def init_layer_norm(num_features: int) -> dict:

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 from jaxclip.layers import (
     apply_layer_norm,
     apply_linear,
+    apply_linear_to_concat,
     init_layer_norm,
     init_linear,
 )
@@ -28,9 +29,17 @@ def init_mlp(key, in_dim: int, hidden_dim: int, out_dim: int) -> dict:
     }
 
 
-def apply_mlp(params: dict, x: jax.Array, eps: float, precision: str = "float32") -> jax.Array:
-    """(B, in) -> (B, out); ``precision`` is what the matmuls read (jaxclip.layers)."""
-    h = apply_linear(params["input"], x, precision)
+def apply_conditioned_mlp(
+    params: dict, x: jax.Array, condition: jax.Array, eps: float, precision: str = "float32"
+) -> jax.Array:
+    """The MLP of ``[x ‖ condition]`` (B, in) -> (B, out); ``precision`` is what the matmuls
+    read (jaxclip.layers). The condition is data, held constant (no gradient reaches it), so
+    the backward skips its share of the input gradient."""
+    h = apply_linear_to_concat(params["input"], x, condition, precision)
+    return _after_input_layer(params, h, eps, precision)
+
+
+def _after_input_layer(params: dict, h: jax.Array, eps: float, precision: str) -> jax.Array:
     h = jax.nn.relu(apply_layer_norm(params["input_norm"], h, eps))
     h = apply_linear(params["hidden"], h, precision)
     h = jax.nn.relu(apply_layer_norm(params["hidden_norm"], h, eps))
@@ -58,23 +67,15 @@ def init_cvae(key, config: PriorConfig) -> dict:
 
 def encode(params: dict, visual, condition, config: PriorConfig, precision: str = "float32"):
     """[visual (B, 512) ‖ condition (B, 512)] -> mu (B, latent), logvar (B, latent)."""
-    stats = apply_mlp(
-        params["encoder"],
-        jnp.concatenate([visual, condition], axis=-1),
-        config.layer_norm_eps,
-        precision,
+    stats = apply_conditioned_mlp(
+        params["encoder"], visual, condition, config.layer_norm_eps, precision
     )
     return jnp.split(stats, 2, axis=-1)
 
 
 def decode(params: dict, z, condition, config: PriorConfig, precision: str = "float32"):
     """[z (B, latent) ‖ condition (B, 512)] -> predicted visual embedding (B, 512)."""
-    return apply_mlp(
-        params["decoder"],
-        jnp.concatenate([z, condition], axis=-1),
-        config.layer_norm_eps,
-        precision,
-    )
+    return apply_conditioned_mlp(params["decoder"], z, condition, config.layer_norm_eps, precision)
 
 
 def sample_goal(params: dict, condition, config: PriorConfig, *, key=None, samples: int = 1):

@@ -8,6 +8,7 @@ import torch
 
 from jaxclip.checkpoint import read_checkpoint
 from jaxclip.config import OptimConfig, TrainConfig
+from jaxclip.layers import apply_linear, apply_linear_to_concat, init_linear
 from jaxclip.rundir import checkpoint_path, read_metrics
 from policy_bridge.export import prior_key_table, to_torch_state_dict
 from policy_bridge.torch_prior import CVAE
@@ -113,6 +114,48 @@ def test_gradients_match_torch_autograd_in_row_groups(groups, masked):
         np.testing.assert_allclose(
             ours[name].numpy(), parameter.grad.numpy(), rtol=1e-4, atol=1e-6, err_msg=name
         )
+
+
+@pytest.mark.parametrize("precision", ["float32", "bf16"])
+def test_layer_of_a_concatenation_is_plain_autodiff_without_the_condition_columns(precision):
+    rows, width, condition_width, out = 9, 6, 10, 16
+    params = init_linear(jax.random.PRNGKey(0), width + condition_width, out)
+    rng = np.random.default_rng(1)
+    leading = rng.normal(size=(rows, width)).astype(np.float32)
+    condition = rng.normal(size=(rows, condition_width)).astype(np.float32)
+    cotangent = rng.normal(size=(rows, out)).astype(np.float32)
+
+    def plain(p, lead, cond):
+        x = jnp.concatenate([lead, jax.lax.stop_gradient(cond)], axis=-1)
+        return jnp.sum(apply_linear(p, x, precision) * cotangent)
+
+    def ours(p, lead, cond):
+        return jnp.sum(apply_linear_to_concat(p, lead, cond, precision) * cotangent)
+
+    grad = jax.jit(jax.grad(ours, argnums=(0, 1, 2)))
+    expected = jax.jit(jax.grad(plain, argnums=(0, 1, 2)))(params, leading, condition)
+    got = grad(params, leading, condition)
+    for got_leaf, expected_leaf in zip(
+        jax.tree.leaves(got), jax.tree.leaves(expected), strict=True
+    ):
+        np.testing.assert_array_equal(got_leaf, expected_leaf)
+    assert not np.any(got[2])  # The condition is held constant.
+    if precision == "float32":  # torch autograd, with the condition detached, as a second oracle.
+        weight = torch.tensor(np.asarray(params["weight"]), requires_grad=True)
+        bias = torch.tensor(np.asarray(params["bias"]), requires_grad=True)
+        lead = torch.tensor(leading, requires_grad=True)
+        x = torch.cat([lead, torch.tensor(condition)], dim=-1)
+        (torch.nn.functional.linear(x, weight, bias) * torch.tensor(cotangent)).sum().backward()
+        for ours_grad, theirs in (
+            (got[0]["weight"], weight),
+            (got[0]["bias"], bias),
+            (got[1], lead),
+        ):
+            np.testing.assert_allclose(ours_grad, theirs.grad.numpy(), rtol=1e-5, atol=1e-6)
+    # The point of it: no product forms the input gradient of the whole concatenation.
+    compiled = grad.lower(params, leading, condition).compile().as_text()
+    assert f"[{rows},{width + condition_width}]{{1,0}} dot(" not in compiled
+    assert f"[{rows},{width}]{{1,0}} dot(" in compiled
 
 
 def with_nontrivial_layer_norms(params, seed=0):
