@@ -213,20 +213,19 @@ def _linear_to_concat(params, leading, trailing, precision):
 
 
 def _linear_to_concat_forward(params, leading, trailing, precision):
-    x = jnp.concatenate([leading, trailing], axis=-1)
-    return apply_linear(params, x, precision), (params, x, leading.shape[-1])
+    return _linear_to_concat(params, leading, trailing, precision), (params, leading, trailing)
 
 
 def _linear_to_concat_backward(precision, residuals, grad_out):
-    params, x, width = residuals
+    params, leading, trailing = residuals
+    x = jnp.concatenate([leading, trailing], axis=-1)  # The forward's own, which XLA reuses.
     # The weight's and the bias's gradients as autodiff of apply_linear gives them...
     (grad_params,) = jax.vjp(lambda p: apply_linear(p, x, precision), params)[1](grad_out)
     # ... and the input's for the leading columns only: the same products, fewer of them.
-    _, pull_leading = jax.vjp(
-        lambda lead: matmul_nt(lead, params["weight"][:, :width], precision), x[:, :width]
-    )
+    leading_weight = params["weight"][:, : leading.shape[-1]]
+    _, pull_leading = jax.vjp(lambda lead: matmul_nt(lead, leading_weight, precision), leading)
     (grad_leading,) = pull_leading(grad_out)
-    return grad_params, grad_leading, jnp.zeros_like(x[:, width:])
+    return grad_params, grad_leading, jnp.zeros_like(trailing)
 
 
 _linear_to_concat.defvjp(_linear_to_concat_forward, _linear_to_concat_backward)
