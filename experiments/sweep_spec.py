@@ -142,7 +142,7 @@ def load_spec(path) -> dict:
             raise UserInputError(f"{path}: [{table}] must be a table of axes")
         for name, values in section.items():
             if name not in sweepable:
-                why = "not a setting" if name not in settings else "fixed for a whole sweep"
+                why = f"not a {kind} setting" if name not in settings else "fixed for a whole sweep"
                 raise UserInputError(f"{path}: [{table}] {name} is not sweepable ({why})")
             if name in axes:
                 raise UserInputError(f"{path}: {name} is in both [grid] and [zip]")
@@ -164,6 +164,7 @@ def load_spec(path) -> dict:
             point = dict(zip(gridded, grid_values, strict=True))
             point.update(zip(zipped, zip_values, strict=True))
             trials[f"t{len(trials):03d}"] = {**base, **point}
+    _refuse_repeated_trials(trials, list(axes), path)
     return {
         "kind": kind,
         "train": raw["train"],
@@ -172,6 +173,21 @@ def load_spec(path) -> dict:
         "axes": list(axes),
         "trials": trials,
     }
+
+
+def _refuse_repeated_trials(trials: dict, axes: list[str], path: Path) -> None:
+    """Two trials with the same settings would train the same run twice: a repeated axis
+    value is a typo, not a replicate (replicates differ in ``seed``)."""
+    seen = {}
+    for name, settings in trials.items():
+        key = tuple(settings[axis] for axis in axes)
+        if key in seen:
+            point = ", ".join(f"{axis} {value!r}" for axis, value in zip(axes, key, strict=True))
+            raise UserInputError(
+                f"{path}: trials {seen[key]} and {name} have the same settings ({point}); "
+                "an axis repeats a value"
+            )
+        seen[key] = name
 
 
 def with_base_setting(spec: dict, name: str, value) -> dict:

@@ -305,6 +305,14 @@ BAD_SPECS = {
     "bad data": ('kind = "clip"\ntrain = "missing.npz"\n[grid]\nlr = [1e-3]', "file not found"),
     "bad kind": ('kind = "text"\ntrain = "train.npz"\n[grid]\nlr = [1e-3]', "kind must be"),
     "not toml": ("kind = = clip", "not valid TOML"),
+    "repeated trial": (
+        'kind = "clip"\ntrain = "train.npz"\n[grid]\nlr = [1e-3, 0.001]\nseed = [0]',
+        "trials t000 and t001 have the same settings (lr 0.001, seed 0)",
+    ),
+    "other kind's setting": (
+        'kind = "clip"\ntrain = "train.npz"\n[grid]\nbeta = [1.0]',
+        "beta is not sweepable (not a clip setting)",
+    ),
 }
 
 
@@ -315,6 +323,12 @@ def test_bad_specs_are_refused_before_anything_is_written(cli, data_dir, tmp_pat
     result = cli("sweep", spec, "--out", tmp_path / "out")
     assert_clean_failure(result, fragment)
     assert not (tmp_path / "out").exists()
+
+
+def test_a_zip_axis_may_repeat_a_value_that_its_partner_tells_apart(data_dir):
+    text = 'kind = "clip"\ntrain = "train.npz"\n[zip]\nlr = [1e-3, 1e-3]\nseed = [0, 1]'
+    trials = load_spec(write_spec(data_dir, text, name="zip_repeat.toml"))["trials"]
+    assert [(t["lr"], t["seed"]) for t in trials.values()] == [(1e-3, 0), (1e-3, 1)]
 
 
 def test_resume_with_a_changed_spec_is_refused(cli, clip_sweep, data_dir, tmp_path):
