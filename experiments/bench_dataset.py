@@ -4,8 +4,8 @@ On a synthetic 30 fps video (``--seconds``, default 60) with random-init encoder
 official layouts (``--size small`` by default; ``full`` is the real ViT-B/16 and AST, slow on a
 CPU), it prints the image-encoder calls per window of the naive path (16: every window
 encodes its own frames, as a per-window pipeline does; STEVE-1's stride-1 windows encode each
-frame 16 times) and of ours, for both frame samplings, and windows/s for the video side and
-for the whole pipeline (AST included).
+frame 16 times) and of ours, for both frame samplings (floor and stride), and windows/s for
+the video side and for the whole pipeline (AST included).
 """
 
 import tempfile
@@ -21,7 +21,7 @@ def run_bench_dataset(args) -> int:
     from policy_bridge.encoders import write_random_encoders
     from policy_bridge.mineclip_checkpoint import load_mineclip
     from policy_bridge.window_encoder import EncoderCalls, WindowEncoder
-    from policy_bridge.windows import window_starts
+    from policy_bridge.windows import FRAME_SAMPLINGS, window_starts
 
     with tempfile.TemporaryDirectory() as scratch:
         scratch = Path(scratch)
@@ -33,7 +33,7 @@ def run_bench_dataset(args) -> int:
             f"bench dataset: {args.seconds:g} s video, {starts.size} windows, {args.size} encoders"
         )
         print(f"  {'sampling':<9} {'path':<6} {'calls/window':>12} {'video windows/s':>16}")
-        for sampling in ("linspace", "stride"):
+        for sampling in FRAME_SAMPLINGS:
             for name, cache in (("naive", False), ("cached", True)):
                 calls = EncoderCalls()
                 started = time.perf_counter()

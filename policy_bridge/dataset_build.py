@@ -1,10 +1,10 @@
 """``build-dataset``: gameplay videos -> ``DS/`` of paired AST / MineCLIP window embeddings.
 
 One shard per video (``jaxclip.dataset_dir`` reads them), written atomically, and a manifest
-rewritten atomically after each video: the sources (size, duration, content hash, status,
-rows, or why a video was skipped), the settings and the encoders' file hashes. Rerunning the
-same command on the same ``DS/`` continues: finished and skipped videos are kept, the one a
-kill interrupted is redone. Other settings, encoders or videos are refused.
+rewritten atomically after each video: the sources (size, content hash, status, rows and each
+stream's clock, or why a video was skipped), the settings and the encoders' file hashes.
+Rerunning the same command on the same ``DS/`` continues: finished and skipped videos are
+kept, the one a kill interrupted is redone. Other settings, encoders or videos are refused.
 """
 
 import dataclasses
@@ -21,10 +21,11 @@ from jaxclip.dataset_dir import DONE, MANIFEST_FILE, read_manifest, shard_path
 from jaxclip.errors import UserInputError
 from jaxclip.fileio import save_npz_atomic, write_json_atomic
 from jaxclip.runlock import lock_run_dir
-from policy_bridge.fbank import SAMPLE_RATE
-from policy_bridge.media import MediaError, read_audio_16k_mono, video_frame_times
+from policy_bridge.audio_io import decode_audio
+from policy_bridge.media import probe_video
+from policy_bridge.timeline import MediaError
 from policy_bridge.window_encoder import EncoderCalls
-from policy_bridge.windows import WINDOW_SECONDS, window_starts
+from policy_bridge.windows import WINDOW_SECONDS, paired_window_starts
 
 VIDEO_SUFFIXES = (".mp4", ".mkv", ".webm", ".mov", ".avi", ".m4v")
 SKIPPED = "skipped"
@@ -36,7 +37,9 @@ class BuildSettings:
 
     skip_seconds: float = 120.0  # The paper skips every video's first 2 minutes (intros).
     overlap: float = 0.75  # 1 s windows every 0.25 s.
-    frame_sampling: str = "linspace"  # Which 16 of a window's 32 timeline frames.
+    frame_sampling: str = "floor"  # Which 16 of a window's 32 timeline frames.
+    resize: str = "linear"  # cv2's filter to 160x256: linear (MineCLIP's, STEVE-1's) or area.
+    audio_stream: int = 0  # Which audio stream: recordings with a microphone track have two.
     task_from_folder: bool = False  # Label rows with the video's parent folder name.
 
 
@@ -78,26 +81,49 @@ def collect_videos(source) -> list[Path]:
 
 
 def video_rows(encoder, path: Path, episode: int, task: str | None, settings, calls):
-    """(the shard's arrays, the seconds with both audio and frames) of one video; MediaError
-    when it cannot give a window."""
-    waveform = read_audio_16k_mono(path)
-    video_seconds, _ = video_frame_times(path)
-    usable = min(waveform.shape[0] / SAMPLE_RATE, video_seconds)  # Streams may end early.
-    starts = window_starts(usable, settings.skip_seconds, settings.overlap)
+    """(the shard's arrays, the manifest's record of the streams) of one video; MediaError
+    when it cannot give a window.
+
+    Both streams are read on the container's clock; windows cover only the span where both
+    have data, and those that overlap a hole of either stream are dropped (and counted).
+    """
+    audio = decode_audio(path, settings.audio_stream)
+    video = probe_video(path)
+    starts, dropped = paired_window_starts(
+        (audio.span, video.span), settings.skip_seconds, settings.overlap
+    )
+    streams = {
+        "clock_origin_s": round(audio.origin_s, 6),
+        "audio": {"stream": settings.audio_stream, **audio.record()},
+        "video": video.record(),
+        "windows_dropped": int(dropped.size),
+    }
     if starts.size == 0:
-        raise MediaError(
-            f"too short: {usable:.2f} s of audio and frames together, less than the "
-            f"{settings.skip_seconds:g} s skip plus one {WINDOW_SECONDS:g} s window"
+        begin = max(audio.span.start_s, video.span.start_s)
+        end = min(audio.span.end_s, video.span.end_s)
+        reason = (
+            f"too short: audio and frames together cover {begin:.2f}-{end:.2f} s, no "
+            f"{WINDOW_SECONDS:g} s window after the {settings.skip_seconds:g} s skip"
         )
+        if dropped.size:
+            reason = f"every window ({dropped.size}) overlaps a hole in a stream"
+        raise MediaError(reason)
     rows = {
-        "audio": encoder.audio_logits(waveform, starts),
-        "video": encoder.video_embeddings(path, starts, settings.frame_sampling, calls),
+        "audio": encoder.audio_logits(audio.waveform, starts),
+        "video": encoder.video_embeddings(
+            path,
+            starts,
+            settings.frame_sampling,
+            calls,
+            resize=settings.resize,
+            origin_s=video.origin_s,
+        ),
         "episode": np.full(starts.shape, episode, np.int32),
         "start_s": starts.astype(np.float32),
     }
     if task is not None:
         rows["task"] = np.array([task] * starts.size)
-    return rows, usable
+    return rows, streams
 
 
 def _source_entry(path: Path, episode: int) -> dict:
@@ -167,14 +193,14 @@ def _build_pending(manifest, videos, encoder, out: Path, settings: BuildSettings
         path = videos[source["episode"]]
         task = path.parent.name if settings.task_from_folder else None
         try:
-            rows, usable = video_rows(encoder, path, source["episode"], task, settings, calls)
+            rows, streams = video_rows(encoder, path, source["episode"], task, settings, calls)
         except MediaError as error:
             source.update(status=SKIPPED, reason=str(error))
             tqdm.write(f"warning: {path}: skipped: {error}", file=sys.stderr)
         else:
             save_npz_atomic(shard_path(out, source["episode"]), rows)
             windows += rows["audio"].shape[0]
-            source.update(status=DONE, rows=int(rows["audio"].shape[0]), duration_s=usable)
+            source.update(status=DONE, rows=int(rows["audio"].shape[0]), **streams)
         manifest["rows"] = sum(s.get("rows", 0) for s in manifest["sources"])
         manifest["frames_encoded_per_window"] = round(calls.per_window(), 3)
         write_json_atomic(out / MANIFEST_FILE, manifest)

@@ -2,8 +2,9 @@
 
 import sys
 
-from jaxclip.arguments import non_negative_float, positive_int
+from jaxclip.arguments import non_negative_float, non_negative_int, positive_int
 from jaxclip.errors import UserInputError
+from policy_bridge.media import RESIZES
 from policy_bridge.windows import FRAME_SAMPLINGS
 
 
@@ -32,8 +33,23 @@ def register(subparsers) -> None:
     build.add_argument(
         "--frame-sampling",
         choices=FRAME_SAMPLINGS,
-        default="linspace",
-        help="which 16 of a window's 32 frames: round(linspace(0, 31, 16)) or every second",
+        default="floor",
+        help="which 16 of a window's 32 frames: floor, the authors' "
+        "np.linspace(s, e - 1, 16, dtype=int) (0, 2, ..., 28, 31); stride, every second "
+        "(default: floor)",
+    )
+    build.add_argument(
+        "--resize",
+        choices=RESIZES,
+        default="linear",
+        help="OpenCV filter to 160x256: linear (MineCLIP's and STEVE-1's INTER_LINEAR) or area "
+        "(INTER_AREA, for sources above about 320x512) (default: linear)",
+    )
+    build.add_argument(
+        "--audio-stream",
+        type=non_negative_int,
+        default=0,
+        help="which audio stream to pair, counting from 0 (default: 0, the first)",
     )
     build.add_argument("--batch-size", type=positive_int, default=64)
     build.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
@@ -83,6 +99,8 @@ def run_build_dataset(args) -> int:
         skip_seconds=args.skip_seconds,
         overlap=args.overlap,
         frame_sampling=args.frame_sampling,
+        resize=args.resize,
+        audio_stream=args.audio_stream,
         task_from_folder=args.task_from_folder,
     )
     encoder = WindowEncoder(

@@ -118,19 +118,23 @@ class AudioGoalEncoder:
 
 def video_goal(mineclip, path) -> tuple[np.ndarray, list[str]]:
     """A video clip -> ((1, 512) MineCLIP embedding of its first second, warnings): the 16
-    frames a dataset window would take from the 32 fps timeline, as a visual prompt."""
+    frames a dataset window would take from the 32 fps timeline, counted from the clip's first
+    frame, as a visual prompt."""
     import torch
 
-    from policy_bridge.media import MediaError, timeline_frames, video_frame_times
+    from policy_bridge.media import probe_video, timeline_frames
+    from policy_bridge.timeline import MediaError
     from policy_bridge.windows import FRAMES_PER_WINDOW, WINDOW_SECONDS, window_ticks
 
-    ticks = window_ticks(np.zeros(1), "linspace")[0].tolist()
+    ticks = window_ticks(np.zeros(1), "floor")[0].tolist()
     try:
-        seconds, _ = video_frame_times(path)
-        frames = [frame for _, frame in timeline_frames(path, ticks)]
+        track = probe_video(path)
+        first_frame = track.origin_s + track.span.start_s
+        frames = [frame for _, frame in timeline_frames(path, ticks, origin_s=first_frame)]
     except MediaError as error:
         raise UserInputError(f"{path}: {error}") from None
     warnings = []
+    seconds = track.span.end_s - track.span.start_s
     if seconds < WINDOW_SECONDS:
         warnings.append(
             f"{path}: only {seconds:.2f} s long; its last frame fills the rest of the "

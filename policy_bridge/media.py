@@ -1,108 +1,132 @@
-"""Decoding gameplay videos: the audio track at 16 kHz mono, and frames on a 32 fps timeline.
+"""Video frames on the container's clock, sampled on a 32 fps timeline.
 
-* Audio: PyAV decodes the container's first audio stream and its resampler (ffmpeg's own
-  swresample) downmixes to mono float32 at 16 kHz, as the original's
-  ``ffmpeg -acodec pcm_s16le -ar 16000`` did. Samples are placed from the stream's start;
-  an encoder's priming samples (AAC: 1024 at the source rate, ~23 ms) are not trimmed.
-* Frames: OpenCV's ``VideoCapture`` decodes, each frame carrying its own timestamp. Tick g of
-  the 32 fps timeline (time g/32 s) takes the latest source frame at or before it, converted
-  BGR -> RGB and resized to 160x256 (HxW) with ``cv2.INTER_LINEAR``.
+PyAV demuxes and decodes: each frame keeps its presentation time (pts × time_base), so
+variable frame rates and streams that start late keep their place. Tick g of the timeline
+(g/32 s after the container's start) takes the latest frame shown at or before it, converted
+to RGB and resized to 160x256 (HxW) with ``cv2.INTER_LINEAR`` (STEVE-1's and MineCLIP's
+resize) or ``cv2.INTER_AREA``.
 """
 
-import math
+import dataclasses
 from collections.abc import Iterable, Iterator
 
 import numpy as np
 
-from policy_bridge.fbank import SAMPLE_RATE
 from policy_bridge.mineclip_model import FRAME_HEIGHT, FRAME_WIDTH
+from policy_bridge.timeline import HOLE_SECONDS, MediaError, StreamSpan, container_origin
 from policy_bridge.windows import TIMELINE_FPS
 
 TICK_EPSILON = 1e-6  # Seconds; a frame stamped exactly on a tick belongs to it.
+RESIZES = ("linear", "area")
 
 
-class MediaError(Exception):
-    """A video that cannot be used, with the reason; the build lists it and goes on."""
+@dataclasses.dataclass(frozen=True)
+class VideoTrack:
+    """A video stream's frame times (seconds from ``origin_s``) and what it shows."""
+
+    origin_s: float
+    frame_times: np.ndarray
+    span: StreamSpan  # Seconds from origin_s.
+    frame_rate: float  # The stream's average frame rate (its timestamps' median if unknown).
+    width: int
+    height: int
+
+    def record(self) -> dict:
+        return {
+            **self.span.record(),
+            "frames": int(self.frame_times.size),
+            "fps": round(self.frame_rate, 3),
+            "width": self.width,
+            "height": self.height,
+        }
 
 
-def read_audio_16k_mono(path) -> np.ndarray:
-    """(samples,) float32: the first audio stream, mono, 16 kHz."""
+def _open_video(path):
     import av
 
     try:
-        with av.open(str(path)) as container:
-            if not container.streams.audio:
-                raise MediaError("no audio stream")
-            stream = container.streams.audio[0]
-            resampler = av.AudioResampler(format="flt", layout="mono", rate=SAMPLE_RATE)
-            chunks = []
-            for frame in container.decode(stream):
-                chunks.extend(out.to_ndarray().reshape(-1) for out in resampler.resample(frame))
-            chunks.extend(out.to_ndarray().reshape(-1) for out in resampler.resample(None))
-    except MediaError:
-        raise
+        container = av.open(str(path))
     except (av.FFmpegError, OSError, ValueError) as error:
-        raise MediaError(f"unreadable or corrupt audio ({error})") from None
-    if not chunks:
-        raise MediaError("the audio stream holds no samples")
-    waveform = np.concatenate(chunks).astype(np.float32, copy=False)
-    if not np.isfinite(waveform).all():
-        raise MediaError("the audio holds NaN or Inf samples")
-    return waveform
+        raise MediaError(f"unreadable or corrupt video ({error})") from None
+    if not container.streams.video:
+        container.close()
+        raise MediaError("no video stream")
+    return container
 
 
-def video_frame_times(path) -> tuple[float, int]:
-    """(duration in seconds covered by frames, frame count), from a full decode pass's
-    timestamps: the last frame's time plus one source frame period."""
-    import cv2
+def probe_video(path) -> VideoTrack:
+    """The first video stream's frame times from its packets (no decoding), its span and
+    its holes: a gap between frames longer than the median frame period plus
+    ``HOLE_SECONDS`` (missing frames, a frozen capture)."""
+    import av
 
-    capture = cv2.VideoCapture(str(path))
-    if not capture.isOpened():
-        raise MediaError("unreadable or corrupt video (OpenCV cannot open it)")
+    container = _open_video(path)
     try:
-        fps = capture.get(cv2.CAP_PROP_FPS) or TIMELINE_FPS
-        count, last = 0, None
-        while capture.grab():
-            last = capture.get(cv2.CAP_PROP_POS_MSEC) / 1000
-            count += 1
+        stream = container.streams.video[0]
+        origin = container_origin(container)
+        stamps = [
+            packet.pts
+            for packet in container.demux(stream)
+            if packet.pts is not None and packet.size and not packet.is_discard
+        ]
+        width, height = stream.codec_context.width, stream.codec_context.height
+        time_base, nominal_rate = stream.time_base, stream.average_rate
+    except av.FFmpegError as error:
+        raise MediaError(f"unreadable or corrupt video ({error})") from None
     finally:
-        capture.release()
-    if count == 0:
+        container.close()
+    if not stamps:
         raise MediaError("no decodable video frames")
-    return last + 1 / fps, count
+    times = np.unique(np.asarray(stamps, np.int64)) * float(time_base) - origin
+    period = float(np.median(np.diff(times))) if times.size > 1 else 1 / TIMELINE_FPS
+    gaps = np.flatnonzero(np.diff(times) > period + HOLE_SECONDS)
+    holes = tuple((float(times[i] + period), float(times[i + 1])) for i in gaps)
+    span = StreamSpan(float(times[0]), float(times[-1] + period), holes)
+    rate = float(nominal_rate) if nominal_rate else 1 / period
+    return VideoTrack(origin, times, span, rate, width, height)
 
 
-def timeline_frames(path, ticks: Iterable[int]) -> Iterator[tuple[int, np.ndarray]]:
-    """Yields (tick, (160, 256, 3) uint8 RGB) for the sorted 32 fps ``ticks``, decoding the
-    video once; each tick gets the latest source frame stamped at or before g/32 s."""
+def resize_frame(rgb: np.ndarray, resize: str = "linear") -> np.ndarray:
+    """(H, W, 3) uint8 -> (160, 256, 3) uint8 with OpenCV's bilinear or area filter."""
     import cv2
 
-    capture = cv2.VideoCapture(str(path))
-    if not capture.isOpened():
-        raise MediaError("unreadable or corrupt video (OpenCV cannot open it)")
+    flags = {"linear": cv2.INTER_LINEAR, "area": cv2.INTER_AREA}
+    if resize not in flags:
+        raise ValueError(f"unknown resize {resize!r}")
+    return cv2.resize(rgb, (FRAME_WIDTH, FRAME_HEIGHT), interpolation=flags[resize])
 
-    def read():
-        ok, frame = capture.read()
-        return (capture.get(cv2.CAP_PROP_POS_MSEC) / 1000, frame) if ok else None
 
+def timeline_frames(
+    path, ticks: Iterable[int], *, origin_s: float | None = None, resize: str = "linear"
+) -> Iterator[tuple[int, np.ndarray]]:
+    """Yields (tick, (160, 256, 3) uint8 RGB) for the sorted 32 fps ``ticks``, decoding the
+    video once; tick g is ``origin_s + g/32`` s (default: the container's start) and gets the
+    latest frame shown at or before it (the first frame serves ticks before it)."""
+    import av
+
+    container = _open_video(path)
     try:
-        current, upcoming = read(), None
+        stream = container.streams.video[0]
+        stream.thread_type = "AUTO"
+        origin = container_origin(container) if origin_s is None else origin_s
+        frames = (f for f in container.decode(stream) if f.time is not None)
+
+        def read():
+            frame = next(frames, None)
+            return None if frame is None else (float(frame.time) - origin, frame)
+
+        current = read()
         if current is None:
             raise MediaError("no decodable video frames")
-        upcoming, resized = read(), None  # The first frame also serves ticks before it.
+        upcoming, resized = read(), None
         for tick in ticks:
             moment = tick / TIMELINE_FPS + TICK_EPSILON
             while upcoming is not None and upcoming[0] <= moment:
                 current, upcoming, resized = upcoming, read(), None
-            if resized is None:  # Ticks sharing a source frame share its resize.
-                rgb = cv2.cvtColor(current[1], cv2.COLOR_BGR2RGB)
-                resized = cv2.resize(
-                    rgb, (FRAME_WIDTH, FRAME_HEIGHT), interpolation=cv2.INTER_LINEAR
-                )
+            if resized is None:  # Ticks sharing a source frame share its conversion.
+                resized = resize_frame(current[1].to_ndarray(format="rgb24"), resize)
             yield tick, resized
+    except av.FFmpegError as error:
+        raise MediaError(f"unreadable or corrupt video ({error})") from None
     finally:
-        capture.release()
-
-
-def seconds_to_ticks(seconds: float) -> int:
-    return math.floor(seconds * TIMELINE_FPS + TICK_EPSILON)
+        container.close()

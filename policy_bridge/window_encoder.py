@@ -3,12 +3,13 @@
 The frame cache: each tick of the 32 fps timeline that some window uses is decoded and run
 through the image encoder once, and every window pools its 16 cached frame embeddings. With
 75 % overlap a tick is shared by up to four windows, so the image encoder runs about 8 times
-per window (linspace sampling) or 4 (stride) instead of 16. ``cache=False`` is the naive
+per window (floor sampling) or 4 (stride) instead of 16. ``cache=False`` is the naive
 path, for checking and benchmarking: every window re-encodes its own 16 frames.
 """
 
 import contextlib
 import dataclasses
+import functools
 
 import numpy as np
 
@@ -57,7 +58,8 @@ class WindowEncoder:
         return stack
 
     def audio_logits(self, waveform: np.ndarray, starts: np.ndarray) -> np.ndarray:
-        """(windows, 527) AST logits of each window's second of 16 kHz audio."""
+        """(windows, 527) AST logits of each window's second of 16 kHz audio; ``starts`` are
+        seconds from ``waveform[0]``."""
         length = int(WINDOW_SECONDS * SAMPLE_RATE)
         outputs = []
         for begin in range(0, len(starts), self.batch_size):
@@ -74,18 +76,28 @@ class WindowEncoder:
         return np.concatenate(outputs).astype(np.float32)
 
     def video_embeddings(
-        self, path, starts: np.ndarray, sampling: str, calls: EncoderCalls, *, cache=True
+        self,
+        path,
+        starts: np.ndarray,
+        sampling: str,
+        calls: EncoderCalls,
+        *,
+        cache=True,
+        resize="linear",
+        origin_s=None,
     ) -> np.ndarray:
-        """(windows, 512) MineCLIP ``encode_video`` of each window's 16 frames."""
+        """(windows, 512) MineCLIP ``encode_video`` of each window's 16 frames; ``starts`` are
+        seconds from ``origin_s`` (default: the container's start)."""
         ticks = window_ticks(starts, sampling)
         calls.windows += len(starts)
+        read_frames = functools.partial(timeline_frames, path, origin_s=origin_s, resize=resize)
         if not cache:
-            return self._naive(path, ticks, calls)
+            return self._naive(read_frames, ticks, calls)
         needed = np.unique(ticks)
-        embeddings = self._encode_ticks(path, needed, calls)
+        embeddings = self._encode_ticks(read_frames, needed, calls)
         return self._pool(embeddings[np.searchsorted(needed, ticks)])
 
-    def _encode_ticks(self, path, needed: np.ndarray, calls: EncoderCalls) -> np.ndarray:
+    def _encode_ticks(self, read_frames, needed: np.ndarray, calls: EncoderCalls) -> np.ndarray:
         import torch
 
         batch, outputs = [], []
@@ -97,7 +109,7 @@ class WindowEncoder:
             calls.frames += len(batch)
             batch.clear()
 
-        for _, frame in timeline_frames(path, needed.tolist()):
+        for _, frame in read_frames(needed.tolist()):
             batch.append(frame)
             if len(batch) == self.batch_size:
                 flush()
@@ -115,11 +127,11 @@ class WindowEncoder:
                 outputs.append(self.video_encoder.pool(chunk.to(self.device)).float().cpu().numpy())
         return np.concatenate(outputs).astype(np.float32)
 
-    def _naive(self, path, ticks: np.ndarray, calls: EncoderCalls) -> np.ndarray:
+    def _naive(self, read_frames, ticks: np.ndarray, calls: EncoderCalls) -> np.ndarray:
         """Re-encodes every window's frames, as a per-window pipeline would."""
         import torch
 
-        frames = dict(timeline_frames(path, np.unique(ticks).tolist()))
+        frames = dict(read_frames(np.unique(ticks).tolist()))
         outputs = []
         for window in ticks:
             clip = torch.from_numpy(np.stack([frames[t] for t in window.tolist()]))[None]

@@ -1,8 +1,11 @@
 """The paired 1-second windows of a video, in plain arithmetic (REFERENCE §1, Table 1).
 
-A window starts every ``1 - overlap`` seconds (0.25 s at the default 75 % overlap), from the
-skip (120 s: intros) to the last full second that has both audio and frames. Its audio is
-16,000 samples; its video is 16 of the 32 ticks of the 32 fps timeline that it spans.
+Windows start every ``1 - overlap`` seconds (0.25 s at the default 75 % overlap) on one grid,
+``skip + k · hop`` seconds from the container's start (the skip, 120 s, passes over intros).
+A window is kept when both streams have data over its whole second and no hole of either
+stream overlaps it, so a stream that starts late or has a gap only removes windows; the
+others keep their start times. A window's audio is 16,000 samples; its video is 16 of the 32
+ticks of the 32 fps timeline that it spans.
 """
 
 import math
@@ -15,31 +18,50 @@ TIMELINE_FPS = 32
 WINDOW_SECONDS = 1.0
 FRAMES_PER_WINDOW = 16
 WINDOW_TICKS = int(WINDOW_SECONDS * TIMELINE_FPS)
-FRAME_SAMPLINGS = ("linspace", "stride")
+FRAME_SAMPLINGS = ("floor", "stride")
+EDGE_EPSILON = 1e-9  # Seconds; a window that ends exactly where a stream ends still fits.
 
 
 def frame_offsets(sampling: str) -> np.ndarray:
     """Ticks of a window's 16 frames, from its start.
 
-    ``linspace``: ``round(linspace(0, 31, 16))`` = 0, 2, ..., 14, 17, ..., 31, evenly over the
-    whole second; our best reading of the unreleased original, whose compiled traces point
-    to linspace sampling. ``stride``: every second tick, 0, 2, ..., 30.
+    ``floor``: the authors' loader (``AVDataset.__getitem__`` and ``Dataloader.load_data`` in
+    steve_multimodal's compiled files), ``np.linspace(start, end - 1, 16, dtype=int)``;
+    ``dtype=int`` truncates, giving 0, 2, ..., 14, 16, 18, ..., 28, 31. ``stride``: every
+    second tick, 0, 2, ..., 30.
     """
-    if sampling == "linspace":
-        return np.round(np.linspace(0, WINDOW_TICKS - 1, FRAMES_PER_WINDOW)).astype(np.int64)
+    if sampling == "floor":
+        return np.linspace(0, WINDOW_TICKS - 1, FRAMES_PER_WINDOW, dtype=np.int64)
     if sampling == "stride":
         return np.arange(0, WINDOW_TICKS, WINDOW_TICKS // FRAMES_PER_WINDOW, dtype=np.int64)
     raise ValueError(f"unknown frame sampling {sampling!r}")
 
 
-def window_starts(usable_seconds: float, skip_seconds: float, overlap: float) -> np.ndarray:
-    """Start times (s) of every full window in [skip, usable]; empty when none fits."""
+def window_starts(
+    end_seconds: float, skip_seconds: float, overlap: float, begin_seconds: float = 0.0
+) -> np.ndarray:
+    """Start times (s) on the grid ``skip + k · hop`` of every full window inside
+    [max(skip, begin), end]; empty when none fits."""
     hop = WINDOW_SECONDS * (1 - overlap)
-    room = usable_seconds - skip_seconds - WINDOW_SECONDS
-    if room < -1e-9:
+    first = max(0, math.ceil((begin_seconds - skip_seconds) / hop - EDGE_EPSILON))
+    room = end_seconds - skip_seconds - WINDOW_SECONDS
+    if room < -EDGE_EPSILON:
         return np.zeros(0)
-    count = math.floor(room / hop + 1e-9) + 1
-    return skip_seconds + hop * np.arange(count)
+    last = math.floor(room / hop + EDGE_EPSILON)
+    return skip_seconds + hop * np.arange(first, last + 1)
+
+
+def paired_window_starts(spans, skip_seconds: float, overlap: float):
+    """(kept starts, starts dropped for a hole) of the windows that every ``StreamSpan`` in
+    ``spans`` covers; a window is dropped when a hole of any span overlaps its second."""
+    begin = max(span.start_s for span in spans)
+    end = min(span.end_s for span in spans)
+    starts = window_starts(end, skip_seconds, overlap, begin)
+    holes = [hole for span in spans for hole in span.holes]
+    hit = np.zeros(starts.shape, bool)
+    for hole_start, hole_end in holes:
+        hit |= (starts < hole_end) & (starts + WINDOW_SECONDS > hole_start)
+    return starts[~hit], starts[hit]
 
 
 def start_ticks(starts: np.ndarray) -> np.ndarray:

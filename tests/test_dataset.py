@@ -11,7 +11,7 @@ import torch
 
 from experiments.synthetic_video import decode_index, write_video
 from jaxclip.dataset_dir import load_dataset_dir, shard_path
-from policy_bridge.media import read_audio_16k_mono, timeline_frames
+from policy_bridge.media import timeline_frames
 from policy_bridge.mineclip_checkpoint import load_mineclip
 from policy_bridge.window_encoder import EncoderCalls, WindowEncoder
 from policy_bridge.windows import frame_offsets, window_starts
@@ -82,31 +82,16 @@ def test_windows_follow_hand_arithmetic(built):
     assert all(s["status"] == "done" and len(s["hash"]) == 32 for s in manifest["sources"])
 
 
-def test_window_starts_and_frame_sampling_by_hand():
+def test_window_starts_by_hand():
     np.testing.assert_allclose(
         window_starts(123.0, 120.0, 0.75),
         [120, 120.25, 120.5, 120.75, 121, 121.25, 121.5, 121.75, 122],
     )
     assert window_starts(120.9, 120.0, 0.75).size == 0
-    assert frame_offsets("linspace").tolist() == [
-        0,
-        2,
-        4,
-        6,
-        8,
-        10,
-        12,
-        14,
-        17,
-        19,
-        21,
-        23,
-        25,
-        27,
-        29,
-        31,
-    ]
-    assert frame_offsets("stride").tolist() == list(range(0, 32, 2))
+    # A stream that starts at 120.6 s: the grid stays on 120 + k/4.
+    np.testing.assert_allclose(
+        window_starts(123.0, 120.0, 0.75, 120.6), [120.75, 121, 121.25, 121.5, 121.75, 122]
+    )
 
 
 def test_the_32_fps_timeline_takes_the_latest_frame_at_or_before_each_tick(media):
@@ -117,18 +102,10 @@ def test_the_32_fps_timeline_takes_the_latest_frame_at_or_before_each_tick(media
         assert decode_index(frame) == (tick * 30) // 32, tick  # floor: at or before g/32 s.
 
 
-@pytest.mark.parametrize("name", ["forest/a.mp4", "cave/b.mkv"])  # AAC and PCM.
-def test_resampled_audio_keeps_the_tone_frequency(media, name):
-    waveform = read_audio_16k_mono(media["videos"] / name)
-    assert abs(waveform.shape[0] / 16000 - (4.0 if name.startswith("forest") else 3.0)) < 0.1
-    spectrum = np.abs(np.fft.rfft(waveform * np.hanning(waveform.shape[0])))
-    assert abs(np.argmax(spectrum) * 16000 / waveform.shape[0] - 1000.0) < 2.0
-
-
-# 17 windows of a 5 s video, starting on ticks 0, 8, ..., 128. By hand: linspace uses ticks
-# 0-159 but the odd ones below 17 and the even ones above 142 (160 - 8 - 8 = 144); stride uses
-# the even ticks 0-158 (80). The long-video limits, 8 and 4 per window, are in the benchmark.
-@pytest.mark.parametrize("sampling, frames", [("linspace", 144), ("stride", 80)])
+# 17 windows of a 5 s video, starting on ticks 0, 8, ..., 128. By hand: floor uses the even
+# ticks 0-156 (79) and each window's tick 31, 31 + 8k for k = 0..16 (17): 96; stride uses the
+# even ticks 0-158 (80). The long-video limits, 5 and 4 per window, are in the benchmark.
+@pytest.mark.parametrize("sampling, frames", [("floor", 96), ("stride", 80)])
 def test_the_frame_cache_equals_the_naive_path_with_fewer_encoder_calls(media, sampling, frames):
     from policy_bridge.ast_model import load_ast
 
@@ -284,10 +261,28 @@ def test_goal_from_a_video_clip(cli, media, tmp_path):
     result = cli("goal", "--video", clip, "--mineclip", media["mineclip"], "--out", out)
     assert result.code == 0, result.err
     encoder = load_mineclip(media["mineclip"])
-    frames = [f for _, f in timeline_frames(clip, frame_offsets("linspace").tolist())]
+    frames = [f for _, f in timeline_frames(clip, frame_offsets("floor").tolist())]
     with torch.no_grad():
         expected = encoder.encode_video(torch.from_numpy(np.stack(frames))[None]).numpy()
     with np.load(out) as goals:
         np.testing.assert_allclose(goals["goal"], expected, rtol=1e-5, atol=1e-6)
         assert goals["modality"].tolist() == ["visual"] and goals["task"].tolist() == ["cave"]
     assert_clean_failure(cli("goal", "--video", clip, "--out", out), "--mineclip")
+
+
+def test_a_ds_built_before_the_one_clock_is_refused(cli, media, built, tmp_path):
+    old = tmp_path / "DS"
+    shutil.copytree(built, old)
+    manifest = json.loads((old / "manifest.json").read_text())
+    # The settings record of builds that rounded the frame sampling and had one audio path.
+    manifest["settings"] = {
+        "skip_seconds": SKIP,
+        "overlap": 0.75,
+        "frame_sampling": "linspace",
+        "task_from_folder": True,
+    }
+    (old / "manifest.json").write_text(json.dumps(manifest))
+    before = {p: p.read_bytes() for p in old.rglob("*") if p.is_file()}
+    result = cli(*build_args(media, old, "--task-from-folder"))
+    assert_clean_failure(result, "other settings", "use a new --out")
+    assert {p: p.read_bytes() for p in old.rglob("*") if p.is_file()} == before

@@ -5,12 +5,7 @@ import torch
 
 from jaxclip.errors import UserInputError
 from policy_bridge.mineclip_checkpoint import load_mineclip, video_encoder_from_state
-from policy_bridge.mineclip_model import (
-    MINECLIP_MEAN,
-    MINECLIP_STD,
-    TemporalTransformer,
-    VisionTransformer,
-)
+from policy_bridge.mineclip_model import TemporalTransformer, VisionTransformer
 from tests.mineclip_fixtures import (
     hf_vision,
     official_attn_checkpoint,
@@ -55,9 +50,10 @@ def test_official_attn_pth_loads_and_normalises_frames(tmp_path):
     image.load_state_dict({k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)})
     pooling = xtransformers_pooling(depth=1)
     x = frames.flatten(0, 1).permute(0, 3, 1, 2).float() / 255
-    x = (x - torch.tensor(MINECLIP_MEAN).view(1, 3, 1, 1)) / torch.tensor(MINECLIP_STD).view(
-        1, 3, 1, 1
-    )
+    # MC_IMAGE_MEAN and MC_IMAGE_STD of MineDojo/MineCLIP's mineclip/mineclip/base.py, RGB.
+    mean = torch.tensor([0.3331, 0.3245, 0.3051]).view(1, 3, 1, 1)
+    std = torch.tensor([0.2439, 0.2493, 0.2873]).view(1, 3, 1, 1)
+    x = (x - mean) / std
     with torch.no_grad():
         expected = pooling(image(x).view(2, 16, 512)).mean(dim=1)
     torch.testing.assert_close(video, expected, rtol=1e-5, atol=1e-5)
