@@ -3,6 +3,8 @@
 import json
 import sys
 
+import numpy as np
+
 from jaxclip.arguments import (
     add_data_placement_arguments,
     add_devices_argument,
@@ -193,25 +195,28 @@ def run_split(args) -> int:
 
     from jaxclip.errors import UserInputError
     from jaxclip.fileio import write_json_atomic
-    from jaxclip.split import rows_of, split_episodes
+    from jaxclip.split import content_of_rows, split_episodes
 
     if args.val + args.test >= 1:
         raise UserInputError("--val plus --test must leave a share for training")
     arrays = load_pairs(args.data, audio_dim=AST_LOGITS_DIM)
     if "episode" not in arrays:
         raise UserInputError(f"{args.data}: no 'episode' column; splits are made by episode")
-    sides = split_episodes(arrays["episode"], args.val, args.test, args.seed)
+    content = content_of_rows(args.data, arrays["episode"])
+    sides = split_episodes(content, args.val, args.test, args.seed)
     out = Path(args.out_dir)
     if out.exists() and not out.is_dir():
         raise UserInputError(f"{out}: exists and is not a directory")
-    counts = {}
-    for name, episodes in sides.items():
-        part = rows_of(arrays, episodes)
-        counts[name] = int(part["audio"].shape[0])
+    counts, episodes = {}, {}
+    for name, groups in sides.items():
+        keep = np.isin(content, groups)
+        part = {key: value[keep] for key, value in arrays.items()}
+        counts[name] = int(keep.sum())
+        episodes[name] = sorted(int(e) for e in np.unique(part["episode"]))
         save_arrays(out / f"{name}.npz", part)
     write_json_atomic(
         out / "split.json",
-        {"source": str(args.data), "seed": args.seed, "episodes": sides, "rows": counts},
+        {"source": str(args.data), "seed": args.seed, "episodes": episodes, "rows": counts},
     )
     print(
         "wrote " + ", ".join(f"{name}.npz ({counts[name]} rows)" for name in sides) + f" to {out}",

@@ -233,9 +233,30 @@ def load_npy_dir(path) -> dict[str, np.ndarray]:
     return arrays
 
 
+def verify_npz(path) -> None:
+    """Reads every byte of an .npz once against its zip CRC-32s: a mapped file is otherwise
+    never checked, since its rows are read straight from the pages (cost: one sequential
+    read of the file)."""
+    kind = _file_kind(path)
+    if kind != "zip":
+        load_npz(path)  # Which names what the file is instead.
+        return
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except PermissionError as error:
+        raise _open_error(path, error) from None
+    except (zipfile.BadZipFile, EOFError, OSError, NotImplementedError) as error:
+        raise UserInputError(f"{path}: corrupt or truncated .npz ({error})") from None
+    if bad is not None:
+        raise UserInputError(f"{path}: member {bad!r} fails its CRC check (the file is corrupt)")
+
+
 def memmap_npz(path) -> dict[str, np.ndarray]:
-    """The arrays of an .npz, memory-mapped: np.savez stores its members uncompressed, each a
-    plain .npy at a fixed offset of the zip. A compressed or unusual archive is read whole."""
+    """The arrays of an .npz, memory-mapped, after ``verify_npz``: np.savez stores its members
+    uncompressed, each a plain .npy at a fixed offset of the zip. A compressed or unusual
+    archive is read whole."""
+    verify_npz(path)
     arrays = {}
     try:
         with zipfile.ZipFile(path) as archive, open(path, "rb") as raw:

@@ -3,12 +3,19 @@
 One shard per video (``jaxclip.dataset_dir`` reads them), written atomically, and a manifest
 rewritten atomically after each video: the sources (size, content hash, status, rows and each
 stream's clock, or why a video was skipped), the settings and the encoders' file hashes.
-Rerunning the same command on the same ``DS/`` continues: finished and skipped videos are
-kept, the one a kill interrupted is redone. Other settings, encoders or videos are refused.
+Videos with the same content are one source: the first is built, the copies are listed as
+duplicates. Rerunning the same command on the same ``DS/`` continues: every finished shard
+is checked (present, its CRCs, its row count) and a bad one is built again, skipped videos
+stay skipped, the one a kill interrupted is redone. Other settings, encoders or videos are
+refused, saying how to proceed.
 """
 
+import contextlib
 import dataclasses
+import errno
 import hashlib
+import os
+import stat
 import sys
 import time
 from pathlib import Path
@@ -17,10 +24,20 @@ import numpy as np
 from tqdm import tqdm
 
 from jaxclip import __version__
-from jaxclip.dataset_dir import DONE, MANIFEST_FILE, read_manifest, shard_path
+from jaxclip.dataset_dir import (
+    DONE,
+    DUPLICATE,
+    MANIFEST_FILE,
+    PENDING,
+    SHARDS_DIR,
+    SKIPPED,
+    read_manifest,
+    shard_path,
+    shard_problem,
+)
 from jaxclip.errors import UserInputError
 from jaxclip.fileio import save_npz_atomic, write_json_atomic
-from jaxclip.runlock import lock_run_dir
+from jaxclip.runlock import LOCK_FILE, lock_run_dir
 from policy_bridge.audio_io import decode_audio
 from policy_bridge.media import probe_video
 from policy_bridge.timeline import MediaError
@@ -28,7 +45,6 @@ from policy_bridge.window_encoder import EncoderCalls
 from policy_bridge.windows import WINDOW_SECONDS, paired_window_starts
 
 VIDEO_SUFFIXES = (".mp4", ".mkv", ".webm", ".mov", ".avi", ".m4v")
-SKIPPED = "skipped"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,8 +68,10 @@ def file_digest(path, chunk_size: int = 1 << 22) -> str:
 
 
 def collect_videos(source) -> list[Path]:
-    """A directory (searched recursively for video files) or a text file of paths, one per
-    line; every listed path must exist before any work starts."""
+    """A directory (searched recursively for names with a video extension) or a text file of
+    paths, one per line; every listed path must exist before any work starts. Entries that
+    are not readable video files (directories, dangling links) are kept here and skipped,
+    with their reason, by the build."""
     source = Path(source)
     if source.is_dir():
         videos = sorted(p for p in source.rglob("*") if p.suffix.lower() in VIDEO_SUFFIXES)
@@ -72,12 +90,31 @@ def collect_videos(source) -> list[Path]:
             continue
         path = Path(line.strip())
         path = path if path.is_absolute() else source.parent / path
-        if not path.is_file():
+        if not os.path.lexists(path):
             raise UserInputError(f"{source}: line {number} names a missing file: {line.strip()}")
         videos.append(path)
     if not videos:
         raise UserInputError(f"{source}: lists no videos")
     return videos
+
+
+def unusable_entry(path: Path) -> str | None:
+    """Why ``path`` cannot be read as a video file at all, or None."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError as error:
+        if error.errno == errno.ELOOP:
+            return "a symbolic link loop"
+        if error.errno == errno.ENOENT and os.path.islink(path):
+            return f"a dangling symbolic link (to {os.readlink(path)})"
+        return f"cannot be read ({error.strerror})"
+    if stat.S_ISDIR(mode):
+        return "a directory, not a video file"
+    if not stat.S_ISREG(mode):
+        return "not a regular file"
+    if not os.access(path, os.R_OK):
+        return "cannot be read (permission denied)"
+    return None
 
 
 def video_rows(encoder, path: Path, episode: int, task: str | None, settings, calls):
@@ -127,13 +164,32 @@ def video_rows(encoder, path: Path, episode: int, task: str | None, settings, ca
 
 
 def _source_entry(path: Path, episode: int) -> dict:
+    entry = {"path": os.path.abspath(path), "episode": episode, "status": PENDING}
+    problem = unusable_entry(path)
+    if problem:
+        return {**entry, "size": None, "hash": None, "status": SKIPPED, "reason": problem}
     return {
+        **entry,
         "path": str(path.resolve()),
         "size": path.stat().st_size,
         "hash": file_digest(path),
-        "episode": episode,
-        "status": "pending",
     }
+
+
+def mark_duplicates(sources: list[dict]) -> None:
+    """Sources whose content hash an earlier source has are one source: the first is built,
+    the others are listed with ``duplicate_of`` and never give rows."""
+    first: dict[str, dict] = {}
+    for source in sources:
+        if source["status"] != PENDING:
+            continue
+        original = first.setdefault(source["hash"], source)
+        if original is not source:
+            source.update(status=DUPLICATE, duplicate_of=original["episode"])
+            print(
+                f"warning: {source['path']}: the same content as {original['path']}; built once",
+                file=sys.stderr,
+            )
 
 
 def _check_resumable(manifest: dict, settings: dict, encoders: dict, sources: list, out) -> None:
@@ -143,17 +199,64 @@ def _check_resumable(manifest: dict, settings: dict, encoders: dict, sources: li
             "use a new --out or the same settings"
         )
     if manifest.get("encoders") != encoders:
-        raise UserInputError(f"{out}: was built with other encoders (their file hashes differ)")
-    previous = [(s["path"], s["hash"]) for s in manifest["sources"]]
-    if previous != [(s["path"], s["hash"]) for s in sources]:
-        raise UserInputError(f"{out}: was built from other videos (or they changed since)")
+        raise UserInputError(
+            f"{out}: was built with other encoders (their file hashes differ); use a new --out "
+            "or the same encoder files"
+        )
+    previous = {s["path"]: s["hash"] for s in manifest["sources"]}
+    now = {s["path"]: s["hash"] for s in sources}
+    added, removed = sorted(now.keys() - previous.keys()), sorted(previous.keys() - now.keys())
+    changed = sorted(p for p in now.keys() & previous.keys() if now[p] != previous[p])
+    if added or removed or changed:
+        what = "; ".join(
+            f"{label} {paths[0]}" + (f" and {len(paths) - 1} more" if len(paths) > 1 else "")
+            for label, paths in (("new:", added), ("gone:", removed), ("changed:", changed))
+            if paths
+        )
+        raise UserInputError(
+            f"{out}: was built from other videos ({what}); use a new --out, or delete {out} "
+            "to build it again from these"
+        )
 
 
-def build_dataset(videos, encoder, out, settings: BuildSettings, encoders: dict) -> dict:
-    """Builds or continues ``out``; returns the final manifest."""
+def _verify_finished(manifest: dict, out: Path) -> list[str]:
+    """Checks every finished source's shard; a bad one is set back to pending (rebuilt) and
+    named in the list returned."""
+    finished = [s for s in manifest["sources"] if s["status"] == DONE]
+    damaged = []
+    for source in tqdm(
+        finished,
+        desc="build-dataset: checking shards",
+        unit="shard",
+        file=sys.stderr,
+        dynamic_ncols=True,
+        leave=False,
+        disable=not finished,
+    ):
+        problem = shard_problem(out, source)
+        if problem:
+            tqdm.write(f"warning: {source['path']}: {problem}; building it again", file=sys.stderr)
+            source["status"] = PENDING
+            source.pop("rows", None)
+            damaged.append(source["path"])
+    return damaged
+
+
+@dataclasses.dataclass
+class BuildReport:
+    """What a run of ``build_dataset`` did, for its closing line."""
+
+    manifest: dict
+    built: int = 0  # Videos encoded by this run.
+    rebuilt: list[str] = dataclasses.field(default_factory=list)  # Bad shards built again.
+    checked: int = 0  # Finished shards verified intact.
+
+
+def build_dataset(videos, encoder, out, settings: BuildSettings, encoders: dict) -> BuildReport:
+    """Builds or continues ``out``. A build where no video gives a window leaves no ``out``."""
     out = Path(out)
     if out.exists() and not out.is_dir():
-        raise UserInputError(f"{out}: exists and is not a directory")
+        raise UserInputError(f"{out}: exists and is not a directory; use a new --out")
     sources = [_source_entry(path, episode) for episode, path in enumerate(videos)]
     settings_record = dataclasses.asdict(settings)
     manifest = {
@@ -163,31 +266,60 @@ def build_dataset(videos, encoder, out, settings: BuildSettings, encoders: dict)
         "encoders": encoders,
         "sources": sources,
     }
-    if (out / MANIFEST_FILE).is_file():
+    resumed = (out / MANIFEST_FILE).is_file()
+    if resumed:
         previous = read_manifest(out)
         _check_resumable(previous, settings_record, encoders, sources, out)
         manifest = previous
     elif out.is_dir() and any(out.iterdir()):
-        raise UserInputError(f"{out}: exists, is not empty and holds no build manifest")
+        raise UserInputError(
+            f"{out}: exists, is not empty and holds no build manifest; use a new --out"
+        )
+    else:
+        for source in sources:
+            if source["status"] == SKIPPED:
+                print(f"warning: {source['path']}: skipped: {source['reason']}", file=sys.stderr)
+        mark_duplicates(sources)
     out.mkdir(parents=True, exist_ok=True)
     lock = lock_run_dir(out)
     try:
-        _build_pending(manifest, videos, encoder, out, settings)
+        report = BuildReport(manifest)
+        if resumed:
+            report.rebuilt = _verify_finished(manifest, out)
+            finished = sum(s["status"] == DONE for s in manifest["sources"])
+            report.checked = finished
+        report.built = _build_pending(manifest, videos, encoder, out, settings)
     finally:
         lock.release()
-    return manifest
+    if not any(s["status"] == DONE for s in manifest["sources"]):
+        _remove_empty_build(out)
+        raise UserInputError(
+            f"{out}: no video gave a window (see the warnings above); nothing was kept"
+        )
+    return report
 
 
-def _build_pending(manifest, videos, encoder, out: Path, settings: BuildSettings) -> None:
-    pending = [s for s in manifest["sources"] if s["status"] not in (DONE, SKIPPED)]
+def _remove_empty_build(out: Path) -> None:
+    """Removes what a build without rows wrote (its manifest, lock and empty shard folder),
+    so that a rerun with other videos starts afresh; anything else keeps ``out``."""
+    for name in (MANIFEST_FILE, LOCK_FILE):
+        (out / name).unlink(missing_ok=True)
+    for folder in (out / SHARDS_DIR, out):
+        with contextlib.suppress(OSError):  # Not empty: someone else's files stay.
+            folder.rmdir()
+
+
+def _build_pending(manifest, videos, encoder, out: Path, settings: BuildSettings) -> int:
+    """Encodes the pending sources; returns how many gave rows."""
+    pending = [s for s in manifest["sources"] if s["status"] == PENDING]
     kept = len(manifest["sources"]) - len(pending)
-    if kept:
+    if kept and pending:
         print(f"build-dataset: {kept} videos already done, {len(pending)} to go", file=sys.stderr)
     if not pending:
-        return  # A finished build: nothing is rewritten.
+        return 0  # A finished build: nothing is rewritten.
     manifest["rows"] = sum(s.get("rows", 0) for s in manifest["sources"])
     write_json_atomic(out / MANIFEST_FILE, manifest)
-    calls, windows, started = EncoderCalls(), 0, time.perf_counter()
+    calls, windows, built, started = EncoderCalls(), 0, 0, time.perf_counter()
     bar = tqdm(pending, desc="build-dataset", unit="video", file=sys.stderr, dynamic_ncols=True)
     for source in bar:
         path = videos[source["episode"]]
@@ -200,6 +332,7 @@ def _build_pending(manifest, videos, encoder, out: Path, settings: BuildSettings
         else:
             save_npz_atomic(shard_path(out, source["episode"]), rows)
             windows += rows["audio"].shape[0]
+            built += 1
             source.update(status=DONE, rows=int(rows["audio"].shape[0]), **streams)
         manifest["rows"] = sum(s.get("rows", 0) for s in manifest["sources"])
         manifest["frames_encoded_per_window"] = round(calls.per_window(), 3)
@@ -207,3 +340,4 @@ def _build_pending(manifest, videos, encoder, out: Path, settings: BuildSettings
         rate = windows / max(time.perf_counter() - started, 1e-9)
         bar.set_postfix({"windows": windows, "windows/s": f"{rate:.1f}"})
     bar.close()
+    return built

@@ -3,6 +3,7 @@
 import sys
 
 from jaxclip.arguments import non_negative_float, non_negative_int, positive_int
+from jaxclip.dataset_dir import DONE, DUPLICATE, SKIPPED, STATUSES
 from jaxclip.errors import UserInputError
 from policy_bridge.media import RESIZES
 from policy_bridge.windows import FRAME_SAMPLINGS
@@ -106,17 +107,26 @@ def run_build_dataset(args) -> int:
     encoder = WindowEncoder(
         video_encoder, ast, device=device, batch_size=args.batch_size, autocast=args.autocast
     )
-    manifest = build_dataset(videos, encoder, args.out, settings, identity)
-    done = [s for s in manifest["sources"] if s["status"] == "done"]
-    skipped = [s for s in manifest["sources"] if s["status"] == "skipped"]
-    if not done:
-        raise UserInputError(f"{args.out}: no video gave a window; nothing to train on")
-    print(
-        f"wrote {args.out}: {manifest['rows']} windows in {len(done)} shards, "
-        f"{len(skipped)} videos skipped",
-        file=sys.stderr,
-    )
+    report = build_dataset(videos, encoder, args.out, settings, identity)
+    print(closing_line(args.out, report), file=sys.stderr)
     return 0
+
+
+def closing_line(out, report) -> str:
+    """Says what this run did: "wrote" only for shards it wrote, "checked" for those it
+    verified."""
+    sources = report.manifest["sources"]
+    count = {status: sum(s["status"] == status for s in sources) for status in STATUSES}
+    windows = sum(s.get("rows", 0) for s in sources)
+    totals = f"{windows} windows in {count[DONE]} shards, {count[SKIPPED]} videos skipped" + (
+        f", {count[DUPLICATE]} duplicates left out" if count[DUPLICATE] else ""
+    )
+    if not report.built and not report.rebuilt:
+        return f"checked {out}: all {report.checked} shards intact, nothing to build ({totals})"
+    rebuilt = len(report.rebuilt)
+    again = f"; {rebuilt} missing or damaged shards built again" if rebuilt else ""
+    verified = f"; {report.checked} finished shards checked intact" if report.checked else ""
+    return f"wrote {out}: {totals} ({report.built} videos encoded now{again}{verified})"
 
 
 def run_encoders(args) -> int:
