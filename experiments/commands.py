@@ -1,5 +1,6 @@
 """Subcommands that compose the packages: demo and bench."""
 
+from experiments.sweep_spec import DEFAULT_MAX_TRIALS
 from jaxclip.arguments import (
     add_matmul_precision_argument,
     add_precision_argument,
@@ -37,6 +38,12 @@ def register(subparsers) -> None:
         default=None,
         help="on CPU, split the host into N devices that train a group's trials concurrently "
         "(default: one per usable core; 1 keeps a single device)",
+    )
+    sweep.add_argument(
+        "--max-trials",
+        type=positive_int,
+        default=DEFAULT_MAX_TRIALS,
+        help=f"refuse a spec of more trials than this (default: {DEFAULT_MAX_TRIALS:,})",
     )
     add_precision_argument(sweep, default=None)
     sweep.set_defaults(handler=_run_sweep)

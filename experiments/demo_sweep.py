@@ -1,7 +1,6 @@
 """The demo's sweep: six small AV-CLIP configs on the demo data, two groups' worth of
 learning rates and weight decays, printed as a ranked table."""
 
-import argparse
 from pathlib import Path
 
 from experiments.sweep import SWEEP_FILE, run_sweep
@@ -25,12 +24,7 @@ def run_sweep_demo(out: Path) -> None:
     spec = out / "sweep_spec.toml"
     spec.write_text(DEMO_SPEC)
     sweep_dir = out / "sweep"
-    run_sweep(
-        argparse.Namespace(
-            spec=spec,
-            out=sweep_dir,
-            resume=(sweep_dir / SWEEP_FILE).is_file(),
-            max_parallel=None,
-            precision=None,
-        )
-    )
+    from jaxclip.cli import build_parser
+
+    resume = ["--resume"] if (sweep_dir / SWEEP_FILE).is_file() else []
+    run_sweep(build_parser().parse_args(["sweep", str(spec), "--out", str(sweep_dir), *resume]))

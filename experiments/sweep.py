@@ -1,9 +1,10 @@
 """``steve-audio sweep SPEC.toml --out SWEEP``: a grid of training configs, each group of equal
 shapes trained as one compiled program, with a results table and plots.
 
-``SWEEP/`` holds ``sweep.json`` (the validated spec and the data's fingerprints, for
-``--resume``), ``spec.toml`` (a copy), ``trials/<id>/`` (ordinary run directories),
-``results.csv`` / ``results.json`` (one row per trial) and ``sweep.png``.
+``SWEEP/`` holds ``sweep.json`` (the validated spec without its trials, which the axes make
+again, and the data's fingerprints, for ``--resume``), ``spec.toml`` (a copy),
+``trials/<id>/`` (ordinary run directories), ``results.csv`` / ``results.json`` (one row per
+trial) and ``sweep.png``.
 """
 
 import csv
@@ -12,9 +13,11 @@ import math
 import sys
 from pathlib import Path
 
+from tqdm import tqdm
+
 from experiments.sweep_kinds import KINDS, load_kind_data
 from experiments.sweep_plot import plot_sweep
-from experiments.sweep_spec import group_trials, load_spec, with_base_setting
+from experiments.sweep_spec import group_trials, load_spec, spec_record, with_base_setting
 from jaxclip.data import fingerprint, require_min_rows
 from jaxclip.errors import UserInputError
 from jaxclip.fileio import read_json, write_json_atomic, write_text_atomic
@@ -22,6 +25,7 @@ from jaxclip.rundir import read_metrics
 from jaxclip.sweep import train_trials, trial_dir
 
 SWEEP_FILE = "sweep.json"
+PREPARE_BAR_FROM = 100  # Trials in a group from which preparing them shows a bar.
 LOWER_IS_BETTER = ("val_loss", "train_loss", "val_loss_1200")
 HIGHER_IS_BETTER = ("val_a2v_r10", "val_v2a_r10", "val_a2v_r1")
 
@@ -52,7 +56,7 @@ def prepare_sweep_dir(out: Path, identity: dict, spec_text: str, resume: bool) -
 
 def run_sweep(args) -> int:
     spec_path = Path(args.spec)
-    spec = load_spec(spec_path)
+    spec = load_spec(spec_path, args.max_trials)
     if args.precision:
         spec = with_base_setting(spec, "precision", args.precision)
     kind = spec["kind"]
@@ -61,20 +65,32 @@ def run_sweep(args) -> int:
     largest = max(settings["batch_size"] for settings in spec["trials"].values())
     require_min_rows(train, largest, spec["train"])
     identity = {
-        "spec": spec,
+        "spec": spec_record(spec),
         "train_fingerprint": fingerprint(train),
         "val_fingerprint": fingerprint(val) if val is not None else None,
     }
     out = Path(args.out)
     prepare_sweep_dir(out, identity, spec_path.read_text(), args.resume)
     groups = group_trials(spec)
+    print(
+        f"sweep: {len(spec['trials']):,} trials in {len(groups)} groups of equal shapes, "
+        "one compiled program each",
+        file=sys.stderr,
+    )
     for number, names in enumerate(groups, start=1):
         make_trial, make_body = KINDS[kind]["trial"], KINDS[kind]["body"]
         for start in range(0, len(names), args.max_parallel or len(names)):
             chunk = names[start : start + (args.max_parallel or len(names))]
             trials = [
                 make_trial(name, trial_dir(out, name), spec["trials"][name], train, val)
-                for name in chunk
+                for name in tqdm(
+                    chunk,
+                    desc=f"sweep group {number}/{len(groups)}: preparing",
+                    unit="trial",
+                    file=sys.stderr,
+                    leave=False,
+                    disable=len(chunk) < PREPARE_BAR_FROM,
+                )
             ]
             train_trials(
                 trials,

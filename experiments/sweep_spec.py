@@ -21,6 +21,7 @@ import math
 import tomllib
 from pathlib import Path
 
+from jaxclip.arguments import MAX_INT, MAX_SEED
 from jaxclip.errors import UserInputError
 
 # Name -> (type, default); the types TOML values must have (an int is a fine float).
@@ -96,6 +97,11 @@ def _check_value(name: str, value, kind_type, where: str):
         )
     if kind_type is float and not math.isfinite(value):
         raise UserInputError(f"{where}: {name} must be finite, got {value!r}")
+    high = MAX_SEED if name == "seed" else MAX_INT
+    if kind_type is int and not -high <= value <= high:
+        raise UserInputError(f"{where}: {name} {value} is out of range (at most {high})")
+    if name == "seed" and value < 0:
+        raise UserInputError(f"{where}: seed must be >= 0, got {value!r}")
     if name in POSITIVE and not value > 0:
         raise UserInputError(f"{where}: {name} must be positive, got {value!r}")
     if name in ("weight_decay", "beta") and value < 0:
@@ -107,9 +113,13 @@ def _check_value(name: str, value, kind_type, where: str):
     return value
 
 
-def load_spec(path) -> dict:
+DEFAULT_MAX_TRIALS = 10_000  # A larger grid is far more often a typo than a plan.
+
+
+def load_spec(path, max_trials: int = DEFAULT_MAX_TRIALS) -> dict:
     """The validated spec: ``kind``, ``train``, ``val``, ``base`` settings, ``axes`` (names in
-    spec order) and ``trials`` (name -> full settings)."""
+    spec order) and ``trials`` (name -> full settings). The trials are counted before any is
+    made: more than ``max_trials`` is an error."""
     path = Path(path)
     try:
         raw = tomllib.loads(path.read_text())
@@ -158,12 +168,18 @@ def load_spec(path) -> dict:
         raise UserInputError(f"{path}: [zip] axes have different lengths ({lengths})")
     gridded = {name: values for name, (table, values) in axes.items() if table == "grid"}
     zip_rows = list(zip(*zipped.values(), strict=True)) if zipped else [()]
+    count = math.prod(len(values) for values in gridded.values()) * len(zip_rows)
+    if count > max_trials:
+        raise UserInputError(
+            f"{path}: the spec makes {count:,} trials, more than the limit of {max_trials:,}; "
+            "shrink the grid, or raise the limit with --max-trials"
+        )
     trials = {}
     for grid_values in itertools.product(*gridded.values()):
         for zip_values in zip_rows:
             point = dict(zip(gridded, grid_values, strict=True))
             point.update(zip(zipped, zip_values, strict=True))
-            trials[f"t{len(trials):03d}"] = {**base, **point}
+            trials[trial_name(len(trials))] = {**base, **point}
     _refuse_repeated_trials(trials, list(axes), path)
     return {
         "kind": kind,
@@ -171,8 +187,19 @@ def load_spec(path) -> dict:
         "val": raw.get("val"),
         "base": base,
         "axes": list(axes),
+        "axis_values": {name: [table, values] for name, (table, values) in axes.items()},
         "trials": trials,
     }
+
+
+def trial_name(number: int) -> str:
+    return f"t{number:03d}"
+
+
+def spec_record(spec: dict) -> dict:
+    """What ``sweep.json`` keeps of a spec: everything but the trials, which the axes and the
+    base settings make again; its size follows the spec, not the trial count."""
+    return {key: value for key, value in spec.items() if key != "trials"}
 
 
 def _refuse_repeated_trials(trials: dict, axes: list[str], path: Path) -> None:

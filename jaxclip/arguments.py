@@ -4,22 +4,30 @@ import argparse
 import math
 import re
 
-
-def positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
-    return value
+MAX_INT = 2**31 - 1  # Counts and sizes: what an int32 on the device holds.
+MAX_SEED = 2**63 - 1  # What every seeded generator takes: JAX's keys, numpy's and torch's.
 
 
-def non_negative_int(text: str) -> int:
+def bounded_int(text: str, low: int, high: int, what: str) -> int:
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text}")
+        raise argparse.ArgumentTypeError(f"must be {what}, got {text}") from None
+    if not low <= value <= high:
+        raise argparse.ArgumentTypeError(f"must be {what} in [{low}, {high}], got {text}")
     return value
+
+
+def positive_int(text: str) -> int:
+    return bounded_int(text, 1, MAX_INT, "a positive integer")
+
+
+def non_negative_int(text: str) -> int:
+    return bounded_int(text, 0, MAX_INT, "an integer >= 0")
+
+
+def seed(text: str) -> int:
+    return bounded_int(text, 0, MAX_SEED, "an integer seed")
 
 
 def finite_float(text: str) -> float:

@@ -14,6 +14,7 @@ from jaxclip.arguments import (
     non_negative_float,
     positive_float,
     positive_int,
+    seed,
 )
 from jaxclip.config import ClipConfig, OptimConfig, TrainConfig
 from jaxclip.data import AST_LOGITS_DIM, load_pairs, require_min_rows
@@ -24,10 +25,10 @@ from jaxclip.fileio import save_arrays
 def register(subparsers) -> None:
     synth = subparsers.add_parser("synth", help="write synthetic paired embeddings")
     synth.add_argument("--n", type=positive_int, required=True, help="number of samples")
-    synth.add_argument("--seed", type=int, default=0, help="draws the episodes and the noise")
+    synth.add_argument("--seed", type=seed, default=0, help="draws the episodes and the noise")
     synth.add_argument(
         "--world-seed",
-        type=int,
+        type=seed,
         default=0,
         help="fixes the tasks and the audio/video maps; keep it for a held-out split",
     )
@@ -44,7 +45,7 @@ def register(subparsers) -> None:
     train.add_argument("--batch-size", type=positive_int, default=1024)
     train.add_argument("--lr", type=positive_float, default=1e-3)
     train.add_argument("--weight-decay", type=non_negative_float, default=0.01)
-    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--seed", type=seed, default=0)
     add_recipe_argument(train)
     add_precision_argument(train)
     add_devices_argument(train)
@@ -87,7 +88,7 @@ def register(subparsers) -> None:
     split.add_argument("--data", required=True, help="a build-dataset DS/ or an .npz with episode")
     split.add_argument("--val", type=_share, default=0.1, help="share of episodes (0.1)")
     split.add_argument("--test", type=_share, default=0.1, help="share of episodes (0.1)")
-    split.add_argument("--seed", type=int, default=0)
+    split.add_argument("--seed", type=seed, default=0)
     split.add_argument("--out-dir", required=True, help="gets train.npz val.npz test.npz")
     split.set_defaults(handler=run_split)
 

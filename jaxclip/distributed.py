@@ -21,7 +21,7 @@ CLUSTER_HINTS = ("SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE", "JAX_COORDINATOR_ADDRES
 
 
 def add_distributed_arguments(parser) -> None:
-    from jaxclip.arguments import positive_int
+    from jaxclip.arguments import non_negative_int, positive_int
 
     parser.add_argument(
         "--coordinator",
@@ -29,7 +29,7 @@ def add_distributed_arguments(parser) -> None:
         "cluster environment such as SLURM's names more than one task)",
     )
     parser.add_argument("--num-processes", type=positive_int, help="with --coordinator")
-    parser.add_argument("--process-id", type=int, help="with --coordinator: 0 .. N-1")
+    parser.add_argument("--process-id", type=non_negative_int, help="with --coordinator: 0 .. N-1")
     parser.add_argument(
         "--coordinator-timeout",
         type=positive_int,
@@ -57,6 +57,8 @@ def start_distributed(args) -> None:
     host, _, port = args.coordinator.rpartition(":")
     if not host or not port.isdigit():
         raise UserInputError(f"--coordinator {args.coordinator!r}: expected HOST:PORT")
+    if not 1 <= int(port) <= 65535:
+        raise UserInputError(f"--coordinator {args.coordinator!r}: port {port} is not in 1-65535")
     if args.num_processes is None or args.process_id is None:
         raise UserInputError("--coordinator needs --num-processes and --process-id")
     if not 0 <= args.process_id < args.num_processes:

@@ -5,7 +5,7 @@ import sys
 from pathlib import Path
 
 from jaxclip import __version__
-from jaxclip.arguments import finite_float, positive_int
+from jaxclip.arguments import finite_float, positive_int, seed
 from jaxclip.errors import UserInputError
 from jaxclip.fileio import write_json_atomic
 from jaxclip.rundir import checkpoint_path
@@ -58,7 +58,7 @@ def register(subparsers) -> None:
         help="stochastic: one z ~ N(0, I) per prompt, as both originals; deterministic: z = 0, "
         "the same goal on every run",
     )
-    goal.add_argument("--seed", type=int, default=0, help="seeds the stochastic draws")
+    goal.add_argument("--seed", type=seed, default=0, help="seeds the stochastic draws")
     goal.add_argument("--out", required=True, help="goals.npz: goal (M,512), file, task, modality")
     goal.set_defaults(handler=run_goal)
 
@@ -211,12 +211,7 @@ def run_goal(args) -> int:
 def _seed_list(text: str) -> list[int]:
     import argparse
 
-    try:
-        seeds = [int(part) for part in text.split(",") if part.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"seeds must be comma-separated integers: {text}"
-        ) from None
+    seeds = [seed(part) for part in text.split(",") if part.strip()]
     if not seeds:
         raise argparse.ArgumentTypeError("give at least one seed")
     return seeds

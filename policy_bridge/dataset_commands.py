@@ -2,7 +2,7 @@
 
 import sys
 
-from jaxclip.arguments import non_negative_float, non_negative_int, positive_int
+from jaxclip.arguments import non_negative_float, non_negative_int, positive_int, seed
 from jaxclip.dataset_dir import DONE, DUPLICATE, SKIPPED, STATUSES
 from jaxclip.errors import UserInputError
 from policy_bridge.media import RESIZES
@@ -73,7 +73,7 @@ def register(subparsers) -> None:
         default="small",
         help="small: shrunk widths and depths; full: the real architectures",
     )
-    encoders.add_argument("--seed", type=int, default=0)
+    encoders.add_argument("--seed", type=seed, default=0)
     encoders.set_defaults(handler=run_encoders)
 
 

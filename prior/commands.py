@@ -14,6 +14,7 @@ from jaxclip.arguments import (
     non_negative_float,
     positive_float,
     positive_int,
+    seed,
 )
 from jaxclip.config import OptimConfig, TrainConfig
 from jaxclip.data import (
@@ -62,7 +63,7 @@ def register(subparsers) -> None:
     )
     train.add_argument("--latent-dim", type=positive_int, default=256)
     train.add_argument("--hidden-dim", type=positive_int, default=256)
-    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--seed", type=seed, default=0)
     add_recipe_argument(train)
     add_precision_argument(train)
     add_devices_argument(train)
@@ -93,7 +94,7 @@ def register(subparsers) -> None:
             default=1,
             help="stochastic mode: average the decodings of K draws",
         )
-        command.add_argument("--seed", type=int, default=0)
+        command.add_argument("--seed", type=seed, default=0)
         command.add_argument("--drop-nonfinite", action="store_true")
         if name == "predict-goal":
             command.add_argument("--out", required=True, help="G.npz with goal (N,512)")

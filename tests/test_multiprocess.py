@@ -161,6 +161,12 @@ def test_bad_distributed_flags_are_refused(cli, synthetic_files, tmp_path):
     assert_clean_failure(result, "--process-id 2 is out of range", "0 .. 1")
     result = cli(*base, "--coordinator", "nowhere", "--num-processes", "2", "--process-id", "0")
     assert_clean_failure(result, "HOST:PORT")
+    for port in ("99999", "0"):
+        result = cli(
+            *base, "--coordinator", f"localhost:{port}", "--num-processes", "2",
+            "--process-id", "0",
+        )  # fmt: skip
+        assert_clean_failure(result, f"port {port} is not in 1-65535")
     assert not (tmp_path / "run").exists()
 
 

@@ -522,3 +522,40 @@ def test_predict_goal_needs_no_video(cli, pipeline, write_npz, tmp_path):
     assert result.code == 0, result.err
     with np.load(out) as goals:
         assert goals["goal"].shape == (256, 512)
+
+
+def seed_options():
+    """Every (command, --flag) of the CLI whose value seeds a generator, found by name."""
+    from jaxclip.cli import build_parser
+
+    commands = next(a for a in build_parser()._actions if a.dest == "command").choices
+    return sorted(
+        (name, option)
+        for name, command in commands.items()
+        for action in command._actions
+        for option in action.option_strings
+        if "seed" in option
+    )
+
+
+def test_every_seed_option_is_found():
+    options = {option for _, option in seed_options()}
+    commands = {command for command, _ in seed_options()}
+    assert {"--seed", "--world-seed", "--seeds"} <= options
+    assert {
+        "synth",
+        "train-clip",
+        "split",
+        "train-prior",
+        "encoders",
+        "goal",
+        "rollout",
+    } <= commands
+
+
+@pytest.mark.parametrize("command, option", seed_options())
+@pytest.mark.parametrize("value", ["18446744073709551616", "-1"])
+def test_an_out_of_range_seed_is_one_line_on_every_command(cli, tmp_path, command, option, value):
+    result = cli(command, option, value)
+    assert result.code == 2 and "Traceback" not in result.err
+    assert f"argument {option}: must be an integer seed in [0, 9223372036854775807]" in result.err

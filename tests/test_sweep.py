@@ -136,6 +136,17 @@ def test_each_trial_equals_the_same_config_trained_alone(clip_sweep, data_dir, t
         assert ours == theirs  # The same record: configs, data fingerprint, epochs, finished.
 
 
+def test_sweep_json_holds_the_spec_not_one_entry_per_trial(clip_sweep):
+    record = json.loads((clip_sweep["out"] / "sweep.json").read_text())
+    assert "trials" not in record["spec"] and len(clip_sweep["trials"]) == 4
+    # The axes, which make the trials again, as CLIP_SPEC writes them.
+    assert record["spec"]["axis_values"] == {
+        "lr": ["grid", [1e-3, 3e-3]],
+        "seed": ["zip", [0, 1]],
+        "epochs": ["zip", [3, 2]],
+    }
+
+
 def test_a_trial_with_fewer_epochs_stops_and_outputs_are_written(clip_sweep):
     out = clip_sweep["out"]
     short = [n for n, s in clip_sweep["trials"].items() if s["epochs"] == 2]
@@ -309,6 +320,19 @@ BAD_SPECS = {
         'kind = "clip"\ntrain = "train.npz"\n[grid]\nlr = [1e-3, 0.001]\nseed = [0]',
         "trials t000 and t001 have the same settings (lr 0.001, seed 0)",
     ),
+    "too many trials": (
+        'kind = "clip"\ntrain = "train.npz"\n[grid]\n'
+        + "\n".join(f"{axis} = {list(range(1, 101))}" for axis in ("seed", "epochs", "num_layers")),
+        "the spec makes 1,000,000 trials, more than the limit of 10,000",
+    ),
+    "seed out of range": (
+        'kind = "clip"\ntrain = "train.npz"\n[grid]\nseed = [0, 18446744073709551616]',
+        "seed 18446744073709551616 is out of range",
+    ),
+    "negative seed": (
+        'kind = "clip"\ntrain = "train.npz"\nseed = -1\n[grid]\nlr = [1e-3]',
+        "seed must be >= 0",
+    ),
     "other kind's setting": (
         'kind = "clip"\ntrain = "train.npz"\n[grid]\nbeta = [1.0]',
         "beta is not sweepable (not a clip setting)",
@@ -322,6 +346,14 @@ def test_bad_specs_are_refused_before_anything_is_written(cli, data_dir, tmp_pat
     spec = write_spec(data_dir, text, name=f"bad_{case.replace(' ', '_')}.toml")
     result = cli("sweep", spec, "--out", tmp_path / "out")
     assert_clean_failure(result, fragment)
+    assert not (tmp_path / "out").exists()
+
+
+def test_max_trials_sets_the_limit(cli, data_dir, tmp_path):
+    text = 'kind = "clip"\ntrain = "train.npz"\n[grid]\nlr = [1e-3, 2e-3, 3e-3]'
+    spec = write_spec(data_dir, text, name="three.toml")
+    result = cli("sweep", spec, "--out", tmp_path / "out", "--max-trials", "2")
+    assert_clean_failure(result, "makes 3 trials, more than the limit of 2", "--max-trials")
     assert not (tmp_path / "out").exists()
 
 
