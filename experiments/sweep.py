@@ -13,16 +13,20 @@ import math
 import sys
 from pathlib import Path
 
+import jax
 from tqdm import tqdm
 
 from experiments.sweep_kinds import KINDS, load_kind_data
 from experiments.sweep_plot import plot_sweep
 from experiments.sweep_spec import group_trials, load_spec, spec_record, with_base_setting
+from jaxclip.clip_run import check_clip_batch
+from jaxclip.clip_training import MIN_PARTIAL_CLIP_ROWS
 from jaxclip.data import fingerprint, require_min_rows
 from jaxclip.errors import UserInputError
 from jaxclip.fileio import read_json, write_json_atomic, write_text_atomic
+from jaxclip.memory import check_fits
 from jaxclip.rundir import read_metrics
-from jaxclip.sweep import train_trials, trial_dir
+from jaxclip.sweep import group_devices, train_trials, trial_dir
 
 SWEEP_FILE = "sweep.json"
 PREPARE_BAR_FROM = 100  # Trials in a group from which preparing them shows a bar.
@@ -63,15 +67,18 @@ def run_sweep(args) -> int:
     train = load_kind_data(kind, _data_path(spec_path, spec["train"]))
     val = load_kind_data(kind, _data_path(spec_path, spec["val"])) if spec["val"] else None
     largest = max(settings["batch_size"] for settings in spec["trials"].values())
-    require_min_rows(train, largest, spec["train"])
+    require_min_rows(train, largest, spec["train"], spec["base"]["recipe"], MIN_PARTIAL_CLIP_ROWS)
     identity = {
         "spec": spec_record(spec),
         "train_fingerprint": fingerprint(train),
         "val_fingerprint": fingerprint(val) if val is not None else None,
     }
+    groups = group_trials(spec)
+    chunk_size = args.max_parallel or max(len(names) for names in groups)
+    for names in groups:  # Every group is checked before anything is written.
+        check_group(kind, spec["trials"][names[0]], min(len(names), chunk_size))
     out = Path(args.out)
     prepare_sweep_dir(out, identity, spec_path.read_text(), args.resume)
-    groups = group_trials(spec)
     print(
         f"sweep: {len(spec['trials']):,} trials in {len(groups)} groups of equal shapes, "
         "one compiled program each",
@@ -79,8 +86,8 @@ def run_sweep(args) -> int:
     )
     for number, names in enumerate(groups, start=1):
         make_trial, make_body = KINDS[kind]["trial"], KINDS[kind]["body"]
-        for start in range(0, len(names), args.max_parallel or len(names)):
-            chunk = names[start : start + (args.max_parallel or len(names))]
+        for start in range(0, len(names), chunk_size):
+            chunk = names[start : start + chunk_size]
             trials = [
                 make_trial(name, trial_dir(out, name), spec["trials"][name], train, val)
                 for name in tqdm(
@@ -110,6 +117,21 @@ def run_sweep(args) -> int:
     )
     print(f"wrote {out}: results.csv, results.json, sweep.png, trials/", file=sys.stderr)
     return 0
+
+
+def check_group(kind: str, settings: dict, trials: int) -> None:
+    """Refuses, before anything is built, a group whose ``trials`` trained at once cannot fit
+    its devices: each trial trains whole on one device (CPU devices share the host)."""
+    devices = group_devices(jax.local_devices(), trials)
+    if kind == "clip":
+        check_clip_batch(settings["batch_size"], 1)
+    on_cpu = devices[0].platform == "cpu"
+    check_fits(
+        KINDS[kind]["estimate"](settings),
+        devices[:1],
+        copies=trials if on_cpu else math.ceil(trials / len(devices)),
+        advice="shrink the trials' sizes, or train fewer at once with --max-parallel",
+    )
 
 
 def ranking_metric(rows: list[dict]) -> str:

@@ -5,7 +5,7 @@ import dataclasses
 
 import jax.numpy as jnp
 
-from jaxclip.clip_run import clip_fit_spec, run_record, small_variant
+from jaxclip.clip_run import clip_fit_spec, clip_step_estimate, run_record, small_variant
 from jaxclip.clip_training import init_clip_train_state, make_clip_epoch_fn
 from jaxclip.config import ClipConfig, OptimConfig, TrainConfig
 from jaxclip.data import AST_LOGITS_DIM, load_pairs
@@ -16,6 +16,7 @@ from prior.training import (
     init_prior_train_state,
     make_prior_epoch_fn,
     prior_fit_spec,
+    prior_step_estimate,
 )
 from prior.training import run_record as prior_run_record
 
@@ -179,7 +180,17 @@ def load_kind_data(kind: str, path):
     return load_prior_pairs(path, drop_nonfinite=False)
 
 
+def clip_trial_estimate(settings: dict) -> dict[str, int]:
+    config, train_config = clip_configs(settings)
+    return clip_step_estimate(config, train_config.batch_size)
+
+
+def prior_trial_estimate(settings: dict) -> dict[str, int]:
+    config, _, train_config = prior_configs(settings)
+    return prior_step_estimate(config, train_config.batch_size)
+
+
 KINDS = {
-    "clip": {"trial": clip_trial, "body": clip_group_body},
-    "prior": {"trial": prior_trial, "body": prior_group_body},
+    "clip": {"trial": clip_trial, "body": clip_group_body, "estimate": clip_trial_estimate},
+    "prior": {"trial": prior_trial, "body": prior_group_body, "estimate": prior_trial_estimate},
 }

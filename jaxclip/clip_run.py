@@ -21,6 +21,8 @@ from jaxclip.config import (
     train_config_from_dict,
 )
 from jaxclip.data import fingerprint
+from jaxclip.errors import UserInputError
+from jaxclip.memory import FLOAT_BYTES, check_fits, step_estimate
 from jaxclip.placement import plan_placement
 from jaxclip.rundir import configs_of, load_finished_run, load_run_checkpoint
 from jaxclip.trainer import FitSpec, run_identity, train_run
@@ -99,6 +101,11 @@ def train_clip_run(
     placement = plan_placement(
         train_config, train_data, devices=devices, data_on=data_on, budget=device_data_budget
     )
+    devices_used = placement.mesh.devices.flatten()
+    check_clip_batch(train_config.batch_size, len(devices_used))
+    check_fits(
+        clip_step_estimate(config, train_config.batch_size), devices_used, advice=CLIP_ADVICE
+    )
     record = run_record(config, train_config, train_data)
     spec = clip_fit_spec(
         run_dir,
@@ -143,6 +150,34 @@ def load_clip_run(run_dir) -> tuple[ClipConfig, TrainConfig, dict, dict]:
     template = jax.eval_shape(lambda: init_clip_train_state(config, train_config))
     state = load_run_checkpoint(run_dir, record, template)
     return config, train_config, state, record
+
+
+MIN_ROWS_PER_DEVICE = 2  # BatchNorm's training statistics need two rows.
+LOGIT_COPIES = 4  # The loss's logits, both softmaxes and their gradient, each batch x batch.
+CLIP_ADVICE = "lower --hidden-dim, --num-layers or --batch-size"
+
+
+def clip_step_estimate(config: ClipConfig, batch_size: int) -> dict[str, int]:
+    """``jaxclip.memory.step_estimate`` of the two mapping nets and the loss's logits."""
+    nets = (config.audio, config.video)
+    matrices = [
+        (widths[i], widths[i + 1])
+        for widths in (net.widths() for net in nets)
+        for i in range(len(widths) - 1)
+    ]
+    vectors = sum(2 * net.in_dim for net in nets) + 1  # BatchNorm scales and shifts; the scale.
+    logits = LOGIT_COPIES * FLOAT_BYTES * batch_size * batch_size
+    return step_estimate(matrices, vectors, batch_size, logits)
+
+
+def check_clip_batch(batch_size: int, devices: int) -> None:
+    """Refuses, before compiling, a batch that leaves a device fewer than two rows."""
+    if batch_size < MIN_ROWS_PER_DEVICE * devices:
+        per = f" per device ({devices} devices)" if devices > 1 else ""
+        raise UserInputError(
+            f"--batch-size {batch_size}: BatchNorm needs at least {MIN_ROWS_PER_DEVICE} rows"
+            f"{per} to train; use --batch-size {MIN_ROWS_PER_DEVICE * devices} or more"
+        )
 
 
 def small_variant(config: ClipConfig, **mapping_fields) -> ClipConfig:

@@ -16,6 +16,7 @@ from jaxclip.arguments import (
     positive_int,
     seed,
 )
+from jaxclip.clip_training import MIN_PARTIAL_CLIP_ROWS
 from jaxclip.config import ClipConfig, OptimConfig, TrainConfig
 from jaxclip.data import AST_LOGITS_DIM, load_pairs, require_min_rows
 from jaxclip.distributed import add_distributed_arguments, start_distributed
@@ -134,7 +135,7 @@ def run_train_clip(args) -> int:
     train = load_pairs(
         args.train, audio_dim=AST_LOGITS_DIM, drop_nonfinite=args.drop_nonfinite, mapped=True
     )
-    require_min_rows(train, train_config.batch_size, args.train)
+    require_min_rows(train, train_config.batch_size, args.train, args.recipe, MIN_PARTIAL_CLIP_ROWS)
     val = None
     if args.val:
         val = load_pairs(args.val, audio_dim=AST_LOGITS_DIM, drop_nonfinite=args.drop_nonfinite)

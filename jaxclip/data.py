@@ -151,10 +151,28 @@ def fingerprint(data: dict[str, np.ndarray]) -> str:
     return digest.hexdigest()
 
 
-def require_min_rows(data: dict[str, np.ndarray], batch_size: int, source: str) -> None:
+def require_min_rows(
+    data: dict[str, np.ndarray],
+    batch_size: int,
+    source: str,
+    recipe: str = "default",
+    min_partial_rows: int = 1,
+) -> None:
+    """The default recipe trains full batches only: it needs one. The original trains the
+    partial batch too (its DataLoader's ``drop_last=False``), so a set smaller than one batch
+    trains as one batch of all its rows, given ``min_partial_rows``."""
+    from jaxclip.config import RECIPE_RULES
+
     n = data["audio"].shape[0]
+    if RECIPE_RULES[recipe].train_partial_batch:
+        if n < min_partial_rows:
+            raise UserInputError(
+                f"{source}: {n} samples; training needs at least {min_partial_rows}"
+            )
+        return
     if n < batch_size:
         raise UserInputError(
             f"{source}: {n} samples is fewer than one batch of {batch_size}; "
-            "lower --batch-size or add data"
+            "lower --batch-size or add data (or --recipe original, which trains a partial "
+            "batch)"
         )

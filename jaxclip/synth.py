@@ -18,12 +18,12 @@ episode are near-duplicates, and both views are noisy).
 """
 
 import dataclasses
-import os
 
 import numpy as np
 
 from jaxclip.data import AST_LOGITS_DIM, MINECLIP_DIM
 from jaxclip.errors import UserInputError
+from jaxclip.memory import available_memory_bytes
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,19 +46,6 @@ def peak_bytes_per_row(config: SynthConfig = SynthConfig()) -> int:
         2 * config.latent_dim + 2 * config.hidden_dim + 2 * (AST_LOGITS_DIM + MINECLIP_DIM)
     )
     return 8 * float64_values + 4 * (AST_LOGITS_DIM + MINECLIP_DIM) + 3 * 4
-
-
-def available_memory_bytes() -> int | None:
-    """MemAvailable from /proc/meminfo (None where there is no such file)."""
-    try:
-        with open("/proc/meminfo") as meminfo:
-            for line in meminfo:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    pages = os.sysconf("SC_AVPHYS_PAGES") if hasattr(os, "sysconf") else None
-    return pages * os.sysconf("SC_PAGE_SIZE") if pages else None
 
 
 def check_fits_in_memory(n: int, config: SynthConfig = SynthConfig()) -> None:

@@ -140,7 +140,7 @@ def run_train_prior(args) -> int:
         matmul_precision=args.matmul_precision,
     )
     train = load_prior_pairs(args.train, args.drop_nonfinite)
-    require_min_rows(train, args.batch_size, args.train)
+    require_min_rows(train, args.batch_size, args.train, args.recipe)
     val = load_prior_pairs(args.val, args.drop_nonfinite) if args.val else None
     train_prior_run(
         args.out,

@@ -12,6 +12,7 @@ from jaxclip.clip_training import make_optimizer, samples_per_epoch
 from jaxclip.config import TrainConfig, config_to_dict, train_config_from_dict
 from jaxclip.data import column_mean, fingerprint
 from jaxclip.epoch import recipe_epoch_fn
+from jaxclip.memory import check_fits, step_estimate
 from jaxclip.optim import apply_updates
 from jaxclip.placement import plan_placement
 from jaxclip.rundir import configs_of, load_finished_run, load_run_checkpoint
@@ -112,6 +113,21 @@ def validation_loss(
     )
 
 
+def prior_step_estimate(config: PriorConfig, batch_size: int) -> dict[str, int]:
+    """``jaxclip.memory.step_estimate`` of the encoder and decoder MLPs."""
+    hidden, condition = config.hidden_dim, config.condition_dim
+    matrices = [
+        (config.input_dim + condition, hidden),
+        (hidden, hidden),
+        (hidden, 2 * config.latent_dim),
+        (config.latent_dim + condition, hidden),
+        (hidden, hidden),
+        (hidden, config.input_dim),
+    ]
+    layer_norms = 2 * 2 * 2 * hidden  # Two per MLP, each a scale and a shift.
+    return step_estimate(matrices, layer_norms, batch_size)
+
+
 def run_record(config, objective, train_config, train_data) -> dict:
     return {
         "kind": KIND,
@@ -193,6 +209,11 @@ def train_prior_run(
     ``device_data_budget``: see ``jaxclip.streaming``."""
     placement = plan_placement(
         train_config, train_data, devices=devices, data_on=data_on, budget=device_data_budget
+    )
+    check_fits(
+        prior_step_estimate(config, train_config.batch_size),
+        placement.mesh.devices.flatten(),
+        advice="lower --hidden-dim, --latent-dim or --batch-size",
     )
     record = run_record(config, objective, train_config, train_data)
     spec = prior_fit_spec(

@@ -242,3 +242,85 @@ def test_prior_validation_z_is_fixed_by_default_and_fresh_per_epoch_in_the_origi
     fresh = [validation_loss(params, data, config, objective, 4, epoch=e) for e in (1, 2)]
     assert fixed[0] == fixed[1]
     assert fresh[0] != fresh[1]
+
+
+# --- A dataset smaller than one batch --------------------------------------------------------
+
+SMALL_SET, ORIGINAL_BATCH = 300, 1024
+
+
+def test_original_recipe_trains_fewer_rows_than_a_batch_as_torch_does(cli, tmp_path):
+    """train_avclip.py's DataLoader (drop_last=False) makes 300 rows one batch of 300: one
+    epoch is one batch and its two optimizer.step() calls."""
+    from jaxclip.clip_run import load_clip_run
+    from jaxclip.fileio import save_npz_atomic
+
+    data = random_pairs(SMALL_SET)
+    save_npz_atomic(tmp_path / "small.npz", data)
+    flags = [
+        "train-clip", "--train", tmp_path / "small.npz", "--batch-size", ORIGINAL_BATCH,
+        "--hidden-dim", HIDDEN, "--num-layers", LAYERS, "--lr", "0.01", "--weight-decay", "0.5",
+        "--epochs", "1",
+    ]  # fmt: skip
+    refused = cli(*flags, "--out", tmp_path / "default")
+    assert refused.code == 2 and "300 samples is fewer than one batch of 1024" in refused.err
+    result = cli(*flags, "--out", tmp_path / "original", "--recipe", "original")
+    assert result.code == 0, result.err
+
+    config, train_config, state, _ = load_clip_run(tmp_path / "original")
+    initial = init_clip_train_state(config, train_config)
+    model = torch_model_like(initial)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=0.01, weight_decay=0.5)
+    order = np.asarray(epoch_order(initial, SMALL_SET)[0])
+    torch_original_epoch(model, optimizer, data, order, ORIGINAL_BATCH, steps_per_batch=2)
+    leaves = jax.tree.leaves(state["opt_state"])
+    counts = [leaf for leaf in leaves if leaf.ndim == 0 and leaf.dtype.kind == "i"]
+    assert counts and all(int(count) == 2 for count in counts)  # Two AdamW steps.
+    # As above, a gradient near Adam's eps passes its float32 noise to the update; summed
+    # over 300 rows, that noise reaches a few 1e-3 of the step (lr = 0.01).
+    assert_same_params(state, model, rtol=1e-5, atol=5e-5)
+
+
+def test_original_recipe_trains_a_prior_on_fewer_rows_than_a_batch_as_torch_does(cli, tmp_path):
+    """train_audio_prior.py: one batch of all 300 rows per epoch, one AdamW step each; two
+    epochs, each with its own permutation and z."""
+    from jaxclip.fileio import save_npz_atomic
+    from policy_bridge.export import prior_key_table
+    from policy_bridge.torch_prior import CVAE
+    from prior.training import init_prior_train_state, load_prior_run
+
+    rng = np.random.default_rng(3)
+    data = {k: rng.normal(0, 1, (SMALL_SET, 512)).astype(np.float32) for k in ("audio", "video")}
+    save_npz_atomic(tmp_path / "small.npz", data)
+    flags = [
+        "train-prior", "--train", tmp_path / "small.npz", "--hidden-dim", "32", "--latent-dim",
+        "8", "--lr", "0.01", "--weight-decay", "0.5", "--epochs", "2",
+    ]  # fmt: skip
+    refused = cli(*flags, "--out", tmp_path / "default")
+    assert refused.code == 2 and "300 samples is fewer than one batch of 2048" in refused.err
+    result = cli(*flags, "--out", tmp_path / "original", "--recipe", "original")
+    assert result.code == 0, result.err
+
+    config, _, params, record = load_prior_run(tmp_path / "original", "last")
+    from jaxclip.config import train_config_from_dict
+
+    initial = init_prior_train_state(config, train_config_from_dict(record["config"]["train"]))
+    module = CVAE(512, 512, 32, 8)
+    module.load_state_dict(to_torch_state_dict(prior_key_table(initial["params"])), strict=True)
+    optimizer = torch.optim.AdamW(module.parameters(), lr=0.01, weight_decay=0.5)
+    for epoch in range(2):
+        order, step_key = epoch_order({**initial, "epoch": jnp.int32(epoch)}, SMALL_SET)
+        order = np.asarray(order)
+        # The masked step's z: the first 300 rows of its draw for the padded batch of 2048.
+        noise = jax.random.normal(jax.random.fold_in(step_key, 0), (2048, 8), jnp.float32)
+        video, audio = (torch.from_numpy(data[k][order]) for k in ("video", "audio"))
+        optimizer.zero_grad()
+        mu, logvar = module.encode(video, audio)
+        z = mu + torch.exp(0.5 * logvar) * torch.from_numpy(np.asarray(noise)[:SMALL_SET])
+        kl = -0.5 * torch.sum(1 + logvar - mu**2 - torch.exp(logvar))
+        (kl + torch.mean((module.decode(z, audio) - video) ** 2)).backward()
+        optimizer.step()
+    ours = to_torch_state_dict(prior_key_table(params))
+    assert ours.keys() == module.state_dict().keys()
+    for key, value in module.state_dict().items():  # Adam's near-eps noise, as above.
+        np.testing.assert_allclose(ours[key].numpy(), value.numpy(), rtol=1e-5, atol=5e-5)

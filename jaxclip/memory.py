@@ -1,0 +1,79 @@
+"""Will a run fit? Its memory estimated from shapes alone, before anything is allocated:
+a run too large for its device is refused at once, not after minutes of allocating."""
+
+import os
+
+import jax
+
+from jaxclip.errors import UserInputError
+from jaxclip.streaming import format_size
+
+
+def available_memory_bytes() -> int | None:
+    """MemAvailable from /proc/meminfo (None where there is no such file)."""
+    try:
+        with open("/proc/meminfo") as meminfo:
+            for line in meminfo:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    pages = os.sysconf("SC_AVPHYS_PAGES") if hasattr(os, "sysconf") else None
+    return pages * os.sysconf("SC_PAGE_SIZE") if pages else None
+
+
+def device_memory_bytes(device) -> int | None:
+    """What one device may allocate: an accelerator's limit, or the host's available memory
+    for a CPU device (every CPU device of a process shares it)."""
+    if device.platform == "cpu":
+        return available_memory_bytes()
+    stats = device.memory_stats() or {}
+    return stats.get("bytes_limit")
+
+
+FLOAT_BYTES = 4
+ADAM_COPIES = 3  # The parameters and AdamW's two moments, all float32.
+
+
+def step_estimate(
+    matrices: list[tuple[int, int]], vectors: int, batch_size: int, extra_per_step: int = 0
+) -> dict[str, int]:
+    """Bytes of a training step, from the layer shapes alone (nothing is built or traced).
+
+    ``matrices``: each weight's ``(in, out)``, with a bias of ``out``; ``vectors``: all other
+    parameters' sizes together. ``state``: the parameters and AdamW's moments;
+    ``gradients``: one more copy of the parameters. ``activations``: per weight, the step
+    keeps its input rows (for the weight's gradient) and its output rows (for the input's),
+    and the backward pass holds a gradient of each: ``2 * batch * (in + out)`` floats.
+    ``extra_per_step``: what else one step holds, such as a contrastive loss's logits.
+    """
+    params = sum(i * o + o for i, o in matrices) + vectors
+    widths = sum(i + o for i, o in matrices)
+    return {
+        "state": ADAM_COPIES * FLOAT_BYTES * params,
+        "gradients": FLOAT_BYTES * params,
+        "activations": 2 * FLOAT_BYTES * batch_size * widths + extra_per_step,
+    }
+
+
+def check_fits(estimate: dict[str, int], devices, *, copies: int = 1, advice: str) -> None:
+    """Refuses ``copies`` runs of ``estimate`` (a sweep group's trials) data parallel over
+    ``devices`` when they exceed a device's memory: each device holds the whole state and
+    its share of the batch; CPU devices share the host's memory."""
+    devices = list(devices)
+    local = [d for d in devices if d.process_index == jax.process_index()] or devices
+    per_device = copies * (
+        estimate["state"] + estimate["gradients"] + estimate["activations"] // len(devices)
+    )
+    on_cpu = local[0].platform == "cpu"
+    needed = per_device * (len(local) if on_cpu else 1)
+    available = device_memory_bytes(local[0])
+    if available is None or needed <= available:
+        return
+    parts = ", ".join(f"{name} {format_size(copies * value)}" for name, value in estimate.items())
+    trials = f" for {copies} trials" if copies > 1 else ""
+    where = "the host's available memory" if on_cpu else f"one {local[0].platform} device's memory"
+    raise UserInputError(
+        f"training needs about {format_size(needed)}{trials} ({parts}), more than {where} "
+        f"({format_size(available)}); {advice}"
+    )
