@@ -89,7 +89,14 @@ def run_sweep(args) -> int:
         for start in range(0, len(names), chunk_size):
             chunk = names[start : start + chunk_size]
             trials = [
-                make_trial(name, trial_dir(out, name), spec["trials"][name], train, val)
+                make_trial(
+                    name,
+                    trial_dir(out, name),
+                    spec["trials"][name],
+                    train,
+                    val,
+                    identity["train_fingerprint"],
+                )
                 for name in tqdm(
                     chunk,
                     desc=f"sweep group {number}/{len(groups)}: preparing",

@@ -75,9 +75,9 @@ def clip_group_inputs(trials: list[dict], data: dict, mesh, limit: int):
     )
 
 
-def clip_trial(name, run_dir, settings, train, val) -> Trial:
+def clip_trial(name, run_dir, settings, train, val, train_fingerprint=None) -> Trial:
     config, train_config = clip_configs(settings)
-    record = run_record(config, train_config, train)
+    record = run_record(config, train_config, train, train_fingerprint)
     return Trial(
         name=name,
         spec=clip_fit_spec(
@@ -136,9 +136,9 @@ def prior_configs(settings: dict):
     return config, objective, train_config
 
 
-def prior_trial(name, run_dir, settings, train, val) -> Trial:
+def prior_trial(name, run_dir, settings, train, val, train_fingerprint=None) -> Trial:
     config, objective, train_config = prior_configs(settings)
-    record = prior_run_record(config, objective, train_config, train)
+    record = prior_run_record(config, objective, train_config, train, train_fingerprint)
     return Trial(
         name=name,
         spec=prior_fit_spec(

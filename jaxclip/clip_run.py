@@ -30,12 +30,15 @@ from jaxclip.trainer import FitSpec, run_identity, train_run
 KIND = "clip"
 
 
-def run_record(config: ClipConfig, train_config: TrainConfig, train_data: dict) -> dict:
+def run_record(
+    config: ClipConfig, train_config: TrainConfig, train_data: dict, data_fingerprint=None
+) -> dict:
+    """The run's record; ``data_fingerprint``: ``fingerprint(train_data)`` when known."""
     return {
         "kind": KIND,
         "version": __version__,
         "config": {"model": config_to_dict(config), "train": config_to_dict(train_config)},
-        "data_fingerprint": fingerprint(train_data),
+        "data_fingerprint": data_fingerprint or fingerprint(train_data),
         "num_train": int(train_data["audio"].shape[0]),
         "finished": False,
     }
@@ -91,6 +94,7 @@ def train_clip_run(
     devices: int | None = None,
     data_on: str = "auto",
     device_data_budget: int | None = None,
+    data_fingerprint: str | None = None,
 ) -> dict:
     """Trains (or resumes) a run in ``run_dir``; returns the final train state.
 
@@ -106,7 +110,7 @@ def train_clip_run(
     check_fits(
         clip_step_estimate(config, train_config.batch_size), devices_used, advice=CLIP_ADVICE
     )
-    record = run_record(config, train_config, train_data)
+    record = run_record(config, train_config, train_data, data_fingerprint)
     spec = clip_fit_spec(
         run_dir,
         record,

@@ -18,8 +18,8 @@ from jaxclip.arguments import (
 )
 from jaxclip.clip_training import MIN_PARTIAL_CLIP_ROWS
 from jaxclip.config import ClipConfig, OptimConfig, TrainConfig
-from jaxclip.data import AST_LOGITS_DIM, load_pairs, require_min_rows
-from jaxclip.distributed import add_distributed_arguments, start_distributed
+from jaxclip.data import AST_LOGITS_DIM, fingerprint, load_pairs, require_min_rows
+from jaxclip.distributed import add_distributed_arguments, run_agreement, start_distributed
 from jaxclip.fileio import save_arrays
 
 
@@ -128,7 +128,6 @@ def clip_config_from_args(args) -> tuple[ClipConfig, TrainConfig]:
 
 
 def run_train_clip(args) -> int:
-    start_distributed(args)  # Before anything touches a device.
     from jaxclip.clip_run import train_clip_run
 
     config, train_config = clip_config_from_args(args)
@@ -136,6 +135,9 @@ def run_train_clip(args) -> int:
         args.train, audio_dim=AST_LOGITS_DIM, drop_nonfinite=args.drop_nonfinite, mapped=True
     )
     require_min_rows(train, train_config.batch_size, args.train, args.recipe, MIN_PARTIAL_CLIP_ROWS)
+    train_fingerprint = fingerprint(train)
+    # Before anything touches a device; the loading above is numpy's alone.
+    start_distributed(args, run_agreement(args, train_fingerprint))
     val = None
     if args.val:
         val = load_pairs(args.val, audio_dim=AST_LOGITS_DIM, drop_nonfinite=args.drop_nonfinite)
@@ -151,6 +153,7 @@ def run_train_clip(args) -> int:
         devices=args.devices,
         data_on=args.data_on,
         device_data_budget=args.device_data_budget,
+        data_fingerprint=train_fingerprint,
     )
     print(f"finished: {args.out}", file=sys.stderr)
     return 0

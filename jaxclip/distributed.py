@@ -7,6 +7,7 @@ process reads only its own rows of each global batch (``jaxclip.streaming``) and
 collectives go over gloo.
 """
 
+import json
 import os
 import socket
 import time
@@ -45,9 +46,46 @@ def _cluster_size() -> int:
     return 2 if os.environ.get("JAX_COORDINATOR_ADDRESS") else 1
 
 
-def start_distributed(args) -> None:
+# Flags that differ between the processes of one run by design, or name files that may sit
+# at other paths on other hosts (the data's content is compared instead).
+PER_PROCESS_FLAGS = ("process_id", "coordinator", "coordinator_timeout", "handler", "out")
+PATH_FLAGS = ("train", "val")
+
+
+def run_agreement(args, data_fingerprint: str) -> dict:
+    """What every process of a run must share: its command, its flags (the per-process ones
+    aside) and its training data's fingerprint."""
+    flags = {
+        name: value
+        for name, value in sorted(vars(args).items())
+        if name not in PER_PROCESS_FLAGS + PATH_FLAGS
+    }
+    return {"flags": flags, "data fingerprint": data_fingerprint, "--val": args.val is not None}
+
+
+def describe_difference(ours: dict, theirs: dict, process_id: int) -> str | None:
+    """One line naming the first setting in which process ``process_id`` differs from process
+    0, or None when they agree."""
+    flat = [
+        ({**a["flags"], **{k: v for k, v in a.items() if k != "flags"}}) for a in (ours, theirs)
+    ]
+    for name in sorted(set(flat[0]) | set(flat[1])):
+        mine, other = flat[0].get(name), flat[1].get(name)
+        if mine != other:
+            label = name if name.startswith(("-", "data")) else f"--{name.replace('_', '-')}"
+            return (
+                f"the processes of this run disagree: process {process_id} has {label} "
+                f"{other!r}, process 0 has {mine!r}; start every process with the same flags "
+                "and data"
+            )
+    return None
+
+
+def start_distributed(args, agreement: dict | None = None) -> None:
     """Starts the runtime when asked to (or when the environment names a cluster); must run
-    before anything touches a JAX device. Bad flags are one-line errors."""
+    before anything touches a JAX device. Bad flags are one-line errors. With ``--coordinator``,
+    every process first checks that the others bring the same ``agreement``
+    (``run_agreement``); all of them exit with one line naming a difference."""
     if args.coordinator is None:
         if args.num_processes is not None or args.process_id is not None:
             raise UserInputError("--num-processes and --process-id need --coordinator HOST:PORT")
@@ -66,10 +104,14 @@ def start_distributed(args) -> None:
             f"--process-id {args.process_id} is out of range for --num-processes "
             f"{args.num_processes} (0 .. {args.num_processes - 1})"
         )
+    # As JSON, so process 0's own record compares equal to what its peers send.
+    agreement = json.loads(
+        json.dumps({**(agreement or {}), "--num-processes": args.num_processes}, default=str)
+    )
     if args.process_id == 0:
-        _gather_processes(int(port), args.num_processes, args.coordinator_timeout)
+        _gather_processes(int(port), args.num_processes, args.coordinator_timeout, agreement)
     else:
-        _join_coordinator(host, int(port), args.process_id, args.coordinator_timeout)
+        _join_coordinator(host, int(port), args.process_id, args.coordinator_timeout, agreement)
     _initialize(
         args.coordinator_timeout,
         coordinator_address=args.coordinator,
@@ -79,23 +121,28 @@ def start_distributed(args) -> None:
 
 
 # XLA's coordination service aborts the whole process (a C++ fatal error, no exception) when
-# a peer cannot connect or when peers are missing at its timeout. So the processes first meet
-# on the coordinator's port over a plain socket: process 0 listens, every other process says
-# who it is, and only when all are there does process 0 close the socket, answer "go" and
-# start the runtime's own service on that port. Anyone missing is then a clean error.
-_GO = b"go\n"
+# a peer cannot connect or when peers are missing at its timeout, and gloo aborts when the
+# processes' programs differ. So the processes first meet on the coordinator's port over a
+# plain socket: process 0 listens, every other process says who it is and what it will run
+# (its agreement, one JSON line), and only when all are there and agree does process 0 close
+# the socket, answer "go" and start the runtime's own service on that port. A missing process
+# or a difference is then a clean error on every process.
+_GO = "go"
+_DIFFER = "differ "
 
 
-def _gather_processes(port: int, count: int, timeout: int) -> None:
-    """Process 0: waits at most ``timeout`` seconds for processes 1 .. count-1 to check in."""
+def _gather_processes(port: int, count: int, timeout: int, agreement: dict) -> None:
+    """Process 0: waits at most ``timeout`` seconds for processes 1 .. count-1 to check in,
+    each with the same ``agreement``."""
     deadline = time.monotonic() + timeout
     family = socket.AF_INET6 if socket.has_dualstack_ipv6() else socket.AF_INET
-    joined = {}
+    joined, refused = {}, []
+    difference = None
     try:
         with socket.create_server(
             ("", port), family=family, dualstack_ipv6=family == socket.AF_INET6
         ) as server:
-            while len(joined) < count - 1:
+            while len(joined) < count - 1 and difference is None:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     missing = sorted(set(range(1, count)) - joined.keys())
@@ -108,27 +155,49 @@ def _gather_processes(port: int, count: int, timeout: int) -> None:
                 try:
                     connection, _ = server.accept()
                     connection.settimeout(max(deadline - time.monotonic(), 1))
-                    line = connection.makefile("rb").readline().strip()
+                    line = connection.makefile("rb").readline().decode(errors="replace")
                 except OSError:  # A timeout, or a peer that hung up mid-hello: look again.
                     continue
-                if line.isdigit() and 0 < int(line) < count:
-                    joined[int(line)] = connection
-                else:
+                peer, theirs = _parse_hello(line)
+                if peer is None:
                     connection.close()
-        for connection in joined.values():
+                    continue
+                difference = describe_difference(agreement, theirs, peer)
+                if difference is None and peer in joined:
+                    difference = f"two processes were started with --process-id {peer}"
+                if difference is None:
+                    joined[peer] = connection
+                else:
+                    refused.append(connection)
+        answer = _GO if difference is None else _DIFFER + difference
+        for connection in [*joined.values(), *refused]:
             with connection:
-                connection.sendall(_GO)
+                connection.sendall(f"{answer}\n".encode())
                 connection.recv(1)  # The peer hangs up first, so its side holds TIME_WAIT.
     except OSError as error:
         raise UserInputError(
             f"could not start the multi-process runtime: port {port} ({error.strerror or error})"
         ) from None
     finally:
-        for connection in joined.values():
+        for connection in [*joined.values(), *refused]:
             connection.close()
+    if difference is not None:
+        raise UserInputError(difference)
 
 
-def _join_coordinator(host: str, port: int, process_id: int, timeout: int) -> None:
+def _parse_hello(line: str):
+    """``(process id, agreement)`` of a peer's hello line, or ``(None, None)``."""
+    number, _, payload = line.strip().partition(" ")
+    try:
+        agreement = json.loads(payload)
+    except json.JSONDecodeError:
+        return None, None
+    if not number.isdigit() or not isinstance(agreement, dict):
+        return None, None
+    return int(number), agreement
+
+
+def _join_coordinator(host: str, port: int, process_id: int, timeout: int, agreement) -> None:
     """Any other process: checks in with process 0, waits for its "go", then for the runtime's
     service on the same port; gives up with a clean error after ``timeout`` seconds."""
     deadline = time.monotonic() + timeout
@@ -146,13 +215,16 @@ def _join_coordinator(host: str, port: int, process_id: int, timeout: int) -> No
                     ) from None
                 time.sleep(0.5)
 
+    hello = f"{process_id} {json.dumps(agreement, sort_keys=True, default=str)}\n"
     with connect() as connection:
         try:
             connection.settimeout(max(deadline - time.monotonic(), 1))
-            connection.sendall(f"{process_id}\n".encode())
-            answer = connection.recv(len(_GO))
+            connection.sendall(hello.encode())
+            answer = connection.makefile("rb").readline().decode(errors="replace").strip()
         except OSError:
-            answer = b""
+            answer = ""
+    if answer.startswith(_DIFFER):
+        raise UserInputError(answer.removeprefix(_DIFFER))
     if answer != _GO:
         raise UserInputError(
             f"could not start the multi-process runtime: the coordinator {host}:{port} did "

@@ -20,11 +20,12 @@ from jaxclip.config import OptimConfig, TrainConfig
 from jaxclip.data import (
     AST_LOGITS_DIM,
     MINECLIP_DIM,
+    fingerprint,
     load_conditions,
     load_pairs,
     require_min_rows,
 )
-from jaxclip.distributed import add_distributed_arguments, start_distributed
+from jaxclip.distributed import add_distributed_arguments, run_agreement, start_distributed
 from jaxclip.fileio import save_arrays
 from prior.config import PriorConfig, PriorObjective
 from prior.evaluate import MODES
@@ -126,7 +127,6 @@ def load_prior_pairs(path, drop_nonfinite: bool):
 
 
 def run_train_prior(args) -> int:
-    start_distributed(args)  # Before anything touches a device.
     from prior.training import train_prior_run
 
     config = PriorConfig(hidden_dim=args.hidden_dim, latent_dim=args.latent_dim)
@@ -141,6 +141,9 @@ def run_train_prior(args) -> int:
     )
     train = load_prior_pairs(args.train, args.drop_nonfinite)
     require_min_rows(train, args.batch_size, args.train, args.recipe)
+    train_fingerprint = fingerprint(train)
+    # Before anything touches a device; the loading above is numpy's alone.
+    start_distributed(args, run_agreement(args, train_fingerprint))
     val = load_prior_pairs(args.val, args.drop_nonfinite) if args.val else None
     train_prior_run(
         args.out,
@@ -155,6 +158,7 @@ def run_train_prior(args) -> int:
         devices=args.devices,
         data_on=args.data_on,
         device_data_budget=args.device_data_budget,
+        data_fingerprint=train_fingerprint,
     )
     print(f"finished: {args.out} (best epoch in checkpoints/best.npz)", file=sys.stderr)
     return 0

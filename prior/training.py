@@ -128,7 +128,8 @@ def prior_step_estimate(config: PriorConfig, batch_size: int) -> dict[str, int]:
     return step_estimate(matrices, layer_norms, batch_size)
 
 
-def run_record(config, objective, train_config, train_data) -> dict:
+def run_record(config, objective, train_config, train_data, data_fingerprint=None) -> dict:
+    """The run's record; ``data_fingerprint``: ``fingerprint(train_data)`` when known."""
     return {
         "kind": KIND,
         "version": __version__,
@@ -137,7 +138,7 @@ def run_record(config, objective, train_config, train_data) -> dict:
             "objective": config_to_dict(objective),
             "train": config_to_dict(train_config),
         },
-        "data_fingerprint": fingerprint(train_data),
+        "data_fingerprint": data_fingerprint or fingerprint(train_data),
         "num_train": int(train_data["audio"].shape[0]),
         # The "always predict the training mean" baseline of eval-prior needs it.
         "train_video_mean": column_mean(train_data["video"]).tolist(),
@@ -202,6 +203,7 @@ def train_prior_run(
     devices: int | None = None,
     data_on: str = "auto",
     device_data_budget: int | None = None,
+    data_fingerprint: str | None = None,
 ) -> dict:
     """Trains (or resumes) a prior run. With validation data, ``best`` keeps the epoch of the
     lowest validation loss; without it, ``best`` is the lowest training loss. ``devices``:
@@ -215,7 +217,7 @@ def train_prior_run(
         placement.mesh.devices.flatten(),
         advice="lower --hidden-dim, --latent-dim or --batch-size",
     )
-    record = run_record(config, objective, train_config, train_data)
+    record = run_record(config, objective, train_config, train_data, data_fingerprint)
     spec = prior_fit_spec(
         run_dir,
         record,

@@ -193,3 +193,34 @@ def test_a_missing_process_is_given_up_on_after_the_timeout(
     assert "within 3 s" in lines[0]
     assert time.monotonic() - started < 45
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize(
+    "zero, one, expected",
+    [
+        ({"count": 2}, {"count": 3}, "process 1 has --num-processes 3, process 0 has 2"),
+        ({"count": 3}, {"count": 2}, "process 1 has --num-processes 2, process 0 has 3"),
+        ({}, {"flags": ["--batch-size", "32"]}, "process 1 has --batch-size 32, process 0 has 64"),
+        ({}, {"flags": ["--lr", "0.01"]}, "process 1 has --lr 0.01, process 0 has 0.001"),
+        ({}, {"data": "val"}, "process 1 has data fingerprint"),
+    ],
+)
+def test_processes_that_disagree_all_exit_with_one_line_naming_the_difference(
+    synthetic_files, tmp_path, zero, one, expected
+):
+    port = free_port()
+
+    def process(index, setting):
+        data = synthetic_files[setting.get("data", "train")]
+        return [
+            *clip(data, tmp_path / "run", 1, *setting.get("flags", [])),
+            *distributed(port, setting.get("count", 2), index),
+        ]
+
+    outputs = run_processes([process(0, zero), process(1, one)], timeout=90)
+    for code, err in outputs:
+        lines = [line for line in err.splitlines() if line.startswith("error:")]
+        assert code == 2 and "Traceback" not in err, err
+        assert len(lines) == 1 and "the processes of this run disagree" in lines[0], err
+        assert expected in lines[0], lines[0]
+    assert not (tmp_path / "run").exists()
