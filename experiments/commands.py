@@ -49,7 +49,9 @@ def register(subparsers) -> None:
     sweep.set_defaults(handler=_run_sweep)
 
     bench = subparsers.add_parser("bench", help="benchmarks that print figures")
-    bench.add_argument("target", choices=["clip", "prior", "dataset", "sweep", "stream"])
+    bench.add_argument(
+        "target", choices=["clip", "prior", "dataset", "sweep", "stream", "checksum"]
+    )
     bench.add_argument(
         "--batch-size",
         type=positive_int,
@@ -82,7 +84,7 @@ def register(subparsers) -> None:
         "--gigabytes",
         type=positive_float,
         default=4.0,
-        help="stream only: size of the memory-mapped synthetic dataset",
+        help="stream and checksum only: size of the synthetic dataset (default: 4)",
     )
     bench.add_argument(
         "--device",
@@ -123,6 +125,10 @@ def _run_bench(args) -> int:
 
         args.steps = args.steps or 3
         return run_bench_sweep(args)
+    if args.target == "checksum":
+        from experiments.bench_checksum import run_bench_checksum
+
+        return run_bench_checksum(args)
     if args.target == "stream":
         from experiments.bench_stream import run_bench_stream
 
