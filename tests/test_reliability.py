@@ -406,7 +406,7 @@ def test_broken_hf_ast_directories(cli, exported, tmp_path):
 
 
 def test_synth_of_more_rows_than_memory_is_refused_at_once(cli, tmp_path):
-    result = cli("synth", "--n", "100000000000", "--out", tmp_path / "big.npz")
+    result = cli("synth", "--n", "2000000000", "--out", tmp_path / "big.npz")
     assert_clean_failure(result, "GiB", "lower --n")
 
 

@@ -163,8 +163,13 @@ def dataset_dir(data):
         rows = {key: value[start:stop] for key, value in pairs.items()}
         shard_path(root, episode).parent.mkdir(parents=True, exist_ok=True)
         save_npz_atomic(shard_path(root, episode), rows)
-    sources = [{"episode": episode, "status": DONE} for episode in range(len(bounds))]
-    (root / MANIFEST_FILE).write_text(json.dumps({"sources": sources}))
+    sources = [
+        {"path": f"v{episode}.mp4", "hash": f"{episode:032x}", "episode": episode,
+         "status": DONE, "rows": stop - start}
+        for episode, (start, stop) in enumerate(bounds)
+    ]  # fmt: skip
+    manifest = {"settings": {}, "encoders": {}, "sources": sources}
+    (root / MANIFEST_FILE).write_text(json.dumps(manifest))
     return root
 
 
