@@ -51,7 +51,7 @@ def _sequential(trials, data):
         config, train_config = clip_configs(settings)
         state = init_clip_train_state(config, train_config)
         run_epoch = make_clip_epoch_fn(config, train_config)
-        runs.append([run_epoch.lower(state, data).compile(), state])
+        runs.append([run_epoch.compile_for(state, data), state])
     compile_seconds = time.perf_counter() - started
 
     def one_round() -> float:

@@ -151,7 +151,7 @@ def print_profile(label: str, summary: TraceSummary | None, steps: int, top: int
 
 def print_epoch_profile(label: str, run_epoch, state, data, steps: int) -> None:
     """Compiles ``run_epoch``, runs one warm-up epoch, profiles the next and prints it."""
-    compiled = run_epoch.lower(state, data).compile()
+    compiled = run_epoch.compile_for(state, data)
     state, metrics = compiled(state, data)
     jax.block_until_ready(metrics)
     _, summary = profile_epoch(compiled, state, data)

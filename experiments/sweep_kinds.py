@@ -1,37 +1,23 @@
 """What a sweep trial of each kind is: the configs of its equivalent single run, its record,
 its host-loop spec, and the epoch whose hyperparameters are traced arrays."""
 
-import dataclasses
-
 import jax.numpy as jnp
 
 from jaxclip.clip_run import clip_fit_spec, clip_step_estimate, run_record, small_variant
-from jaxclip.clip_training import init_clip_train_state, make_clip_epoch_fn
+from jaxclip.clip_training import CLIP_TRACED, clip_epoch_body, init_clip_train_state
 from jaxclip.config import ClipConfig, OptimConfig, TrainConfig
 from jaxclip.data import AST_LOGITS_DIM, load_pairs
 from jaxclip.sweep import Trial, place_group, stack_trials
 from prior.commands import load_prior_pairs
 from prior.config import PriorConfig, PriorObjective
 from prior.training import (
+    PRIOR_TRACED,
     init_prior_train_state,
-    make_prior_epoch_fn,
+    prior_epoch_body,
     prior_fit_spec,
     prior_step_estimate,
 )
 from prior.training import run_record as prior_run_record
-
-# The settings a group's one program takes as traced arrays, one value per trial; the others
-# either fix shapes (they form the groups) or only set up a trial's initial state.
-CLIP_TRACED = (
-    "lr",
-    "weight_decay",
-    "b1",
-    "b2",
-    "clamp_logit_scale",
-    "lr_multiplier",
-    "leaky_slope",
-)
-PRIOR_TRACED = ("lr", "weight_decay", "beta")
 
 
 def clip_configs(settings: dict) -> tuple[ClipConfig, TrainConfig]:
@@ -98,29 +84,9 @@ def clip_trial(name, run_dir, settings, train, val, train_fingerprint=None) -> T
 
 
 def clip_group_body(settings: dict):
-    """``make_body(hyper)``: the CLIP epoch with the group's shapes and traced hyperparameters."""
-    config, train_config = clip_configs(settings)
-
-    def make_body(hyper):
-        mapping = {"lr_multiplier": hyper["lr_multiplier"], "leaky_slope": hyper["leaky_slope"]}
-        traced = dataclasses.replace(
-            config,
-            audio=dataclasses.replace(config.audio, **mapping),
-            video=dataclasses.replace(config.video, **mapping),
-            clamp_logit_scale=hyper["clamp_logit_scale"],
-        )
-        optim = dataclasses.replace(
-            train_config.optim,
-            learning_rate=hyper["lr"],
-            weight_decay=hyper["weight_decay"],
-            b1=hyper["b1"],
-            b2=hyper["b2"],
-        )
-        return make_clip_epoch_fn(
-            traced, dataclasses.replace(train_config, optim=optim), jitted=False
-        )
-
-    return make_body
+    """``make_body(hyper)``: the CLIP epoch with the group's shapes and traced hyperparameters,
+    the same body a single run traces (``jaxclip.clip_training.clip_epoch_body``)."""
+    return clip_epoch_body(*clip_configs(settings))
 
 
 def prior_configs(settings: dict):
@@ -160,18 +126,8 @@ def prior_trial(name, run_dir, settings, train, val, train_fingerprint=None) -> 
 
 
 def prior_group_body(settings: dict):
-    config, objective, train_config = prior_configs(settings)
-
-    def make_body(hyper):
-        traced_objective = dataclasses.replace(objective, beta=hyper["beta"])
-        optim = dataclasses.replace(
-            train_config.optim, learning_rate=hyper["lr"], weight_decay=hyper["weight_decay"]
-        )
-        return make_prior_epoch_fn(
-            config, traced_objective, dataclasses.replace(train_config, optim=optim), jitted=False
-        )
-
-    return make_body
+    """As ``clip_group_body``, for the prior (``prior.training.prior_epoch_body``)."""
+    return prior_epoch_body(*prior_configs(settings))
 
 
 def load_kind_data(kind: str, path):

@@ -4,6 +4,7 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 StepFn = Callable[[dict, dict, jax.Array], tuple[dict, dict]]
 # ``(state, batch, mask, key) -> (state, metrics)``: a step on a zero-padded batch whose real
@@ -152,3 +153,31 @@ def recipe_epoch_fn(
         min_partial_rows=min_partial_rows,
         batch_sharding=batch_sharding,
     )
+
+
+class TracedHyperEpoch:
+    """A jitted epoch whose hyperparameters are inputs of the program, not constants in it.
+
+    ``make_body(hyper)`` builds the unjitted epoch from traced scalars, as each trial of a
+    sweep's group program does (``jaxclip.sweep``). Passing a run's own values as arguments,
+    strongly typed as a group's arrays are, makes XLA compute with them exactly as it computes
+    each trial, so a single run equals the same trial of a sweep bitwise; constants baked
+    into the trace would be folded and rounded otherwise. ``compile_for`` is the trainer's
+    entry (as for ``jaxclip.streaming.HostEpoch``); ``lower`` gives the program's text.
+    """
+
+    def __init__(self, make_body, values: dict):
+        self.hyper = {name: jnp.array(np.asarray(value)) for name, value in values.items()}
+        self._jitted = jax.jit(
+            lambda state, data, hyper: make_body(hyper)(state, data), donate_argnums=0
+        )
+
+    def __call__(self, state, data):
+        return self._jitted(state, data, self.hyper)
+
+    def lower(self, state, data):
+        return self._jitted.lower(state, data, self.hyper)
+
+    def compile_for(self, state, data):
+        compiled = self.lower(state, data).compile()
+        return lambda state, data: compiled(state, data, self.hyper)

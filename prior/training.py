@@ -1,5 +1,6 @@
 """The prior's train step, validation loss and run directories, on jaxclip's training pieces."""
 
+import dataclasses
 import functools
 from pathlib import Path
 
@@ -11,7 +12,7 @@ from jaxclip.chunked import mean_over_batches
 from jaxclip.clip_training import make_optimizer, samples_per_epoch
 from jaxclip.config import TrainConfig, config_to_dict, train_config_from_dict
 from jaxclip.data import column_mean, fingerprint
-from jaxclip.epoch import recipe_epoch_fn
+from jaxclip.epoch import TracedHyperEpoch, recipe_epoch_fn
 from jaxclip.memory import check_fits, step_estimate
 from jaxclip.optim import apply_updates
 from jaxclip.placement import plan_placement
@@ -69,9 +70,17 @@ def prior_train_step(
     return {**state, "params": params, "opt_state": opt_state}, metrics
 
 
-def make_prior_epoch_fn(config, objective, train_config: TrainConfig, **placement):
-    """The epoch; under ``--recipe original`` a masked step trains the partial batch, as the
-    original's DataLoader (drop_last=False) does. ``placement``: as for ``recipe_epoch_fn``."""
+# The settings a single run and a sweep's group program take as traced scalars.
+PRIOR_TRACED = ("lr", "weight_decay", "beta")
+
+
+def prior_hyper(objective: PriorObjective, train_config: TrainConfig) -> dict:
+    """The ``PRIOR_TRACED`` values of a run's configs."""
+    optim = train_config.optim
+    return {"lr": optim.learning_rate, "weight_decay": optim.weight_decay, "beta": objective.beta}
+
+
+def _recipe_prior_epoch(config, objective, train_config, **placement):
     step = functools.partial(
         prior_train_step,
         config=config,
@@ -81,6 +90,44 @@ def make_prior_epoch_fn(config, objective, train_config: TrainConfig, **placemen
         groups=row_groups_for(placement.get("batch_sharding")),
     )
     return recipe_epoch_fn(step, train_config, **placement)
+
+
+def prior_epoch_body(config, objective, train_config: TrainConfig, batch_sharding=None):
+    """``make_body(hyper)``: the unjitted epoch with the ``PRIOR_TRACED`` settings read from
+    the traced scalars ``hyper``."""
+
+    def make_body(hyper):
+        optim = dataclasses.replace(
+            train_config.optim, learning_rate=hyper["lr"], weight_decay=hyper["weight_decay"]
+        )
+        return _recipe_prior_epoch(
+            config,
+            dataclasses.replace(objective, beta=hyper["beta"]),
+            dataclasses.replace(train_config, optim=optim),
+            jitted=False,
+            batch_sharding=batch_sharding,
+        )
+
+    return make_body
+
+
+def make_prior_epoch_fn(
+    config, objective, train_config: TrainConfig, *, batch_sharding=None, host_chunk_steps=None
+):
+    """The epoch; under ``--recipe original`` a masked step trains the partial batch, as the
+    original's DataLoader (drop_last=False) does. On device-resident data its hyperparameters
+    are traced inputs (``jaxclip.epoch.TracedHyperEpoch``), so it equals the same sweep trial
+    bitwise; ``host_chunk_steps`` streams a host-resident dataset."""
+    if host_chunk_steps:
+        return _recipe_prior_epoch(
+            config,
+            objective,
+            train_config,
+            batch_sharding=batch_sharding,
+            host_chunk_steps=host_chunk_steps,
+        )
+    make_body = prior_epoch_body(config, objective, train_config, batch_sharding)
+    return TracedHyperEpoch(make_body, prior_hyper(objective, train_config))
 
 
 @functools.partial(jax.jit, static_argnames=("config", "objective"))

@@ -17,6 +17,13 @@ import pytest  # noqa: E402
 # tests of several devices run their own processes.
 jax.config.update("jax_num_cpu_devices", 1)
 jax.devices()
+# Many tests compile the same programs (runs that differ only in traced hyperparameters, the
+# same small nets again and again): XLA's persistent cache, keyed by the program's text and
+# the compile options, compiles each once per suite run.
+_CACHE = Path(os.environ.get("STEVE_AUDIO_TEST_JAX_CACHE", "/tmp/steve-audio-test-jax-cache"))
+jax.config.update("jax_compilation_cache_dir", str(_CACHE))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 from jaxclip.cli import main  # noqa: E402
 from jaxclip.fileio import save_npz_atomic  # noqa: E402

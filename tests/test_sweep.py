@@ -99,6 +99,16 @@ def assert_close_params(ours: dict, theirs: dict, rtol=1e-5, leaf_rtol=None):
             np.testing.assert_allclose(ours[key], theirs[key], rtol=leaf_rtol, err_msg=key)
 
 
+def assert_bitwise_run(ours: Path, theirs: Path):
+    """Every array of the final checkpoints (parameters, BatchNorm state, optimizer state,
+    key, epoch) bitwise equal, and every metric but the timings exactly equal."""
+    mine, other = params_of(ours), params_of(theirs)
+    assert mine.keys() == other.keys() and mine
+    for key in other:
+        np.testing.assert_array_equal(mine[key], other[key], err_msg=key)
+    assert strip(read_metrics(ours)) == strip(read_metrics(theirs))
+
+
 def strip(records):
     return [{k: v for k, v in r.items() if k not in TIMING} for r in records]
 
@@ -130,8 +140,7 @@ def test_each_trial_equals_the_same_config_trained_alone(clip_sweep, data_dir, t
             resume=False,
         )
         trial = clip_sweep["out"] / "trials" / name
-        assert_close_params(params_of(trial), params_of(alone))
-        assert_same_metrics(read_metrics(trial), read_metrics(alone))
+        assert_bitwise_run(trial, alone)
         ours, theirs = (json.loads((d / "run.json").read_text()) for d in (trial, alone))
         assert ours == theirs  # The same record: configs, data fingerprint, epochs, finished.
 
@@ -217,8 +226,9 @@ def test_a_killed_sweep_resumes_bitwise(clip_sweep, two_device_sweep, tmp_path):
 
 
 def test_the_trial_axis_shards_over_two_devices(clip_sweep, two_device_sweep):
-    # Side by side on each device, a trial still runs its single run's products: it matches
-    # the one-device sweep (and so its single run) within 1e-5, with the same metrics.
+    # Side by side on each device, a trial runs its single run's program, but XLA compiles the
+    # program sharded over two devices apart, and its products round differently: the trial
+    # matches the one-device sweep (and so its single run) within 1e-5, not bitwise.
     for name in clip_sweep["trials"]:
         ours, one_device = two_device_sweep / "trials" / name, clip_sweep["out"] / "trials" / name
         assert_close_params(params_of(ours), params_of(one_device))
@@ -285,11 +295,9 @@ lr = [1e-4, 1e-3]
         checkpoint_every=50,
         resume=False,
     )
-    # Side by side (one CPU device), the trial runs its single run's products: every leaf
-    # within 1e-5 (on this CPU it is bitwise). A vmapped group's batched products round
-    # differently, which the prior amplifies: single leaves drifted to ~2e-5 that way.
-    assert_close_params(params_of(out / "trials" / "t002"), params_of(alone))
-    assert_same_metrics(read_metrics(out / "trials" / "t002"), read_metrics(alone))
+    # Side by side, the trial runs its single run's program, hyperparameters traced in both:
+    # bitwise equal. (A vmapped group's batched products round differently.)
+    assert_bitwise_run(out / "trials" / "t002", alone)
     assert (out / "trials" / "t002" / "checkpoints" / "best.npz").is_file()
 
 
@@ -394,7 +402,7 @@ def test_a_bf16_sweep_trains_its_trials_in_bf16(cli, data_dir, tmp_path):
     )
     assert json.loads((alone / "run.json").read_text()) == record
     # Side by side, the trial's bf16 products are its single run's: as close as in float32.
-    assert_close_params(params_of(out / "trials" / name), params_of(alone))
+    assert_bitwise_run(out / "trials" / name, alone)
     result = cli("sweep", spec, "--out", out, "--resume")  # float32 now: a changed spec.
     assert_clean_failure(result, "changed spec")
 
