@@ -65,10 +65,11 @@ BASE_ONLY = {
     },
 }
 SWEEPABLE = {"clip": CLIP_SETTINGS, "prior": PRIOR_SETTINGS}
-# Settings that change array shapes or the traced program: trials differing in them train as
-# separate groups, one after another.
+# Settings that change array shapes or the traced program (Adam's b1 and b2 are constants of
+# it, see jaxclip.clip_training.CLIP_TRACED): trials differing in them train as separate
+# groups, one after another.
 GROUP_KEYS = {
-    "clip": ("batch_size", "hidden_dim", "num_layers"),
+    "clip": ("batch_size", "hidden_dim", "num_layers", "b1", "b2"),
     "prior": ("batch_size", "hidden_dim", "latent_dim", "kl_reduction"),
 }
 CHOICES = {

@@ -9,7 +9,7 @@ import numpy as np
 
 from jaxclip.chunked import apply_in_chunks, mean_over_batches
 from jaxclip.config import ClipConfig, OptimConfig, TrainConfig
-from jaxclip.epoch import TracedHyperEpoch, partial_batch_rows, recipe_epoch_fn
+from jaxclip.epoch import partial_batch_rows, recipe_epoch_body, recipe_epoch_fn
 from jaxclip.errors import UserInputError
 from jaxclip.loss import symmetric_infonce_loss
 from jaxclip.model import apply_clip, embed_audio, embed_video, init_clip
@@ -106,17 +106,10 @@ MIN_PARTIAL_CLIP_ROWS = 2
 
 
 # The settings a single run and a sweep's group program take as traced scalars (one value
-# per trial in a group); the others fix shapes (they form a sweep's groups) or set up the
-# initial state.
-CLIP_TRACED = (
-    "lr",
-    "weight_decay",
-    "b1",
-    "b2",
-    "clamp_logit_scale",
-    "lr_multiplier",
-    "leaky_slope",
-)
+# per trial in a group); the others fix shapes or constants (they form a sweep's groups) or
+# set up the initial state. Adam's b1 and b2 stay constants: their bias corrections take
+# log(b) in double, as torch does, which a float32 traced b would round (1e-5 relative).
+CLIP_TRACED = ("lr", "weight_decay", "clamp_logit_scale", "lr_multiplier", "leaky_slope")
 
 
 def clip_hyper(config: ClipConfig, train_config: TrainConfig) -> dict:
@@ -125,19 +118,17 @@ def clip_hyper(config: ClipConfig, train_config: TrainConfig) -> dict:
     return {
         "lr": optim.learning_rate,
         "weight_decay": optim.weight_decay,
-        "b1": optim.b1,
-        "b2": optim.b2,
         "clamp_logit_scale": config.clamp_logit_scale,
         "lr_multiplier": config.audio.lr_multiplier,
         "leaky_slope": config.audio.leaky_slope,
     }
 
 
-def clip_epoch_body(config: ClipConfig, train_config: TrainConfig, batch_sharding=None):
-    """``make_body(hyper)``: the unjitted epoch with the ``CLIP_TRACED`` settings read from
+def clip_step_with(config: ClipConfig, train_config: TrainConfig):
+    """``make_step(hyper)``: the run's train step with the ``CLIP_TRACED`` settings read from
     the traced scalars ``hyper``; shapes and the recipe come from the configs."""
 
-    def make_body(hyper):
+    def make_step(hyper):
         mapping = {"lr_multiplier": hyper["lr_multiplier"], "leaky_slope": hyper["leaky_slope"]}
         traced = dataclasses.replace(
             config,
@@ -149,38 +140,38 @@ def clip_epoch_body(config: ClipConfig, train_config: TrainConfig, batch_shardin
             train_config.optim,
             learning_rate=hyper["lr"],
             weight_decay=hyper["weight_decay"],
-            b1=hyper["b1"],
-            b2=hyper["b2"],
         )
-        traced_train = dataclasses.replace(train_config, optim=optim)
-        return recipe_epoch_fn(
-            bind_clip_step(traced, traced_train),
-            traced_train,
-            min_partial_rows=MIN_PARTIAL_CLIP_ROWS,
-            jitted=False,
-            batch_sharding=batch_sharding,
-        )
+        return bind_clip_step(traced, dataclasses.replace(train_config, optim=optim))
 
-    return make_body
+    return make_step
+
+
+def clip_epoch_body(config: ClipConfig, train_config: TrainConfig, batch_sharding=None):
+    """``make_body(hyper)``: the unjitted CLIP epoch from traced hyperparameters, what a
+    sweep's group writes out per trial (``jaxclip.epoch.recipe_epoch_body``)."""
+    return recipe_epoch_body(
+        clip_step_with(config, train_config),
+        train_config,
+        min_partial_rows=MIN_PARTIAL_CLIP_ROWS,
+        batch_sharding=batch_sharding,
+    )
 
 
 def make_clip_epoch_fn(
     config: ClipConfig, train_config: TrainConfig, *, batch_sharding=None, host_chunk_steps=None
 ):
-    """The epoch; under a recipe that trains the partial batch, a masked step ends it. On
-    device-resident data its hyperparameters are traced inputs (``TracedHyperEpoch``), so it
-    equals the same sweep trial bitwise; ``host_chunk_steps`` streams a host-resident dataset
-    (``jaxclip.streaming.HostEpoch``). ``batch_sharding``: see ``recipe_epoch_fn``."""
-    if host_chunk_steps:
-        return recipe_epoch_fn(
-            bind_clip_step(config, train_config),
-            train_config,
-            min_partial_rows=MIN_PARTIAL_CLIP_ROWS,
-            batch_sharding=batch_sharding,
-            host_chunk_steps=host_chunk_steps,
-        )
-    make_body = clip_epoch_body(config, train_config, batch_sharding)
-    return TracedHyperEpoch(make_body, clip_hyper(config, train_config))
+    """The epoch; under a recipe that trains the partial batch, a masked step ends it. Its
+    hyperparameters are traced inputs (``jaxclip.epoch.recipe_epoch_fn``), so on
+    device-resident data it equals the same sweep trial bitwise. ``batch_sharding`` and
+    ``host_chunk_steps``: see ``recipe_epoch_fn``."""
+    return recipe_epoch_fn(
+        clip_step_with(config, train_config),
+        clip_hyper(config, train_config),
+        train_config,
+        min_partial_rows=MIN_PARTIAL_CLIP_ROWS,
+        batch_sharding=batch_sharding,
+        host_chunk_steps=host_chunk_steps,
+    )
 
 
 def samples_per_epoch(num_rows: int, train_config: TrainConfig, min_partial_rows: int = 1) -> int:

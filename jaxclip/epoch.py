@@ -114,60 +114,94 @@ def with_matmul_precision(step_fn, precision: str):
     return step
 
 
-def recipe_epoch_fn(
-    step_fn,
-    train_config,
-    *,
-    min_partial_rows: int = 1,
-    jitted: bool = True,
-    batch_sharding=None,
-    host_chunk_steps: int | None = None,
-):
-    """The epoch of a run's recipe: its partial batch trained by ``step_fn(..., mask=)`` when
-    the recipe keeps it. ``jitted=False`` gives the body, for a sweep's group.
-    ``host_chunk_steps`` streams a host-resident dataset in chunks of that many steps
-    (``jaxclip.streaming.HostEpoch``)."""
+def recipe_steps(step_fn, train_config):
+    """``(step, partial_step)`` of a run's recipe: the step at the run's matmul precision, and
+    the masked step that trains the partial batch where the recipe keeps it (else None)."""
     step_fn = with_matmul_precision(step_fn, train_config.matmul_precision)
-    partial_step = None
-    if train_config.rules().train_partial_batch:
+    if not train_config.rules().train_partial_batch:
+        return step_fn, None
 
-        def partial_step(state, batch, mask, key):
-            return step_fn(state, batch, key, mask=mask)
+    def partial_step(state, batch, mask, key):
+        return step_fn(state, batch, key, mask=mask)
 
-    if host_chunk_steps:
-        from jaxclip.streaming import HostEpoch
+    return step_fn, partial_step
 
-        return HostEpoch(
+
+def recipe_epoch_body(make_step, train_config, *, min_partial_rows: int = 1, batch_sharding=None):
+    """``make_body(hyper)``: the unjitted epoch of the recipe whose step is ``make_step(hyper)``,
+    its hyperparameters the traced scalars ``hyper``. What a sweep's group writes out per
+    trial, and what a single run jits (``recipe_epoch_fn``)."""
+
+    def make_body(hyper):
+        step_fn, partial_step = recipe_steps(make_step(hyper), train_config)
+        return epoch_body(
             step_fn,
             train_config.batch_size,
-            host_chunk_steps,
             partial_step_fn=partial_step,
             min_partial_rows=min_partial_rows,
             batch_sharding=batch_sharding,
         )
-    build = make_epoch_fn if jitted else epoch_body
-    return build(
-        step_fn,
-        train_config.batch_size,
-        partial_step_fn=partial_step,
-        min_partial_rows=min_partial_rows,
-        batch_sharding=batch_sharding,
+
+    return make_body
+
+
+def recipe_epoch_fn(
+    make_step,
+    hyper: dict,
+    train_config,
+    *,
+    min_partial_rows: int = 1,
+    batch_sharding=None,
+    host_chunk_steps: int | None = None,
+):
+    """A run's epoch: the recipe's steps ``make_step(hyper)``, with the run's hyperparameter
+    values ``hyper`` passed to the program as inputs, never baked into it
+    (``TracedHyperEpoch``). ``host_chunk_steps`` streams a host-resident dataset in chunks of
+    that many steps (``jaxclip.streaming.HostEpoch``), with the same traced inputs."""
+    placed = place_hyper(hyper, batch_sharding)
+    if host_chunk_steps:
+        from jaxclip.streaming import HostEpoch
+
+        return HostEpoch(
+            lambda traced: recipe_steps(make_step(traced), train_config),
+            placed,
+            train_config.batch_size,
+            host_chunk_steps,
+            min_partial_rows=min_partial_rows,
+            batch_sharding=batch_sharding,
+        )
+    body = recipe_epoch_body(
+        make_step, train_config, min_partial_rows=min_partial_rows, batch_sharding=batch_sharding
     )
+    return TracedHyperEpoch(body, placed)
+
+
+def place_hyper(values: dict, batch_sharding=None) -> dict:
+    """Hyperparameter values as the program's inputs: strongly typed scalars, as a sweep's
+    trial-stacked arrays give each trial (a weakly typed Python float would promote
+    differently), replicated over the batch's mesh when there is one."""
+    from jaxclip.distributed import place_replicated
+
+    arrays = {name: np.asarray(jnp.array(np.asarray(value))) for name, value in values.items()}
+    if batch_sharding is None:
+        return jax.device_put(arrays)
+    replicated = jax.sharding.NamedSharding(batch_sharding.mesh, jax.sharding.PartitionSpec())
+    return place_replicated(arrays, replicated)
 
 
 class TracedHyperEpoch:
     """A jitted epoch whose hyperparameters are inputs of the program, not constants in it.
 
     ``make_body(hyper)`` builds the unjitted epoch from traced scalars, as each trial of a
-    sweep's group program does (``jaxclip.sweep``). Passing a run's own values as arguments,
-    strongly typed as a group's arrays are, makes XLA compute with them exactly as it computes
-    each trial, so a single run equals the same trial of a sweep bitwise; constants baked
-    into the trace would be folded and rounded otherwise. ``compile_for`` is the trainer's
-    entry (as for ``jaxclip.streaming.HostEpoch``); ``lower`` gives the program's text.
+    sweep's group program does (``jaxclip.sweep``). With a run's own values passed as
+    arguments (``place_hyper``), XLA computes with them exactly as it computes each trial, so
+    a single run equals the same trial of a sweep bitwise; constants baked into the trace
+    would be folded and rounded otherwise. ``compile_for`` is the trainer's entry (as for
+    ``jaxclip.streaming.HostEpoch``); ``lower`` gives the program's text.
     """
 
-    def __init__(self, make_body, values: dict):
-        self.hyper = {name: jnp.array(np.asarray(value)) for name, value in values.items()}
+    def __init__(self, make_body, hyper: dict):
+        self.hyper = hyper
         self._jitted = jax.jit(
             lambda state, data, hyper: make_body(hyper)(state, data), donate_argnums=0
         )

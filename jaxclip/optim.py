@@ -59,8 +59,8 @@ def scale_by_adam(b1=0.9, b2=0.999, eps=1e-8) -> GradientTransformation:
         nu = jax.tree.map(lambda v, g: b2 * v + (1 - b2) * jnp.square(g), state.nu, grads)
         step = count.astype(jnp.float32)
         # 1 - b**t as -expm1(t log b), with log b taken in double: in float32, 1 - 0.999 alone
-        # is off by 1e-5 relative. torch computes these corrections in double too. (A sweep
-        # passes b as a traced array; its log is then taken in float32.)
+        # is off by 1e-5 relative. torch computes these corrections in double too. (So runs
+        # and sweeps keep b1 and b2 constants; a traced b would have its log taken in float32.)
         bias_correction1 = -jnp.expm1(step * _log(b1))
         bias_correction2_sqrt = jnp.sqrt(-jnp.expm1(step * _log(b2)))
         updates = jax.tree.map(

@@ -78,24 +78,28 @@ def format_size(num_bytes: int) -> str:
 class HostEpoch:
     """``run_epoch`` for a host-resident dataset; ``fit`` compiles it with ``compile_for``.
 
-    ``step_fn``, ``partial_step_fn`` and ``min_partial_rows`` are those of ``epoch_body``.
-    A memory-mapped dataset's rows are read from its files (``fileio.read_rows``), so only
-    the chunks count in the process's memory, never the pages of the map.
+    ``make_steps(hyper)`` gives ``(step_fn, partial_step_fn)`` as ``epoch_body`` takes them,
+    built from the traced hyperparameters ``hyper`` (``jaxclip.epoch.place_hyper``), which
+    every chunk's program takes as inputs, as the device-resident epoch does; so the two
+    train bitwise alike. ``min_partial_rows`` is ``epoch_body``'s. A memory-mapped dataset's
+    rows are read from its files (``fileio.read_rows``), so only the chunks count in the
+    process's memory, never the pages of the map.
     """
 
     def __init__(
         self,
-        step_fn,
+        make_steps,
+        hyper: dict,
         batch_size: int,
         steps_per_chunk: int,
         *,
-        partial_step_fn=None,
         min_partial_rows: int = 1,
         batch_sharding=None,
     ):
         self.batch_size, self.steps_per_chunk = batch_size, steps_per_chunk
-        self.partial_step_fn, self.min_partial_rows = partial_step_fn, min_partial_rows
+        self.min_partial_rows, self.hyper = min_partial_rows, hyper
         self.batch_sharding = batch_sharding
+        self.has_partial = make_steps(hyper)[1] is not None  # Builds closures, runs nothing.
 
         def keep_replicated(state):
             # The state leaves every chunk laid out as it came in (replicated), so every
@@ -105,7 +109,9 @@ class HostEpoch:
             replicated = jax.sharding.NamedSharding(batch_sharding.mesh, PartitionSpec())
             return jax.lax.with_sharding_constraint(state, replicated)
 
-        def chunk(state, batches, steps, step_key):
+        def chunk(state, batches, steps, step_key, hyper):
+            step_fn, _ = make_steps(hyper)
+
             def body(carry, inputs):
                 batch, step = inputs
                 return step_fn(carry, batch, jax.random.fold_in(step_key, step))
@@ -115,16 +121,16 @@ class HostEpoch:
 
         self._chunk = jax.jit(chunk, donate_argnums=0)
         self._order = jax.jit(epoch_order, static_argnums=1)
-        if partial_step_fn is not None:
 
-            def partial(state, batch, key, index, rows):
-                # The mask is built inside the program from the static row count, as the
-                # device epoch builds it: XLA folds it the same way, so the two round alike.
-                mask = jnp.arange(batch_size) < rows
-                state, metrics = partial_step_fn(state, batch, mask, jax.random.fold_in(key, index))
-                return keep_replicated(state), metrics
+        def partial(state, batch, key, index, hyper, rows):
+            # The mask is built inside the program from the static row count, as the device
+            # epoch builds it: XLA folds it the same way, so the two round alike.
+            _, partial_step_fn = make_steps(hyper)
+            mask = jnp.arange(batch_size) < rows
+            state, metrics = partial_step_fn(state, batch, mask, jax.random.fold_in(key, index))
+            return keep_replicated(state), metrics
 
-            self._partial = jax.jit(partial, donate_argnums=0, static_argnums=4)
+        self._partial = jax.jit(partial, donate_argnums=0, static_argnums=5)
 
     def _chunk_sharding(self):
         """(steps, batch, ...) arrays split over the mesh along the batch axis."""
@@ -177,7 +183,7 @@ class HostEpoch:
         }
         step_indices = jax.ShapeDtypeStruct((steps,), np.int32)
         key = jax.eval_shape(lambda s: epoch_order(s, num_rows)[1], state)
-        self._chunk.lower(state, template, step_indices, key).compile()
+        self._chunk.lower(state, template, step_indices, key, self.hyper).compile()
         return self.run
 
     def run(self, state, data):
@@ -199,7 +205,9 @@ class HostEpoch:
             ready = prepare(starts[0]) if starts else None
             for index in range(len(starts)):
                 chunk_batches, chunk_steps_ = ready
-                state, chunk_metrics = self._chunk(state, chunk_batches, chunk_steps_, step_key)
+                state, chunk_metrics = self._chunk(
+                    state, chunk_batches, chunk_steps_, step_key, self.hyper
+                )
                 metrics.append(chunk_metrics)
                 # Gathered while the device trains the chunk just dispatched; then wait for
                 # that chunk, or asynchronous dispatch would queue every chunk of the epoch
@@ -207,12 +215,14 @@ class HostEpoch:
                 ready = prepare(starts[index + 1]) if index + 1 < len(starts) else None
                 jax.block_until_ready(chunk_metrics)
             partial_rows = partial_batch_rows(num_rows, batch_size, self.min_partial_rows)
-            if self.partial_step_fn is not None and partial_rows:
+            if self.has_partial and partial_rows:
                 tail = order[num_batches * batch_size :]
                 indices = np.concatenate([tail, np.full(batch_size - partial_rows, order[0])])
                 batch = self._put(data, indices[None])
                 batch = jax.tree.map(lambda column: column[0], batch)
-                state, last = self._partial(state, batch, step_key, num_batches, partial_rows)
+                state, last = self._partial(
+                    state, batch, step_key, num_batches, self.hyper, partial_rows
+                )
                 metrics.append(jax.tree.map(lambda one: one[None], last))
             stacked = jax.tree.map(lambda *parts: jnp.concatenate(parts), *metrics)
             return {**state, "epoch": state["epoch"] + 1}, stacked

@@ -12,7 +12,7 @@ from jaxclip.chunked import mean_over_batches
 from jaxclip.clip_training import make_optimizer, samples_per_epoch
 from jaxclip.config import TrainConfig, config_to_dict, train_config_from_dict
 from jaxclip.data import column_mean, fingerprint
-from jaxclip.epoch import TracedHyperEpoch, recipe_epoch_fn
+from jaxclip.epoch import recipe_epoch_body, recipe_epoch_fn
 from jaxclip.memory import check_fits, step_estimate
 from jaxclip.optim import apply_updates
 from jaxclip.placement import plan_placement
@@ -80,54 +80,51 @@ def prior_hyper(objective: PriorObjective, train_config: TrainConfig) -> dict:
     return {"lr": optim.learning_rate, "weight_decay": optim.weight_decay, "beta": objective.beta}
 
 
-def _recipe_prior_epoch(config, objective, train_config, **placement):
-    step = functools.partial(
-        prior_train_step,
-        config=config,
-        objective=objective,
-        optimizer=make_optimizer(train_config.optim),
-        precision=train_config.precision,
-        groups=row_groups_for(placement.get("batch_sharding")),
-    )
-    return recipe_epoch_fn(step, train_config, **placement)
+def prior_step_with(config, objective, train_config: TrainConfig, batch_sharding=None):
+    """``make_step(hyper)``: the prior's train step with the ``PRIOR_TRACED`` settings read
+    from the traced scalars ``hyper``."""
+    groups = row_groups_for(batch_sharding)
 
-
-def prior_epoch_body(config, objective, train_config: TrainConfig, batch_sharding=None):
-    """``make_body(hyper)``: the unjitted epoch with the ``PRIOR_TRACED`` settings read from
-    the traced scalars ``hyper``."""
-
-    def make_body(hyper):
+    def make_step(hyper):
         optim = dataclasses.replace(
             train_config.optim, learning_rate=hyper["lr"], weight_decay=hyper["weight_decay"]
         )
-        return _recipe_prior_epoch(
-            config,
-            dataclasses.replace(objective, beta=hyper["beta"]),
-            dataclasses.replace(train_config, optim=optim),
-            jitted=False,
-            batch_sharding=batch_sharding,
+        return functools.partial(
+            prior_train_step,
+            config=config,
+            objective=dataclasses.replace(objective, beta=hyper["beta"]),
+            optimizer=make_optimizer(optim),
+            precision=train_config.precision,
+            groups=groups,
         )
 
-    return make_body
+    return make_step
+
+
+def prior_epoch_body(config, objective, train_config: TrainConfig, batch_sharding=None):
+    """``make_body(hyper)``: the unjitted prior epoch from traced hyperparameters, what a
+    sweep's group writes out per trial."""
+    return recipe_epoch_body(
+        prior_step_with(config, objective, train_config, batch_sharding),
+        train_config,
+        batch_sharding=batch_sharding,
+    )
 
 
 def make_prior_epoch_fn(
     config, objective, train_config: TrainConfig, *, batch_sharding=None, host_chunk_steps=None
 ):
     """The epoch; under ``--recipe original`` a masked step trains the partial batch, as the
-    original's DataLoader (drop_last=False) does. On device-resident data its hyperparameters
-    are traced inputs (``jaxclip.epoch.TracedHyperEpoch``), so it equals the same sweep trial
-    bitwise; ``host_chunk_steps`` streams a host-resident dataset."""
-    if host_chunk_steps:
-        return _recipe_prior_epoch(
-            config,
-            objective,
-            train_config,
-            batch_sharding=batch_sharding,
-            host_chunk_steps=host_chunk_steps,
-        )
-    make_body = prior_epoch_body(config, objective, train_config, batch_sharding)
-    return TracedHyperEpoch(make_body, prior_hyper(objective, train_config))
+    original's DataLoader (drop_last=False) does. Its hyperparameters are traced inputs
+    (``jaxclip.epoch.recipe_epoch_fn``), so on device-resident data it equals the same sweep
+    trial bitwise; ``host_chunk_steps`` streams a host-resident dataset."""
+    return recipe_epoch_fn(
+        prior_step_with(config, objective, train_config, batch_sharding),
+        prior_hyper(objective, train_config),
+        train_config,
+        batch_sharding=batch_sharding,
+        host_chunk_steps=host_chunk_steps,
+    )
 
 
 @functools.partial(jax.jit, static_argnames=("config", "objective"))

@@ -132,6 +132,186 @@ MUTATIONS = (
 )
 
 
+RNG = ("tests/test_rng_streams.py",)
+SWEEP_SETTINGS = ("tests/test_sweep_hyperparameters.py",)
+RECIPE = ("tests/test_recipe.py",)
+PRECISION = ("tests/test_precision.py",)
+ADAM_DIRECTION = "m / (jnp.sqrt(v) / bias_correction2_sqrt + eps) / bias_correction1"
+UPDATE = "        params = apply_updates(params, updates)\n    # A select"
+FIRST_LAYER = (
+    '    for layer in params["layers"]:\n'
+    "        h = apply_equalized_linear(layer, h, config.lr_multiplier, precision)"
+)
+CLIP_SEED = (
+    '        batch_size=settings["batch_size"],\n'
+    '        seed=settings["seed"],\n'
+    "        optim=optim,"
+)
+ORIGINAL_DRAWS = (
+    "    rng = np.random.default_rng(seed)\n"
+    '    results = {"loss": [], "a2v": [], "v2a": []}\n'
+    "    for _ in range(ORIGINAL_TEST_DRAWS):\n"
+)
+TRAINING_MUTATIONS = (
+    Mutation(
+        "prior: the run's key as every step's noise key",
+        "prior/training.py",
+        "cvae_loss(params, batch, key, config, objective, mask, precision, groups)",
+        'cvae_loss(params, batch, state["key"], config, objective, mask, precision, groups)',
+        RNG,
+    ),
+    Mutation(
+        "prior, original validation: one z for every batch of an epoch",
+        "prior/training.py",
+        "params, batch, jax.random.fold_in(epoch_key, index), config, objective",
+        "params, batch, jax.random.fold_in(epoch_key, 0), config, objective",
+        RNG,
+    ),
+    Mutation(
+        "CLIP original test: the RNG re-seeded for each of the 10 draws",
+        "jaxclip/clip_training.py",
+        ORIGINAL_DRAWS,
+        ORIGINAL_DRAWS.replace("    rng = np.random.default_rng(seed)\n", "")
+        + "        rng = np.random.default_rng(seed)\n",
+        RNG,
+    ),
+    Mutation(
+        "CLIP per-epoch 1200-row test: the epoch left out of the seed",
+        "jaxclip/clip_run.py",
+        'seed=(train_config.seed, int(s["epoch"]))',
+        "seed=(train_config.seed, 0)",
+        RNG,
+    ),
+    Mutation(
+        "masked top-1: the mask on the wrong axis",
+        "jaxclip/loss.py",
+        "jnp.expand_dims(mask, 1 - axis)",
+        "jnp.expand_dims(mask, axis)",
+        ("tests/test_loss.py",),
+    ),
+    Mutation(
+        "a partial batch of 2 rows dropped",
+        "jaxclip/clip_training.py",
+        "MIN_PARTIAL_CLIP_ROWS = 2",
+        "MIN_PARTIAL_CLIP_ROWS = 3",
+        RECIPE,
+    ),
+    Mutation(
+        "bf16: master weights rounded to bf16 after each step",
+        "jaxclip/clip_training.py",
+        UPDATE,
+        UPDATE.replace(
+            "\n    # A select",
+            '\n        if precision == "bf16":\n'
+            "            params = jax.tree.map(lambda p: p.astype(jnp.bfloat16).astype(p.dtype),"
+            " params)\n    # A select",
+        ),
+        PRECISION,
+    ),
+    Mutation(
+        "bf16: the first layer's input gradient dropped",
+        "jaxclip/mapping.py",
+        FIRST_LAYER,
+        '    for index, layer in enumerate(params["layers"]):\n'
+        '        h = jax.lax.stop_gradient(h) if index == 0 and precision == "bf16" else h\n'
+        "        h = apply_equalized_linear(layer, h, config.lr_multiplier, precision)",
+        PRECISION,
+    ),
+    Mutation(
+        "sweep: weight decay not traced (every trial gets its group's first)",
+        "jaxclip/clip_training.py",
+        'weight_decay=hyper["weight_decay"],\n        )\n        return bind_clip_step(',
+        "weight_decay=train_config.optim.weight_decay,\n        )\n        return bind_clip_step(",
+        SWEEP_SETTINGS,
+    ),
+    Mutation(
+        "sweep: every trial seeded 0",
+        "experiments/sweep_kinds.py",
+        CLIP_SEED,
+        CLIP_SEED.replace('seed=settings["seed"]', "seed=0"),
+        SWEEP_SETTINGS,
+    ),
+    Mutation(
+        "sweep results: status against the base epochs",
+        "experiments/sweep.py",
+        'row["epochs_done"] == settings["epochs"]',
+        'row["epochs_done"] == spec["base"]["epochs"]',
+        ("tests/test_sweep.py",),
+    ),
+    Mutation(
+        "sweep results: final_* from the first epoch",
+        "experiments/sweep.py",
+        'row[f"final_{metric}"] = values[-1] if values else None',
+        'row[f"final_{metric}"] = values[0] if values else None',
+        ("tests/test_sweep.py",),
+    ),
+    Mutation(
+        "host streaming: the partial batch keyed by the last chunk's index",
+        "jaxclip/streaming.py",
+        "state, batch, step_key, num_batches, self.hyper, partial_rows",
+        "state, batch, step_key, index, self.hyper, partial_rows",
+        ("tests/test_streaming.py",),
+    ),
+    Mutation(
+        "device data: the partial batch reuses the last full step's key",
+        "jaxclip/epoch.py",
+        "state, batch, mask, jax.random.fold_in(step_key, num_batches)",
+        "state, batch, mask, jax.random.fold_in(step_key, num_batches - 1)",
+        ("tests/test_streaming.py",),
+    ),
+    Mutation(
+        "AdamW: eps inside the square root",
+        "jaxclip/optim.py",
+        ADAM_DIRECTION,
+        "m / jnp.sqrt(v / bias_correction2_sqrt**2 + eps) / bias_correction1",
+        ("tests/test_optim.py",),
+    ),
+    Mutation(
+        "AdamW: no first-moment bias correction",
+        "jaxclip/optim.py",
+        ADAM_DIRECTION,
+        ADAM_DIRECTION.replace(" / bias_correction1", ""),
+        ("tests/test_optim.py",),
+    ),
+    Mutation(
+        "AdamW: the decay added before Adam's scaling (L2, not decoupled)",
+        "jaxclip/optim.py",
+        "        scale_by_adam(b1, b2, eps),\n        add_decayed_weights(weight_decay, mask),",
+        "        add_decayed_weights(weight_decay, mask),\n        scale_by_adam(b1, b2, eps),",
+        ("tests/test_optim.py",),
+    ),
+    Mutation(
+        "masked BatchNorm: the variance over every row",
+        "jaxclip/layers.py",
+        "var = jnp.sum(jnp.square(x - mean) * weights, axis=0) / n",
+        "var = jnp.mean(jnp.square(x - mean), axis=0)",
+        RECIPE,
+    ),
+    Mutation(
+        "original recipe: one optimizer step per batch",
+        "jaxclip/clip_training.py",
+        "optimizer_steps=train_config.rules().clip_steps_per_batch,",
+        "optimizer_steps=1,",
+        RECIPE,
+    ),
+    Mutation(
+        "prior KL: the sign of the log-variance term",
+        "prior/loss.py",
+        "-0.5 * jnp.sum(1 + logvar - jnp.square(mu) - jnp.exp(logvar), axis=-1)",
+        "-0.5 * jnp.sum(1 - logvar - jnp.square(mu) - jnp.exp(logvar), axis=-1)",
+        ("tests/test_prior.py", "tests/test_recipe.py"),
+    ),
+    Mutation(
+        "export: the prior's weights transposed",
+        "policy_bridge/export.py",
+        'f"{part}.{PRIOR_INDEX[name]}.{leaf}": np.asarray(value)',
+        'f"{part}.{PRIOR_INDEX[name]}.{leaf}": np.asarray(value).T',
+        ("tests/test_export.py",),
+    ),
+)
+ALL_MUTATIONS = MUTATIONS + TRAINING_MUTATIONS
+
+
 def run(mutation: Mutation) -> bool:
     """True when some test fails with the mutation in place."""
     path = ROOT / mutation.path
@@ -152,7 +332,7 @@ def main() -> int:
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("-k", default="", help="only mutations whose name contains this")
-    chosen = [m for m in MUTATIONS if parser.parse_args().k.lower() in m.name.lower()]
+    chosen = [m for m in ALL_MUTATIONS if parser.parse_args().k.lower() in m.name.lower()]
     survivors = []
     for mutation in chosen:
         caught = run(mutation)

@@ -85,3 +85,23 @@ def test_diagonal_is_argmax_agrees_with_numpy_argmax_ties_included():
         assert 0 < expected.sum() < 64
         ours = np.asarray(diagonal_is_argmax(jnp.asarray(logits), axis))
         np.testing.assert_array_equal(ours, expected)
+
+
+def test_masked_accuracy_ranks_only_the_real_candidates():
+    """Three real pairs whose match is good but not perfect, and three padded rows built to
+    beat every real match in both directions. Worked by hand: each real audio e_i meets its
+    video (e_i + e_{i+1}/2)/|.| at 0.894, other real videos at 0.447 at most, so both
+    accuracies are 1; had the padded rows competed (audio = a real video, video = a real
+    audio: cosine 1), both would be 0."""
+    eye = np.eye(4, dtype=np.float32)
+    real_audio = eye[:3]
+    real_video = (eye[:3] + 0.5 * eye[1:4]) / np.sqrt(1.25)
+    audio = jnp.asarray(np.concatenate([real_audio, real_video]))
+    video = jnp.asarray(np.concatenate([real_video, real_audio]))
+    mask = jnp.asarray([True] * 3 + [False] * 3)
+    _, masked = symmetric_infonce_loss(audio, video, jnp.asarray(0.0), mask)
+    assert float(masked["acc_a2v"]) == 1.0 and float(masked["acc_v2a"]) == 1.0
+    _, alone = symmetric_infonce_loss(audio[:3], video[:3], jnp.asarray(0.0))
+    assert float(alone["acc_a2v"]) == 1.0 and float(alone["acc_v2a"]) == 1.0
+    _, unmasked = symmetric_infonce_loss(audio, video, jnp.asarray(0.0))  # The trap is real.
+    assert float(unmasked["acc_a2v"]) < 1.0 and float(unmasked["acc_v2a"]) < 1.0

@@ -28,17 +28,17 @@ def quadratic_grads(params, step):
     return jax.tree.map(lambda p: 2 * p + np.float32(np.sin(step)), params)
 
 
-def gradient_sequence(params, steps, seed=1):
+def gradient_sequence(params, steps, seed=1, scale=1.0):
     """Pre-drawn gradients, the same for both optimizers. Param-dependent gradients would
     turn float32 rounding into chaotic drift and test the dynamics instead of the optimizer."""
     rng = np.random.default_rng(seed)
     return [
-        jax.tree.map(lambda p: rng.normal(size=np.shape(p)).astype(np.float32), params)
+        jax.tree.map(lambda p: (scale * rng.normal(size=np.shape(p))).astype(np.float32), params)
         for _ in range(steps)
     ]
 
 
-def run_parity(dtype, torch_dtype, lr):
+def run_parity(dtype, torch_dtype, lr, gradient_scale=1.0):
     """Our AdamW and torch's over 100 steps on the same gradients; the worst relative error."""
     params = jax.tree.map(lambda p: jnp.asarray(p, dtype), small_params())
     torch_params = [
@@ -49,7 +49,7 @@ def run_parity(dtype, torch_dtype, lr):
     optimizer = adamw(lr)
     state = optimizer.init(params)
     update = jax.jit(optimizer.update)
-    for grads in gradient_sequence(params, 100):
+    for grads in gradient_sequence(params, 100, scale=gradient_scale):
         grads = jax.tree.map(lambda g: jnp.asarray(g, dtype), grads)
         updates, state = update(grads, state, params)
         params = apply_updates(params, updates)
@@ -74,6 +74,13 @@ def test_adamw_matches_torch_over_100_steps_in_float32():
     # float32 rounding alone drifts a few 1e-6 apart, so the exact bound is checked in float64
     # above and float32 gets the rounding allowance.
     assert run_parity(jnp.float32, torch.float32, lr=1e-3) <= 1e-5
+
+
+def test_adamw_matches_torch_where_gradients_are_as_small_as_eps():
+    # |g| ~ 1e-8 = eps: the denominator is sqrt(v_hat) + eps, half of each; eps inside the
+    # square root (sqrt(v_hat + eps) ~ 1e-4) would shrink every step ten thousand times.
+    with jax.enable_x64(True):
+        assert run_parity(jnp.float64, torch.float64, lr=1e-2, gradient_scale=1e-8) <= 1e-6
 
 
 def test_first_adam_step_closed_form():

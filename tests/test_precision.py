@@ -215,3 +215,39 @@ def test_the_gpu_report_without_a_gpu_is_a_clean_error(cli):
     from tests.conftest import assert_clean_failure
 
     assert_clean_failure(cli("bench", "clip", "--device", "gpu"), "--device gpu")
+
+
+def test_one_bf16_step_moves_every_leaf_as_the_float32_step_does():
+    """Adam's first step is about -lr * sign(g), so bf16's rounded gradients change it little:
+    every parameter that the float32 step moves by ~lr, the bf16 step moves by ~lr too. The
+    stored weights are N(0, 1) / 0.01 (|w| ~ 100, a bf16 ulp ~ 0.5 there): weights kept in
+    bf16 would lose a 1e-3 update; a dropped input gradient would leave BatchNorm's scale and
+    shift with none."""
+    from jaxclip.clip_run import small_variant
+    from jaxclip.clip_training import init_clip_train_state, make_clip_epoch_fn
+    from jaxclip.config import ClipConfig, OptimConfig, TrainConfig
+
+    lr = 1e-3
+    config = small_variant(ClipConfig(), hidden_dim=32, num_layers=3)
+    rng = np.random.default_rng(0)
+    data = {
+        "audio": jnp.asarray(rng.normal(-4, 2, (64, 527)).astype(np.float32)),
+        "video": jnp.asarray(rng.normal(0, 1, (64, 512)).astype(np.float32)),
+    }
+    moved = {}
+    for precision in ("float32", "bf16"):
+        train_config = TrainConfig(
+            batch_size=64, optim=OptimConfig(learning_rate=lr), precision=precision
+        )
+        state = init_clip_train_state(config, train_config)
+        before = jax.tree.map(np.asarray, state["params"])
+        state, _ = make_clip_epoch_fn(config, train_config)(state, data)  # One step.
+        moved[precision] = jax.tree.map(
+            lambda new, old: np.asarray(new, np.float64) - old, state["params"], before
+        )
+    leaves = jax.tree_util.tree_leaves_with_path(moved["float32"])
+    for (path, full), half in zip(leaves, jax.tree.leaves(moved["bf16"]), strict=True):
+        stepped = np.abs(full) > 0.5 * lr  # Entries the float32 step moved by about lr.
+        assert stepped.mean() > 0.5, jax.tree_util.keystr(path)
+        close = np.abs(half - full)[stepped] < 0.25 * lr
+        assert close.mean() > 0.9, (jax.tree_util.keystr(path), close.mean())

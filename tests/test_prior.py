@@ -135,10 +135,12 @@ def test_layer_of_a_concatenation_is_plain_autodiff_without_the_condition_column
     grad = jax.jit(jax.grad(ours, argnums=(0, 1, 2)))
     expected = jax.jit(jax.grad(plain, argnums=(0, 1, 2)))(params, leading, condition)
     got = grad(params, leading, condition)
+    # The same sums in another order: equal up to float32 rounding (bitwise where the CPU's
+    # GEMM kernel splits the contraction alike, as on some hosts and not on others).
     for got_leaf, expected_leaf in zip(
         jax.tree.leaves(got), jax.tree.leaves(expected), strict=True
     ):
-        np.testing.assert_array_equal(got_leaf, expected_leaf)
+        np.testing.assert_allclose(got_leaf, expected_leaf, rtol=1e-5, atol=1e-6)
     assert not np.any(got[2])  # The condition is held constant.
     if precision == "float32":  # torch autograd, with the condition detached, as a second oracle.
         weight = torch.tensor(np.asarray(params["weight"]), requires_grad=True)

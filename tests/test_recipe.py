@@ -82,7 +82,12 @@ def assert_same_params(state, model, *, rtol, atol):
 
 @pytest.mark.parametrize(
     "recipe, rows, steps_per_batch",
-    [("default", BATCH, 1), ("original", BATCH, 2), ("original", BATCH + 6, 2)],
+    [
+        ("default", BATCH, 1),
+        ("original", BATCH, 2),
+        ("original", BATCH + 6, 2),
+        ("original", BATCH + 2, 2),  # The smallest partial batch that trains: 2 rows.
+    ],
 )
 def test_cli_step_matches_torch_adamw_on_every_parameter(recipe, rows, steps_per_batch):
     # A large decay, so decoupled weight decay on any parameter (BatchNorm and the logit scale

@@ -77,13 +77,15 @@ def test_host_streaming_trains_bitwise_what_the_device_trains(cli, data, tmp_pat
 
 
 def test_prior_host_streaming_is_bitwise_too(cli, pipeline, tmp_path):
+    # 512 rows at 48: 10 full batches in chunks of 3 steps, then a 32-row partial batch, whose
+    # z must come from its own step's key on both paths (the prior draws noise every step).
     runs = {}
     for where in ("device", "host"):
         runs[where] = tmp_path / where
         result = cli(
             "train-prior", "--train", pipeline["train"], "--val", pipeline["val"],
             "--out", runs[where], "--epochs", "3", *SMALL_PRIOR, "--recipe", "original",
-            "--data-on", where, "--device-data-budget", "1200KB",
+            "--batch-size", "48", "--data-on", where, "--device-data-budget", "1200KB",
         )  # fmt: skip
         assert result.code == 0, result.err
     for which in ("last", "best"):

@@ -170,6 +170,25 @@ def test_a_trial_with_fewer_epochs_stops_and_outputs_are_written(clip_sweep):
     assert (out / "sweep.png").read_bytes()[:4] == b"\x89PNG"
 
 
+def test_results_rows_are_what_each_trials_metrics_say(clip_sweep):
+    """Each row worked out from its trial's own metrics.jsonl; the epochs by hand from
+    CLIP_SPEC: lr is the grid, (seed, epochs) = (0, 3) and (1, 2) the zip."""
+    epochs = {"t000": 3, "t001": 2, "t002": 3, "t003": 2}
+    rows = {r["trial"]: r for r in json.loads((clip_sweep["out"] / "results.json").read_text())}
+    assert rows.keys() == epochs.keys()
+    for name, row in rows.items():
+        records = read_metrics(clip_sweep["out"] / "trials" / name)
+        assert len(records) == epochs[name] == row["epochs_done"] == row["epochs"]
+        assert row["status"] == "finished"  # Each trial against its own epochs, not the base 3.
+        losses = [r["val_loss"] for r in records]
+        assert row["final_val_loss"] == losses[-1] and row["best_val_loss"] == min(losses)
+        recalls = [r["val_a2v_r10"] for r in records]
+        assert row["final_val_a2v_r10"] == recalls[-1]
+        assert row["best_val_a2v_r10"] == max(recalls)
+        assert row["final_train_loss"] == records[-1]["train_loss"]
+        assert losses[-1] != losses[0]  # So a first-epoch "final" would show.
+
+
 def test_trials_work_with_the_run_commands(cli, clip_sweep, data_dir, tmp_path):
     trial = clip_sweep["out"] / "trials" / "t000"
     assert cli("eval-clip", "--run", trial, "--data", data_dir / "val.npz").code == 0

@@ -49,20 +49,27 @@ PRIOR_CHANGED = {
 }
 
 
+TOGETHER = ("lr", "weight_decay", "seed")
+
+
 def toml_value(value) -> str:
     return json.dumps(value) if not isinstance(value, bool) else str(value).lower()
 
 
 def one_at_a_time_spec(kind: str, train, base: dict, changed: dict) -> str:
-    """A spec whose trial 0 is ``base`` and whose trial i changes the i-th setting alone: one
-    [zip] axis per setting, its base value everywhere but at its own trial."""
+    """A spec whose trial 0 is ``base``, whose trial i changes the i-th setting alone, and
+    whose last trial changes lr, weight decay and seed together: one [zip] axis per setting,
+    its base value everywhere but at its own trials."""
     defaults = {name: default for name, (_, default) in (CLIP_SETTINGS | PRIOR_SETTINGS).items()}
     lines = [f'kind = "{kind}"', f'train = "{train}"']
     lines += [f"{name} = {toml_value(value)}" for name, value in base.items()]
     lines.append("[zip]")
+    last = len(changed) + 1
     for index, (name, value) in enumerate(changed.items(), start=1):
         start = base.get(name, defaults[name])
-        column = [value if trial == index else start for trial in range(len(changed) + 1)]
+        together = name in TOGETHER
+        column = [value if trial == index or (together and trial == last) else start
+                  for trial in range(last + 1)]  # fmt: skip
         lines.append(f"{name} = [{', '.join(toml_value(v) for v in column)}]")
     return "\n".join(lines) + "\n"
 
@@ -77,7 +84,7 @@ def run_one_at_a_time(cli, tmp_path, kind, train, base, changed):
     result = cli("sweep", spec, "--out", out, "--max-parallel", "6")
     assert result.code == 0, result.err
     trials = load_spec(spec)["trials"]
-    assert len(trials) == len(changed) + 1
+    assert len(trials) == len(changed) + 2
     return out, trials
 
 
@@ -90,7 +97,7 @@ def assert_every_setting_reaches_its_trial(out, trials, changed, train_alone):
         ours, theirs = (json.loads((d / "run.json").read_text()) for d in (trial, alone))
         assert ours == theirs  # The same record: configs, data fingerprint, epochs, finished.
         if index:
-            setting = list(changed)[index - 1]
+            setting = ([*changed, "lr, weight_decay and seed"])[index - 1]
             mine = params_of(trial)
             differs = mine.keys() != base.keys() or any(
                 mine[k].shape != base[k].shape or not np.array_equal(mine[k], base[k])
