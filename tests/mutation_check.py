@@ -232,6 +232,13 @@ TRAINING_MUTATIONS = (
         SWEEP_SETTINGS,
     ),
     Mutation(
+        "sweep: trials of other b1 in one group",
+        "experiments/sweep_spec.py",
+        '"clip": ("batch_size", "hidden_dim", "num_layers", "b1", "b2"),',
+        '"clip": ("batch_size", "hidden_dim", "num_layers", "b2"),',
+        ("tests/test_sweep.py",),
+    ),
+    Mutation(
         "sweep results: status against the base epochs",
         "experiments/sweep.py",
         'row["epochs_done"] == settings["epochs"]',

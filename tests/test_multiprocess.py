@@ -201,7 +201,6 @@ def test_a_missing_process_is_given_up_on_after_the_timeout(
         ({"count": 2}, {"count": 3}, "process 1 has --num-processes 3, process 0 has 2"),
         ({"count": 3}, {"count": 2}, "process 1 has --num-processes 2, process 0 has 3"),
         ({}, {"flags": ["--batch-size", "32"]}, "process 1 has --batch-size 32, process 0 has 64"),
-        ({}, {"flags": ["--lr", "0.01"]}, "process 1 has --lr 0.01, process 0 has 0.001"),
         ({}, {"data": "val"}, "process 1 has data fingerprint"),
     ],
 )

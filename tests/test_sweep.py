@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from experiments.sweep_kinds import clip_configs, prior_configs
-from experiments.sweep_spec import load_spec
+from experiments.sweep_spec import group_trials, load_spec
 from jaxclip.checkpoint import META_KEY
 from jaxclip.clip_run import train_clip_run
 from jaxclip.crash_hook import CRASH_ENV
@@ -121,28 +121,27 @@ def assert_same_metrics(ours, theirs):
             assert mine[key] == pytest.approx(single[key], rel=1e-4, abs=1e-6), key
 
 
-def test_each_trial_equals_the_same_config_trained_alone(clip_sweep, data_dir, tmp_path):
-    from jaxclip.data import load_pairs
-
-    train = load_pairs(data_dir / "train.npz", audio_dim=527)
-    val = load_pairs(data_dir / "val.npz", audio_dim=527)
-    for name, settings in clip_sweep["trials"].items():
-        config, train_config = clip_configs(settings)
-        alone = tmp_path / name
-        train_clip_run(
-            alone,
-            config,
-            train_config,
-            train,
-            val,
-            epochs=settings["epochs"],
-            checkpoint_every=1,
-            resume=False,
-        )
-        trial = clip_sweep["out"] / "trials" / name
-        assert_bitwise_run(trial, alone)
-        ours, theirs = (json.loads((d / "run.json").read_text()) for d in (trial, alone))
-        assert ours == theirs  # The same record: configs, data fingerprint, epochs, finished.
+@pytest.mark.parametrize(
+    "kind, axis",
+    [
+        ("clip", "batch_size = [32, 64]"),
+        ("clip", "hidden_dim = [32, 48]"),
+        ("clip", "num_layers = [3, 4]"),
+        ("clip", "b1 = [0.9, 0.8]"),
+        ("clip", "b2 = [0.999, 0.99]"),
+        ("prior", "batch_size = [32, 64]"),
+        ("prior", "hidden_dim = [32, 48]"),
+        ("prior", "latent_dim = [4, 8]"),
+        ("prior", 'kl_reduction = ["sum", "mean"]'),
+    ],
+)
+def test_trials_that_differ_in_shapes_or_constants_train_in_groups_of_their_own(
+    data_dir, kind, axis
+):
+    text = f'kind = "{kind}"\ntrain = "train.npz"\n[grid]\n{axis}\nlr = [1e-3, 2e-3]'
+    spec = load_spec(write_spec(data_dir, text, name="groups.toml"))
+    # The grid's order: the first axis outermost, so t000 and t001 share its first value.
+    assert group_trials(spec) == [["t000", "t001"], ["t002", "t003"]]
 
 
 def test_sweep_json_holds_the_spec_not_one_entry_per_trial(clip_sweep):

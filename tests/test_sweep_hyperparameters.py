@@ -1,7 +1,10 @@
 """Every sweepable setting really reaches its trial: a sweep whose trials each change one
 setting from a shared base, every trial bitwise equal to the same config trained alone, and
 every trial different from the base. A setting that were not traced per trial (every trial
-getting trial 0's value) or an axis that were ignored would fail here."""
+getting trial 0's value) or an axis that were ignored would fail here. The settings that
+change array shapes (batch size, widths, depths) are left out: trials differing in them
+cannot share a program; tests/test_sweep.py checks that they, b1, b2 and kl_reduction make
+groups of their own."""
 
 import json
 import math
@@ -32,20 +35,14 @@ CLIP_CHANGED = {
     "leaky_slope": 0.1,
     "seed": 1,
     "epochs": 3,
-    "batch_size": 32,
-    "hidden_dim": 48,
-    "num_layers": 4,
 }
 PRIOR_BASE = {"epochs": 2, "batch_size": 64, "hidden_dim": 32, "latent_dim": 8}
 PRIOR_CHANGED = {
     "beta": 0.5,
     "kl_reduction": "mean",
-    "latent_dim": 4,
-    "hidden_dim": 16,
     "lr": 1e-3,
     "weight_decay": 0.3,
     "seed": 1,
-    "batch_size": 32,
 }
 
 
