@@ -321,7 +321,7 @@ def test_original_recipe_trains_a_prior_on_fewer_rows_than_a_batch_as_torch_does
         video, audio = (torch.from_numpy(data[k][order]) for k in ("video", "audio"))
         optimizer.zero_grad()
         mu, logvar = module.encode(video, audio)
-        z = mu + torch.exp(0.5 * logvar) * torch.from_numpy(np.asarray(noise)[:SMALL_SET])
+        z = mu + torch.exp(0.5 * logvar) * torch.from_numpy(np.array(noise[:SMALL_SET]))
         kl = -0.5 * torch.sum(1 + logvar - mu**2 - torch.exp(logvar))
         (kl + torch.mean((module.decode(z, audio) - video) ** 2)).backward()
         optimizer.step()

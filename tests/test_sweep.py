@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments.sweep_kinds import clip_configs, prior_configs
+from experiments.sweep_kinds import clip_configs
 from experiments.sweep_spec import group_trials, load_spec
 from jaxclip.checkpoint import META_KEY
 from jaxclip.clip_run import train_clip_run
@@ -19,7 +19,6 @@ from jaxclip.crash_hook import CRASH_ENV
 from jaxclip.fileio import save_npz_atomic
 from jaxclip.rundir import checkpoint_path, read_metrics
 from jaxclip.synth import synthesize
-from prior.training import train_prior_run
 from tests.conftest import assert_clean_failure, run_python
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -275,48 +274,6 @@ def test_a_group_uses_at_most_one_device_per_trial():
     assert len(group_devices(devices, 3)) == 3
     assert len(group_devices(devices, 9)) == 4
     assert len(group_devices(devices, 1)) == 1
-
-
-def test_a_prior_sweep_trial_equals_its_single_run(cli, pipeline, tmp_path):
-    spec = write_spec(
-        tmp_path,
-        f"""
-kind = "prior"
-train = "{pipeline["train"]}"
-val = "{pipeline["val"]}"
-epochs = 3
-batch_size = 64
-hidden_dim = 32
-latent_dim = 8
-[grid]
-beta = [0.5, 1.0]
-lr = [1e-4, 1e-3]
-""",
-    )
-    out = tmp_path / "prior_sweep"
-    assert cli("sweep", spec, "--out", out).code == 0
-    from prior.commands import load_prior_pairs
-
-    train = load_prior_pairs(pipeline["train"], False)
-    val = load_prior_pairs(pipeline["val"], False)
-    settings = load_spec(spec)["trials"]["t002"]  # beta 1.0, lr 1e-4 (the default).
-    config, objective, train_config = prior_configs(settings)
-    alone = tmp_path / "alone"
-    train_prior_run(
-        alone,
-        config,
-        objective,
-        train_config,
-        train,
-        val,
-        epochs=3,
-        checkpoint_every=50,
-        resume=False,
-    )
-    # Side by side, the trial runs its single run's program, hyperparameters traced in both:
-    # bitwise equal. (A vmapped group's batched products round differently.)
-    assert_bitwise_run(out / "trials" / "t002", alone)
-    assert (out / "trials" / "t002" / "checkpoints" / "best.npz").is_file()
 
 
 BAD_SPECS = {

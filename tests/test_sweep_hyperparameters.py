@@ -145,3 +145,4 @@ def test_every_prior_setting_reaches_its_trial(cli, pipeline, tmp_path):
         return alone
 
     assert_every_setting_reaches_its_trial(out, trials, PRIOR_CHANGED, train_alone)
+    assert all((out / "trials" / name / "checkpoints" / "best.npz").is_file() for name in trials)
