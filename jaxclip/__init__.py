@@ -1,9 +1,13 @@
-"""Pure-JAX Audio-Video CLIP for STEVE-Audio: layers, mapping nets, loss, optimizer, training."""
+"""Pure-JAX Audio-Video CLIP for STEVE-Audio: layers, mapping nets, loss, optimizer, training.
 
-from jaxclip.threefry_cpu import unroll_threefry_on_cpu
+Importing the package changes nothing in JAX. ``enable_fast_cpu_prng()`` (which the
+``steve-audio`` command calls) makes every PRNG draw on CPU one fused pass instead of a
+rolled loop: the same bits, faster (``jaxclip.threefry_cpu``). Library users call it once
+before their first draw, if they want it.
+"""
+
+from jaxclip.threefry_cpu import unroll_threefry_on_cpu as enable_fast_cpu_prng
 
 __version__ = "0.1.0"
 
-# Same bits, fewer passes: every run's PRNG draws (the prior's noise each step, the epochs'
-# permutations) take one fused pass on CPU instead of a rolled loop.
-unroll_threefry_on_cpu()
+__all__ = ["enable_fast_cpu_prng"]

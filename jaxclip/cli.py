@@ -36,9 +36,14 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     import jax
 
+    from jaxclip import enable_fast_cpu_prng
+
     # Every command's float32 matmuls are full float32, as torch's are, unless a training
     # run records otherwise (--matmul-precision); JAX's GPU default is TF32-like.
     jax.config.update("jax_default_matmul_precision", "highest")
+    # Same bits, fewer passes: every run's PRNG draws (the prior's noise each step, the
+    # epochs' permutations) take one fused pass on CPU instead of a rolled loop.
+    enable_fast_cpu_prng()
     # Library warnings (torch, numpy overflow) are held back: shown after a success, dropped
     # when the command fails, so a failure prints its one error line and nothing else.
     with warnings.catch_warnings(record=True) as caught:

@@ -25,9 +25,12 @@ jax.config.update("jax_compilation_cache_dir", str(_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
+import jaxclip  # noqa: E402
 from jaxclip.cli import main  # noqa: E402
 from jaxclip.fileio import save_npz_atomic  # noqa: E402
 from jaxclip.synth import synthesize  # noqa: E402
+
+jaxclip.enable_fast_cpu_prng()  # As the CLI does, before any test's first draw.
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"

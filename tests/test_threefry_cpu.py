@@ -9,7 +9,10 @@ import hashlib
 import jax
 import numpy as np
 
-import jaxclip  # noqa: F401  (importing the package registers the lowering)
+import jaxclip
+from tests.conftest import run_python
+
+jaxclip.enable_fast_cpu_prng()  # As the CLI does; the tests below check its bits.
 
 KEY = jax.random.PRNGKey(2026)
 
@@ -47,3 +50,16 @@ def test_draws_are_the_bits_of_the_stock_lowering():
 def test_a_draw_compiles_without_the_rolled_loop():
     compiled = jax.jit(lambda key: jax.random.normal(key, (64, 32))).lower(KEY).compile()
     assert " while(" not in compiled.as_text()
+
+
+def test_importing_jaxclip_leaves_the_lowering_alone_and_the_call_changes_it():
+    code = """
+import json, jax
+import jaxclip
+draw = lambda: jax.jit(lambda k: jax.random.normal(k, (64, 32))).lower(jax.random.PRNGKey(0))
+stock = " while(" in draw().compile().as_text()
+jaxclip.enable_fast_cpu_prng()
+print(json.dumps([stock, " while(" in draw().compile().as_text()]))
+"""
+    (stock_has_loop, fast_has_loop), _ = run_python(code)
+    assert stock_has_loop and not fast_has_loop
