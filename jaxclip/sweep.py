@@ -10,14 +10,11 @@ axis (never Python constants baked into the trace), and one jitted epoch advance
 On CPU devices the group's program holds its trials side by side instead: the same per-trial
 epoch, written once per trial (a Python loop at trace time), its hyperparameters still read
 from the arrays. XLA's CPU runtime runs the batched products of a vmapped step through a
-slower path than single products (at paper size a vmapped group of 4 trained each trial at
-0.82-0.94x the speed of the 4 runs one after another); side by side, every trial runs its single
-run's products (1.02-1.03x). The ``sweep`` command splits the CPU into one device per core
-(``jaxclip.devices.split_cpu_into_devices``) and spreads a group's trials over them, each device
-holding its share side by side (``shard_map``): the devices run concurrently, where one
-device's program can leave the second core mostly idle (4 trials over 2 devices: 1.28x the 4
-runs one after another at paper size, 1.32x at a small size, against 0.99x and 0.95x on one,
-on the development VM in its slow state; at parity in its fast state).
+slower path than single products; side by side, every trial runs its single run's products
+(BENCHMARKS.md, ``bench sweep``, has the figures). The ``sweep`` command splits the CPU into
+one device per core (``jaxclip.devices.split_cpu_into_devices``) and spreads a group's trials
+over them, each device holding its share side by side (``shard_map``): the devices run
+concurrently, where one device's program can leave the second core mostly idle.
 Accelerators and groups of more than ``MAX_SIDE_BY_SIDE`` trials a device keep ``vmap``, which
 is what fills a GPU with small networks.
 

@@ -38,8 +38,8 @@ def init_prior_train_state(config: PriorConfig, train_config: TrainConfig) -> di
 
 
 # Row groups of the prior's step on one CPU device (prior.loss.cvae_loss): two slices of the
-# batch side by side keep both cores of the development VM busy (a step of 2048 rows: 113 ms
-# as one chain, 86 ms as two, 97 ms as four).
+# batch side by side keep both cores of a 2-core host busy, where one narrow chain of products
+# leaves them partly idle (BENCHMARKS.md, ``bench prior``, has the step times).
 CPU_ROW_GROUPS = 2
 
 
