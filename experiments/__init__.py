@@ -1,1 +1,2 @@
-"""Scripts that compose the packages: the demo and the benchmarks."""
+"""What composes the packages: the steve-audio entry point (``main``), its command line
+(``cli``), the sweep, the benchmarks and the demo."""

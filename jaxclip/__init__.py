@@ -1,4 +1,9 @@
-"""Pure-JAX Audio-Video CLIP for STEVE-Audio: layers, mapping nets, loss, optimizer, training.
+"""Pure-JAX Audio-Video CLIP for STEVE-Audio.
+
+``jaxclip.nn`` holds the model math (layers, mapping networks, AdamW), ``jaxclip.clip`` the
+AV-CLIP (model, loss, training step, runs), ``jaxclip.data`` the readers, ``jaxclip.parallel``
+the device mesh and multi-process runtime, and ``jaxclip.train`` the engine any model trains
+on.
 
 Importing the package changes nothing in JAX. ``enable_fast_cpu_prng()`` (which the
 ``steve-audio`` command calls) makes every PRNG draw on CPU one fused pass instead of a

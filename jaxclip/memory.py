@@ -6,7 +6,6 @@ import os
 import jax
 
 from jaxclip.errors import UserInputError
-from jaxclip.streaming import format_size
 
 
 def available_memory_bytes() -> int | None:
@@ -77,3 +76,10 @@ def check_fits(estimate: dict[str, int], devices, *, copies: int = 1, advice: st
         f"training needs about {format_size(needed)}{trials} ({parts}), more than {where} "
         f"({format_size(available)}); {advice}"
     )
+
+
+def format_size(num_bytes: int) -> str:
+    for unit, scale in (("GiB", 1024**3), ("MiB", 1024**2), ("KiB", 1024)):
+        if num_bytes >= scale:
+            return f"{num_bytes / scale:.3g} {unit}"
+    return f"{num_bytes} B"

@@ -1,10 +1,9 @@
-"""Threefry on CPU as one fused pass: the same bits as JAX's own lowering, 2.5x faster.
+"""Threefry on CPU as one fused pass: the same bits as JAX's own lowering, in fewer passes.
 
 JAX lowers its PRNG hash (threefry 2x32) on CPU as a rolled loop of 5 iterations, to keep
 compile times short, and on every other platform unrolled. On the CPU runtime the rolled loop
 is a ``while`` thunk whose body writes the whole counter array back to memory each iteration;
-unrolled, XLA fuses all 20 rounds into one element-wise pass. A 2048 x 256 normal draw, the
-prior's reparameterisation noise each step, takes 2.4 ms instead of 6.2 ms on the 2-core VM.
+unrolled, XLA fuses all 20 rounds into one element-wise pass.
 
 Both lowerings compute the same function of the same inputs, so every key, permutation and
 draw is bitwise unchanged (tests/test_threefry_cpu.py checks values recorded with JAX's own

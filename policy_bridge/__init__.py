@@ -1,1 +1,2 @@
-"""Everything torch: modules in the original layouts, export, audio goals and rollouts."""
+"""The torch side: modules and files in the original layouts, media decoding, the dataset
+builder, export, audio and video goals, rollouts, and the torch peers of the benchmarks."""

@@ -9,15 +9,15 @@ from pathlib import Path
 import numpy as np
 
 from jaxclip.errors import UserInputError
-from policy_bridge.ast_model import ast_logits, load_ast
-from policy_bridge.audio_io import read_wav_16k_mono
-from policy_bridge.fbank import ast_features, fbank_input_samples
-from policy_bridge.torch_files import load_state_dict_file
+from policy_bridge.media.audio_io import read_wav_16k_mono
+from policy_bridge.models.ast_model import ast_logits, load_ast
+from policy_bridge.models.fbank import ast_features, fbank_input_samples
+from policy_bridge.models.torch_files import load_state_dict_file
 
 
 def load_audio_projection(path):
     """The audio mapping net of an exported (or original) AV-CLIP checkpoint, eval mode."""
-    from policy_bridge.torch_mapping import MappingNetwork
+    from policy_bridge.models.torch_mapping import MappingNetwork
 
     prefix = "audio_projection."
     state = {
@@ -38,7 +38,7 @@ def load_audio_projection(path):
 
 def load_prior(path):
     """A CVAE from ``{'state_dict': sd}`` or STEVE-1's bare ``sd``, sizes read off the file."""
-    from policy_bridge.torch_prior import CVAE
+    from policy_bridge.models.torch_prior import CVAE
 
     state = load_state_dict_file(path)
     if "decoder.0.weight" not in state or "encoder.6.weight" not in state:
@@ -122,9 +122,9 @@ def video_goal(mineclip, path) -> tuple[np.ndarray, list[str]]:
     frame, as a visual prompt."""
     import torch
 
-    from policy_bridge.media import probe_video, timeline_frames
-    from policy_bridge.timeline import MediaError
-    from policy_bridge.windows import FRAMES_PER_WINDOW, WINDOW_SECONDS, window_ticks
+    from policy_bridge.media.timeline import MediaError
+    from policy_bridge.media.video import probe_video, timeline_frames
+    from policy_bridge.media.windows import FRAMES_PER_WINDOW, WINDOW_SECONDS, window_ticks
 
     ticks = window_ticks(np.zeros(1), "floor")[0].tolist()
     try:

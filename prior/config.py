@@ -2,7 +2,8 @@
 
 import dataclasses
 
-from jaxclip.config import OptimConfig, TrainConfig
+from jaxclip.nn.optim import OptimConfig
+from jaxclip.train.config import TrainConfig
 
 
 @dataclasses.dataclass(frozen=True)

@@ -6,9 +6,9 @@ import itertools
 import jax
 import numpy as np
 
-from jaxclip.chunked import apply_in_chunks
-from jaxclip.mapping import l2_normalize
-from jaxclip.retrieval import retrieval_ranks
+from jaxclip.nn.mapping import l2_normalize
+from jaxclip.nn.retrieval import retrieval_ranks
+from jaxclip.train.chunked import apply_in_chunks
 from prior.model import sample_goal
 
 MODES = ("deterministic", "stochastic")

@@ -7,7 +7,7 @@ names; ``policy_bridge`` maps them to the original ``encoder.{0,1,3,4,6}`` keys.
 import jax
 import jax.numpy as jnp
 
-from jaxclip.layers import (
+from jaxclip.nn.layers import (
     apply_layer_norm,
     apply_linear,
     apply_linear_to_concat,
@@ -33,7 +33,7 @@ def apply_conditioned_mlp(
     params: dict, x: jax.Array, condition: jax.Array, eps: float, precision: str = "float32"
 ) -> jax.Array:
     """The MLP of ``[x ‖ condition]`` (B, in) -> (B, out); ``precision`` is what the matmuls
-    read (jaxclip.layers). The condition is data, held constant (no gradient reaches it), so
+    read (jaxclip.nn.layers). The condition is data, held constant (no gradient reaches it), so
     the backward skips its share of the input gradient."""
     h = apply_linear_to_concat(params["input"], x, condition, precision)
     return _after_input_layer(params, h, eps, precision)

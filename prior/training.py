@@ -8,16 +8,16 @@ import jax
 import jax.numpy as jnp
 
 from jaxclip import __version__
-from jaxclip.chunked import mean_over_batches
-from jaxclip.clip_training import make_optimizer, samples_per_epoch
-from jaxclip.config import TrainConfig, config_to_dict, train_config_from_dict
-from jaxclip.data import column_mean, fingerprint
-from jaxclip.epoch import recipe_epoch_body, recipe_epoch_fn
+from jaxclip.clip.training import samples_per_epoch
+from jaxclip.data.pairs import column_mean, fingerprint
 from jaxclip.memory import check_fits, step_estimate
-from jaxclip.optim import apply_updates
-from jaxclip.placement import plan_placement
-from jaxclip.rundir import configs_of, load_finished_run, load_run_checkpoint
-from jaxclip.trainer import FitSpec, run_identity, train_run
+from jaxclip.nn.optim import apply_updates, make_optimizer
+from jaxclip.train.chunked import mean_over_batches
+from jaxclip.train.config import TrainConfig, config_to_dict, train_config_from_dict
+from jaxclip.train.placement import plan_placement
+from jaxclip.train.recipe import recipe_epoch_body, recipe_epoch_fn
+from jaxclip.train.rundir import configs_of, load_finished_run, load_run_checkpoint
+from jaxclip.train.trainer import FitSpec, run_identity, train_run
 from prior.config import PriorConfig, PriorObjective
 from prior.loss import cvae_loss
 from prior.model import init_cvae
@@ -116,7 +116,7 @@ def make_prior_epoch_fn(
 ):
     """The epoch; under ``--recipe original`` a masked step trains the partial batch, as the
     original's DataLoader (drop_last=False) does. Its hyperparameters are traced inputs
-    (``jaxclip.epoch.recipe_epoch_fn``), so on device-resident data it equals the same sweep
+    (``jaxclip.train.recipe.recipe_epoch_fn``), so on device-resident data it equals the same sweep
     trial bitwise; ``host_chunk_steps`` streams a host-resident dataset."""
     return recipe_epoch_fn(
         prior_step_with(config, objective, train_config, batch_sharding),
@@ -252,7 +252,7 @@ def train_prior_run(
     """Trains (or resumes) a prior run. With validation data, ``best`` keeps the epoch of the
     lowest validation loss; without it, ``best`` is the lowest training loss. ``devices``:
     data parallel over that many local devices (default: all of them); ``data_on`` and
-    ``device_data_budget``: see ``jaxclip.streaming``."""
+    ``device_data_budget``: see ``jaxclip.train.host_epoch``."""
     placement = plan_placement(
         train_config, train_data, devices=devices, data_on=data_on, budget=device_data_budget
     )

@@ -3,7 +3,7 @@
 import torch
 from transformers import ASTConfig, ASTForAudioClassification
 
-from policy_bridge.ast_model import HEAD_LAYER_NORM_EPS, TIMM_LAYER_NORM_EPS
+from policy_bridge.models.ast_model import HEAD_LAYER_NORM_EPS, TIMM_LAYER_NORM_EPS
 
 
 def small_hf_ast(max_length=1024, seed=0) -> ASTForAudioClassification:

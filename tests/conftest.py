@@ -26,9 +26,9 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 import jaxclip  # noqa: E402
-from jaxclip.cli import main  # noqa: E402
+from experiments.main import main  # noqa: E402
+from jaxclip.data.synth import synthesize  # noqa: E402
 from jaxclip.fileio import save_npz_atomic  # noqa: E402
-from jaxclip.synth import synthesize  # noqa: E402
 
 jaxclip.enable_fast_cpu_prng()  # As the CLI does, before any test's first draw.
 
@@ -97,7 +97,7 @@ def write_npz(tmp_path):
 @pytest.fixture(scope="session")
 def pipeline(tmp_path_factory, synthetic_files):
     """train-clip -> prior-data (train and val) -> train-prior, through the real CLI."""
-    from jaxclip.cli import main
+    from experiments.main import main
 
     root = tmp_path_factory.mktemp("pipeline")
     clip, prior = root / "clip", root / "prior"

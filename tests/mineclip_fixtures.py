@@ -3,7 +3,7 @@
 The image encoder comes from HF transformers' ``CLIPVisionModelWithProjection`` (QuickGELU,
 pre-LN), renamed by hand to OpenAI-CLIP's keys; the pooling transformer is x-transformers
 0.27.1's own ``ContinuousTransformerWrapper``, the library MineCLIP used. Neither shares code
-with ``policy_bridge.mineclip_model``.
+with ``policy_bridge.models.mineclip_model``.
 """
 
 import torch

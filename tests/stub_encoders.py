@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from experiments.synthetic_video import decode_index
-from policy_bridge.fbank import AST_MEAN, AST_STD
+from policy_bridge.models.fbank import AST_MEAN, AST_STD
 
 STUB_AST_FRAMES = 98  # One second of 16 kHz audio in 25 ms frames every 10 ms.
 TONE_FRAMES = 20  # The first 0.2 s of a window lie inside its first 0.25 s slot.

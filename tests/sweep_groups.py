@@ -1,4 +1,4 @@
-"""A small AV-CLIP group's compiled epoch in any layout of ``jaxclip.sweep``, for the sweep
+"""A small AV-CLIP group's compiled epoch in any layout of ``jaxclip.train.trials``, for the sweep
 tests (in process, and in subprocesses that have several CPU devices)."""
 
 import re
@@ -7,10 +7,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.sweep_kinds import clip_group_body, clip_group_inputs
-from experiments.sweep_spec import BASE_ONLY, CLIP_SETTINGS
-from jaxclip.sweep import group_epoch_fn, trial_mesh
-from jaxclip.synth import synthesize
+from experiments.sweep.kinds import clip_group_body, clip_group_inputs
+from experiments.sweep.spec import BASE_ONLY, CLIP_SETTINGS
+from jaxclip.data.synth import synthesize
+from jaxclip.train.trials import group_epoch_fn, trial_mesh
 
 LEARNING_RATES = (1e-3, 3e-3, 2e-3, 5e-4)
 

@@ -32,7 +32,7 @@ def train_args(train, out, *extra):
 
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory, synthetic_files):
-    from jaxclip.cli import main
+    from experiments.main import main
 
     out = tmp_path_factory.mktemp("runs") / "clip"
     args = train_args(synthetic_files["train"], out, "--val", synthetic_files["val"])
@@ -64,7 +64,7 @@ def test_end_to_end_train_eval_embed(cli, finished_run, synthetic_files, tmp_pat
 def test_console_script_runs_as_a_program(tmp_path):
     out = tmp_path / "d.npz"
     subprocess.run(
-        [sys.executable, "-m", "jaxclip.cli", "synth", "--n", "50", "--out", out],
+        [sys.executable, "-m", "experiments.main", "synth", "--n", "50", "--out", out],
         check=True,
         capture_output=True,
     )
@@ -73,7 +73,7 @@ def test_console_script_runs_as_a_program(tmp_path):
 
 
 def test_synth_held_out_split_shares_world_not_episodes():
-    from jaxclip.synth import synthesize
+    from jaxclip.data.synth import synthesize
 
     first, second = synthesize(200, seed=1), synthesize(200, seed=2)
     assert not np.allclose(first["audio"][:5], second["audio"][:5])

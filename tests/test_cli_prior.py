@@ -3,9 +3,9 @@ import json
 import numpy as np
 import torch
 
-from jaxclip.clip_run import load_clip_run
+from jaxclip.clip.run import load_clip_run
 from policy_bridge.export import clip_key_table, to_torch_state_dict
-from policy_bridge.torch_mapping import AudioVideoProjections
+from policy_bridge.models.torch_mapping import AudioVideoProjections
 from tests.conftest import SMALL_PRIOR, assert_clean_failure
 
 PRIOR_KEYS = {

@@ -10,11 +10,11 @@ import pytest
 import torch
 
 from experiments.synthetic_video import decode_index, write_video
-from jaxclip.dataset_dir import load_dataset_dir, shard_path
-from policy_bridge.media import timeline_frames
-from policy_bridge.mineclip_checkpoint import load_mineclip
-from policy_bridge.window_encoder import EncoderCalls, WindowEncoder
-from policy_bridge.windows import frame_offsets, window_starts
+from jaxclip.data.dataset_dir import load_dataset_dir, shard_path
+from policy_bridge.dataset.window_encoder import EncoderCalls, WindowEncoder
+from policy_bridge.media.video import timeline_frames
+from policy_bridge.media.windows import frame_offsets, window_starts
+from policy_bridge.models.mineclip_checkpoint import load_mineclip
 from tests.conftest import SMALL_NET, assert_clean_failure
 
 SKIP = 1.0  # Seconds skipped per video in these tests (the default is the paper's 120).
@@ -22,7 +22,7 @@ SKIP = 1.0  # Seconds skipped per video in these tests (the default is the paper
 
 @pytest.fixture(scope="module")
 def media(tmp_path_factory):
-    from jaxclip.cli import main
+    from experiments.main import main
 
     root = tmp_path_factory.mktemp("media")
     assert main(["encoders", "random", "--out", str(root / "enc"), "--seed", "1"]) == 0
@@ -58,7 +58,7 @@ def build_args(media, out, *extra, videos=None):
 
 @pytest.fixture(scope="module")
 def built(media):
-    from jaxclip.cli import main
+    from experiments.main import main
 
     out = media["root"] / "DS"
     assert main([str(a) for a in build_args(media, out, "--task-from-folder")]) == 0
@@ -107,7 +107,7 @@ def test_the_32_fps_timeline_takes_the_latest_frame_at_or_before_each_tick(media
 # even ticks 0-158 (80). The long-video limits, 5 and 4 per window, are in the benchmark.
 @pytest.mark.parametrize("sampling, frames", [("floor", 96), ("stride", 80)])
 def test_the_frame_cache_equals_the_naive_path_with_fewer_encoder_calls(media, sampling, frames):
-    from policy_bridge.ast_model import load_ast
+    from policy_bridge.models.ast_model import load_ast
 
     encoder = WindowEncoder(load_mineclip(media["mineclip"]), load_ast(media["ast"]))
     path, starts = media["videos"] / "cave" / "c.mp4", window_starts(5.0, 0.0, 0.75)
@@ -168,7 +168,7 @@ def test_an_original_avclip_gives_both_encoders(cli, media, built, tmp_path):
 
 
 def test_resume_redoes_only_the_interrupted_video(cli, media, monkeypatch, tmp_path):
-    import policy_bridge.dataset_build as build
+    import policy_bridge.dataset.build as build
 
     out = tmp_path / "DS"
     real, seen = build.video_rows, []

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from experiments.synthetic_video import write_video
-from jaxclip.dataset_dir import shard_path
-from policy_bridge.dataset_build import file_digest
+from jaxclip.data.dataset_dir import shard_path
+from policy_bridge.dataset.build import file_digest
 from tests import test_dataset
 from tests.conftest import SMALL_NET, assert_clean_failure
 from tests.test_dataset import build_args

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxclip.checkpoint import META_KEY
-from jaxclip.rundir import checkpoint_path
+from jaxclip.train.checkpoint import META_KEY
+from jaxclip.train.rundir import checkpoint_path
 from tests.conftest import SMALL_NET, SMALL_PRIOR, assert_clean_failure, run_python
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -16,7 +16,7 @@ FOUR = {"env_extra": {"XLA_FLAGS": "--xla_force_host_platform_device_count=4"}}
 # Runs CLI invocations one after another in one process; prints their exit codes as JSON.
 RUNNER = """
 import json, sys
-from jaxclip.cli import main
+from experiments.main import main
 codes = []
 for args in json.loads(sys.argv[1]):
     try:
@@ -137,10 +137,11 @@ def test_bad_device_counts_are_refused(cli, synthetic_files, tmp_path):
 SHARDED_PROGRAM = """
 import json
 import jax.numpy as jnp
-from jaxclip.clip_run import small_variant
-from jaxclip.clip_training import init_clip_train_state, make_clip_epoch_fn
-from jaxclip.config import ClipConfig, TrainConfig
-from jaxclip.devices import batch_sharding, data_mesh
+from jaxclip.clip.run import small_variant
+from jaxclip.clip.training import init_clip_train_state, make_clip_epoch_fn
+from jaxclip.clip.config import ClipConfig
+from jaxclip.train.config import TrainConfig
+from jaxclip.parallel.devices import batch_sharding, data_mesh
 mesh = data_mesh(4)
 config = small_variant(ClipConfig(), hidden_dim=32, num_layers=3)
 train_config = TrainConfig(batch_size=64)
@@ -164,7 +165,7 @@ def test_the_batch_is_split_over_the_devices():
 # fresh interpreters; prints the device counts it got.
 SPLIT = """
 import json, os, subprocess, sys
-code = "from jaxclip.devices import split_cpu_into_devices as s; print(s({}))"
+code = "from jaxclip.parallel.devices import split_cpu_into_devices as s; print(s({}))"
 first_core = lambda: os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
 counts = {}
 for count in ("", "3"):
@@ -173,7 +174,7 @@ for count in ("", "3"):
     counts[count or "default"] = int(out.stdout.split()[-1])
 print(json.dumps(counts))
 """
-SPLIT_BY_DEFAULT = "from jaxclip.devices import split_cpu_into_devices as s; print(s())"
+SPLIT_BY_DEFAULT = "from jaxclip.parallel.devices import split_cpu_into_devices as s; print(s())"
 
 
 @pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="needs CPU affinity")
@@ -185,7 +186,7 @@ def test_the_cpu_splits_into_one_device_per_usable_core_or_as_asked():
 def test_a_chosen_device_count_and_a_started_backend_are_left_alone():
     import jax
 
-    from jaxclip.devices import split_cpu_into_devices
+    from jaxclip.parallel.devices import split_cpu_into_devices
 
     # This process's backend is up (one CPU device, tests/conftest.py): a split changes nothing.
     assert split_cpu_into_devices(4) == len(jax.devices("cpu")) == 1

@@ -7,11 +7,11 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from jaxclip.clip_run import load_clip_run
-from jaxclip.model import apply_clip
-from policy_bridge.ast_model import load_ast
-from policy_bridge.torch_mapping import AudioVideoProjections
-from policy_bridge.torch_prior import CVAE
+from jaxclip.clip.model import apply_clip
+from jaxclip.clip.run import load_clip_run
+from policy_bridge.models.ast_model import load_ast
+from policy_bridge.models.torch_mapping import AudioVideoProjections
+from policy_bridge.models.torch_prior import CVAE
 from prior.model import decode, sample_goal
 from prior.training import load_prior_run
 from tests.ast_fixtures import small_hf_ast

@@ -3,12 +3,12 @@ import pytest
 import soundfile
 import torch
 
-from jaxclip.clip_run import load_clip_run
+from jaxclip.clip.model import embed_audio
+from jaxclip.clip.run import load_clip_run
 from jaxclip.errors import UserInputError
-from jaxclip.model import embed_audio
-from policy_bridge.ast_model import load_ast
-from policy_bridge.audio_io import read_wav_16k_mono
-from policy_bridge.fbank import ast_features, kaldi_fbank
+from policy_bridge.media.audio_io import read_wav_16k_mono
+from policy_bridge.models.ast_model import load_ast
+from policy_bridge.models.fbank import ast_features, kaldi_fbank
 from prior.model import sample_goal
 from prior.training import load_prior_run
 from tests.ast_fixtures import small_hf_ast, to_original_layout

@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.test_util import check_grads
 
-from jaxclip.loss import symmetric_infonce_loss
+from jaxclip.clip.loss import symmetric_infonce_loss
 
 
 def naive_reference(audio, video, logit_scale):
@@ -73,7 +73,7 @@ def test_gradients_match_finite_differences_and_are_finite():
 def test_diagonal_is_argmax_agrees_with_numpy_argmax_ties_included():
     # Oracle: NumPy's argmax, which picks the first of tied maxima. Rows and columns get ties
     # before, at and after the diagonal, as duplicated embeddings produce them.
-    from jaxclip.loss import diagonal_is_argmax
+    from jaxclip.clip.loss import diagonal_is_argmax
 
     rng = np.random.default_rng(7)
     logits = rng.integers(-3, 4, size=(64, 64)).astype(np.float32)  # Many exact ties.

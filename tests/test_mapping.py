@@ -4,10 +4,9 @@ import jax
 import numpy as np
 import torch
 
-from jaxclip.config import MappingConfig
-from jaxclip.mapping import apply_mapping, init_mapping
+from jaxclip.nn.mapping import MappingConfig, apply_mapping, init_mapping
 from policy_bridge.export import mapping_key_table, to_torch_state_dict
-from policy_bridge.torch_mapping import MappingNetwork
+from policy_bridge.models.torch_mapping import MappingNetwork
 
 CONFIG = MappingConfig(in_dim=20, out_dim=12, hidden_dim=16, num_layers=4)
 

@@ -4,8 +4,8 @@ import pytest
 import torch
 
 from jaxclip.errors import UserInputError
-from policy_bridge.mineclip_checkpoint import load_mineclip, video_encoder_from_state
-from policy_bridge.mineclip_model import TemporalTransformer, VisionTransformer
+from policy_bridge.models.mineclip_checkpoint import load_mineclip, video_encoder_from_state
+from policy_bridge.models.mineclip_model import TemporalTransformer, VisionTransformer
 from tests.mineclip_fixtures import (
     hf_vision,
     official_attn_checkpoint,

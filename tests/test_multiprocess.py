@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxclip.checkpoint import META_KEY
-from jaxclip.rundir import checkpoint_path
+from jaxclip.train.checkpoint import META_KEY
+from jaxclip.train.rundir import checkpoint_path
 from tests.conftest import SMALL_NET, assert_clean_failure
 from tests.test_devices import RUNNER
 
@@ -32,7 +32,7 @@ def launch(args, env_extra=None):
     """A ``steve-audio`` process (``args`` are its command line), or any Python one when
     ``args`` starts with ``-c``."""
     env = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2", **(env_extra or {})}
-    program = [] if args[0] == "-c" else ["-m", "jaxclip.cli"]
+    program = [] if args[0] == "-c" else ["-m", "experiments.main"]
     return subprocess.Popen(
         [sys.executable, *program, *[str(a) for a in args]],
         cwd=ROOT,

@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import torch
 
-from jaxclip.optim import (
+from jaxclip.nn.optim import (
     adamw,
     add_decayed_weights,
     after_every_gradient,

@@ -19,12 +19,12 @@ from experiments.synthetic_video import (
     texture_for,
     write_video,
 )
-from jaxclip.dataset_dir import load_dataset_dir
-from policy_bridge.audio_io import decode_audio, read_wav_16k_mono
-from policy_bridge.dataset_build import BuildSettings, build_dataset, video_rows
-from policy_bridge.media import timeline_frames
-from policy_bridge.window_encoder import EncoderCalls, WindowEncoder
-from policy_bridge.windows import frame_offsets
+from jaxclip.data.dataset_dir import load_dataset_dir
+from policy_bridge.dataset.build import BuildSettings, build_dataset, video_rows
+from policy_bridge.dataset.window_encoder import EncoderCalls, WindowEncoder
+from policy_bridge.media.audio_io import decode_audio, read_wav_16k_mono
+from policy_bridge.media.video import timeline_frames
+from policy_bridge.media.windows import frame_offsets
 from tests.stub_encoders import FrameIndexVideoEncoder, ToneReportingAST, reported_frames
 
 SKIP = 1.0
@@ -138,9 +138,9 @@ def test_late_audio_and_holes_give_the_aligned_rows_with_real_encoders(tmp_path,
 
 @pytest.fixture(scope="module")
 def media_encoders(tmp_path_factory):
-    from jaxclip.cli import main
-    from policy_bridge.ast_model import load_ast
-    from policy_bridge.mineclip_checkpoint import load_mineclip
+    from experiments.main import main
+    from policy_bridge.models.ast_model import load_ast
+    from policy_bridge.models.mineclip_checkpoint import load_mineclip
 
     root = tmp_path_factory.mktemp("pairing_encoders")
     assert main(["encoders", "random", "--out", str(root), "--seed", "4"]) == 0
@@ -225,7 +225,7 @@ def test_audio_stream_picks_the_track_and_a_missing_one_is_a_skip(tmp_path, stub
     rows, streams = stub_rows(stub_encoder, tmp_path / "mic.mkv", audio_stream=1)
     assert streams["audio"]["stream"] == 1 and streams["audio"]["sample_rate"] == 16000
     assert np.all(rows["audio"][:, 2] < -15)  # The microphone track is silent.
-    from policy_bridge.timeline import MediaError
+    from policy_bridge.media.timeline import MediaError
 
     with pytest.raises(MediaError, match="no audio stream 2"):
         stub_rows(stub_encoder, tmp_path / "mic.mkv", audio_stream=2)

@@ -1,7 +1,7 @@
 import matplotlib.pyplot as plt
 
-from experiments import plots
-from experiments.plots import plot_curves
+from experiments.demo import plots
+from experiments.demo.plots import plot_curves
 
 
 def test_curves_are_a_png_with_log_panels(tmp_path, monkeypatch):

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxclip.layers import (
+from jaxclip.nn.layers import (
     apply_equalized_linear,
     apply_linear,
     init_equalized_linear,
@@ -176,9 +176,10 @@ def test_bf16_runs_record_their_precision_and_export_float32(cli, synthetic_file
 def test_matmul_precision_reaches_every_float32_product_of_the_step(name, hlo):
     import re as regex
 
-    from jaxclip.clip_run import small_variant
-    from jaxclip.clip_training import init_clip_train_state, make_clip_epoch_fn
-    from jaxclip.config import ClipConfig, TrainConfig
+    from jaxclip.clip.config import ClipConfig
+    from jaxclip.clip.run import small_variant
+    from jaxclip.clip.training import init_clip_train_state, make_clip_epoch_fn
+    from jaxclip.train.config import TrainConfig
 
     config = small_variant(ClipConfig(), hidden_dim=16, num_layers=2)
     train_config = TrainConfig(batch_size=8, matmul_precision=name)
@@ -195,9 +196,9 @@ def test_the_device_report_runs_on_cpu(capsys):
     # `bench clip --device gpu` on a CUDA machine; the same code path, on CPU and small.
     import argparse
 
-    from experiments.bench_device import run_device_report
-    from jaxclip.clip_run import small_variant
-    from jaxclip.config import ClipConfig
+    from experiments.bench.device import run_device_report
+    from jaxclip.clip.config import ClipConfig
+    from jaxclip.clip.run import small_variant
 
     args = argparse.Namespace(
         device="cpu", batch_size=32, steps=2, rounds=1, devices=None, matmul_precision="highest"
@@ -223,9 +224,11 @@ def test_one_bf16_step_moves_every_leaf_as_the_float32_step_does():
     stored weights are N(0, 1) / 0.01 (|w| ~ 100, a bf16 ulp ~ 0.5 there): weights kept in
     bf16 would lose a 1e-3 update; a dropped input gradient would leave BatchNorm's scale and
     shift with none."""
-    from jaxclip.clip_run import small_variant
-    from jaxclip.clip_training import init_clip_train_state, make_clip_epoch_fn
-    from jaxclip.config import ClipConfig, OptimConfig, TrainConfig
+    from jaxclip.clip.config import ClipConfig
+    from jaxclip.clip.run import small_variant
+    from jaxclip.clip.training import init_clip_train_state, make_clip_epoch_fn
+    from jaxclip.nn.optim import OptimConfig
+    from jaxclip.train.config import TrainConfig
 
     lr = 1e-3
     config = small_variant(ClipConfig(), hidden_dim=32, num_layers=3)

@@ -6,12 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from jaxclip.checkpoint import read_checkpoint
-from jaxclip.config import OptimConfig, TrainConfig
-from jaxclip.layers import apply_linear, apply_linear_to_concat, init_linear
-from jaxclip.rundir import checkpoint_path, read_metrics
+from jaxclip.nn.layers import apply_linear, apply_linear_to_concat, init_linear
+from jaxclip.nn.optim import OptimConfig
+from jaxclip.train.checkpoint import read_checkpoint
+from jaxclip.train.config import TrainConfig
+from jaxclip.train.rundir import checkpoint_path, read_metrics
 from policy_bridge.export import prior_key_table, to_torch_state_dict
-from policy_bridge.torch_prior import CVAE
+from policy_bridge.models.torch_prior import CVAE
 from prior.config import STEVE1_PRIOR, PriorConfig, PriorObjective
 from prior.loss import cvae_loss, gaussian_kl
 from prior.model import decode, encode, init_cvae, sample_goal

@@ -2,7 +2,7 @@
 
 import pytest
 
-from experiments.profile import print_profile, summarise_trace
+from experiments.bench.profile import print_profile, summarise_trace
 
 
 def _thunk(name, tid, ts, dur):

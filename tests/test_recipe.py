@@ -10,19 +10,19 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from jaxclip.chunked import mean_over_batches
-from jaxclip.cli import build_parser
-from jaxclip.clip_training import (
+from experiments.cli.clip import clip_config_from_args
+from experiments.cli.parser import build_parser
+from jaxclip.clip.loss import symmetric_infonce_loss
+from jaxclip.clip.training import (
     init_clip_train_state,
     make_clip_epoch_fn,
     original_test_metrics,
 )
-from jaxclip.commands import clip_config_from_args
-from jaxclip.epoch import epoch_order, make_epoch_fn
-from jaxclip.layers import apply_batch_norm, init_batch_norm
-from jaxclip.loss import symmetric_infonce_loss
+from jaxclip.nn.layers import apply_batch_norm, init_batch_norm
+from jaxclip.train.chunked import mean_over_batches
+from jaxclip.train.epoch import epoch_order, make_epoch_fn
 from policy_bridge.export import clip_key_table, to_torch_state_dict
-from policy_bridge.torch_mapping import AudioVideoProjections
+from policy_bridge.models.torch_mapping import AudioVideoProjections
 from prior.config import PriorConfig, PriorObjective
 from prior.loss import cvae_loss
 from prior.model import decode, encode, init_cvae
@@ -257,7 +257,7 @@ SMALL_SET, ORIGINAL_BATCH = 300, 1024
 def test_original_recipe_trains_fewer_rows_than_a_batch_as_torch_does(cli, tmp_path):
     """train_avclip.py's DataLoader (drop_last=False) makes 300 rows one batch of 300: one
     epoch is one batch and its two optimizer.step() calls."""
-    from jaxclip.clip_run import load_clip_run
+    from jaxclip.clip.run import load_clip_run
     from jaxclip.fileio import save_npz_atomic
 
     data = random_pairs(SMALL_SET)
@@ -291,7 +291,7 @@ def test_original_recipe_trains_a_prior_on_fewer_rows_than_a_batch_as_torch_does
     epochs, each with its own permutation and z."""
     from jaxclip.fileio import save_npz_atomic
     from policy_bridge.export import prior_key_table
-    from policy_bridge.torch_prior import CVAE
+    from policy_bridge.models.torch_prior import CVAE
     from prior.training import init_prior_train_state, load_prior_run
 
     rng = np.random.default_rng(3)
@@ -307,7 +307,7 @@ def test_original_recipe_trains_a_prior_on_fewer_rows_than_a_batch_as_torch_does
     assert result.code == 0, result.err
 
     config, _, params, record = load_prior_run(tmp_path / "original", "last")
-    from jaxclip.config import train_config_from_dict
+    from jaxclip.train.config import train_config_from_dict
 
     initial = init_prior_train_state(config, train_config_from_dict(record["config"]["train"]))
     module = CVAE(512, 512, 32, 8)

@@ -15,12 +15,13 @@ import pytest
 import soundfile
 import torch
 
-from jaxclip.checkpoint import META_KEY
-from jaxclip.crash_hook import CRASH_ENV
-from jaxclip.fileio import load_arrays, save_npz_atomic
-from jaxclip.retrieval import retrieval_ranks
-from jaxclip.rundir import checkpoint_path, read_metrics
+from jaxclip.data.pairs import load_arrays
+from jaxclip.fileio import save_npz_atomic
+from jaxclip.nn.retrieval import retrieval_ranks
 from jaxclip.runlock import lock_run_dir
+from jaxclip.train.checkpoint import META_KEY
+from jaxclip.train.crash_hook import CRASH_ENV
+from jaxclip.train.rundir import checkpoint_path, read_metrics
 from tests.conftest import SMALL_NET, assert_clean_failure
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,7 +49,7 @@ def run_cli_process(*args, env_extra=None, file_size_limit=None, timeout=120):
     )
     launcher = (
         f"import resource, runpy, sys; {limit} sys.argv = ['steve-audio', *sys.argv[1:]]; "
-        "runpy.run_module('jaxclip.cli', run_name='__main__')"
+        "runpy.run_module('experiments.main', run_name='__main__')"
     )
     return subprocess.run(
         [sys.executable, "-c", launcher, *[str(a) for a in args]],
@@ -67,7 +68,7 @@ def tree_bytes(folder: Path) -> dict:
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory, synthetic_files):
     """A finished 2-epoch CLIP run (checkpoint every epoch), made through the CLI."""
-    from jaxclip.cli import main
+    from experiments.main import main
 
     out = tmp_path_factory.mktemp("reliability") / "clip"
     args = train_args(synthetic_files["train"], out, "--checkpoint-every", "1")
@@ -169,7 +170,7 @@ def test_two_processes_on_one_new_run_exactly_one_trains(synthetic_files, tmp_pa
     out = tmp_path / "race"
     args = train_args(synthetic_files["train"], out, epochs=1)
     env = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2"}
-    command = [sys.executable, "-m", "jaxclip.cli", *[str(a) for a in args]]
+    command = [sys.executable, "-m", "experiments.main", *[str(a) for a in args]]
     children = [
         subprocess.Popen(command, cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
         for _ in range(2)
@@ -305,13 +306,13 @@ def test_broken_archives_and_bare_npy_files(cli, synthetic_files, tmp_path):
 
 
 def test_unreadable_file_says_permission_denied(cli, tmp_path, monkeypatch, synthetic_files):
-    import jaxclip.fileio
+    import jaxclip.data.arrays
 
     def denied(path, *args, **kwargs):
         raise PermissionError(13, "Permission denied", str(path))
 
     # Root reads mode-000 files anyway, so the permission error is staged at the open call.
-    monkeypatch.setattr(jaxclip.fileio, "open", denied, raising=False)
+    monkeypatch.setattr(jaxclip.data.arrays, "open", denied, raising=False)
     result = cli(*train_args(synthetic_files["train"], tmp_path / "run"))
     assert_clean_failure(result, "permission denied")
 
@@ -466,7 +467,7 @@ def test_odd_messages_now_say_what_is_wrong(cli, finished, synthetic_files, tmp_
 
 
 def test_library_warnings_never_precede_the_error_line(cli, monkeypatch, tmp_path):
-    import jaxclip.commands
+    import experiments.cli.clip
     from jaxclip.errors import UserInputError
 
     def warn_then(fail):
@@ -478,18 +479,18 @@ def test_library_warnings_never_precede_the_error_line(cli, monkeypatch, tmp_pat
 
         return handler
 
-    monkeypatch.setattr(jaxclip.commands, "run_synth", warn_then(True))
+    monkeypatch.setattr(experiments.cli.clip, "run_synth", warn_then(True))
     result = cli("synth", "--n", "1", "--out", tmp_path / "x.npz")
     assert_clean_failure(result, "the real problem")
     assert result.err.strip().count("\n") == 0 and "noise" not in result.err
-    monkeypatch.setattr(jaxclip.commands, "run_synth", warn_then(False))
+    monkeypatch.setattr(experiments.cli.clip, "run_synth", warn_then(False))
     with pytest.warns(UserWarning, match="noise"):  # Shown after a success.
         assert cli("synth", "--n", "1", "--out", tmp_path / "x.npz").code == 0
 
 
 def test_long_wav_is_cut_to_the_ast_input_with_a_warning(cli, exported, tmp_path):
-    from policy_bridge.audio_io import read_wav_16k_mono
-    from policy_bridge.fbank import fbank_input_samples
+    from policy_bridge.media.audio_io import read_wav_16k_mono
+    from policy_bridge.models.fbank import fbank_input_samples
     from tests.ast_fixtures import small_hf_ast
 
     small_hf_ast().save_pretrained(tmp_path / "ast")
@@ -526,7 +527,7 @@ def test_predict_goal_needs_no_video(cli, pipeline, write_npz, tmp_path):
 
 def seed_options():
     """Every (command, --flag) of the CLI whose value seeds a generator, found by name."""
-    from jaxclip.cli import build_parser
+    from experiments.cli.parser import build_parser
 
     commands = next(a for a in build_parser()._actions if a.dest == "command").choices
     return sorted(

@@ -1,6 +1,6 @@
 import numpy as np
 
-from jaxclip.retrieval import bidirectional_retrieval, retrieval_ranks
+from jaxclip.nn.retrieval import bidirectional_retrieval, retrieval_ranks
 
 
 def naive_ranks(queries, keys):

@@ -9,10 +9,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import jaxclip.clip_training as clip_training
-from jaxclip.clip_run import clip_fit_spec, run_record, small_variant
-from jaxclip.clip_training import init_clip_train_state, original_test_metrics
-from jaxclip.config import ClipConfig, OptimConfig, TrainConfig
+import jaxclip.clip.training as clip_training
+from jaxclip.clip.config import ClipConfig
+from jaxclip.clip.run import clip_fit_spec, run_record, small_variant
+from jaxclip.clip.training import init_clip_train_state, original_test_metrics
+from jaxclip.nn.optim import OptimConfig
+from jaxclip.train.config import TrainConfig
 from prior.config import PriorConfig, PriorObjective
 from prior.model import init_cvae
 from prior.training import init_prior_train_state, make_prior_epoch_fn, validation_loss

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from experiments.cli.bridge import run_rollout
 from jaxclip.fileio import save_npz_atomic
-from policy_bridge.commands import run_rollout
-from policy_bridge.metrics import EpisodeMetrics, task_metric
+from policy_bridge.rollout.metrics import EpisodeMetrics, task_metric
 from tests.conftest import assert_clean_failure
 
 

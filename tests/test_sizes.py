@@ -7,10 +7,10 @@ import jax
 import numpy as np
 import pytest
 
-from experiments.sweep_kinds import clip_configs, prior_configs
-from experiments.sweep_spec import BASE_ONLY, CLIP_SETTINGS, PRIOR_SETTINGS
-from jaxclip.clip_run import clip_step_estimate
-from jaxclip.clip_training import init_clip_train_state
+from experiments.sweep.kinds import clip_configs, prior_configs
+from experiments.sweep.spec import BASE_ONLY, CLIP_SETTINGS, PRIOR_SETTINGS
+from jaxclip.clip.run import clip_step_estimate
+from jaxclip.clip.training import init_clip_train_state
 from jaxclip.memory import ADAM_COPIES
 from prior.training import init_prior_train_state, prior_step_estimate
 from tests.conftest import assert_clean_failure

@@ -7,13 +7,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxclip.arguments import byte_size
-from jaxclip.checkpoint import META_KEY
-from jaxclip.dataset_dir import DONE, MANIFEST_FILE, shard_path
-from jaxclip.fileio import load_arrays, load_npy_dir, read_rows, save_npz_atomic
-from jaxclip.row_shards import RowShards
-from jaxclip.rundir import checkpoint_path
-from jaxclip.synth import synthesize
+from experiments.cli.arguments import byte_size
+from jaxclip.data.arrays import load_npy_dir, read_rows
+from jaxclip.data.dataset_dir import DONE, MANIFEST_FILE, shard_path
+from jaxclip.data.pairs import load_arrays
+from jaxclip.data.row_shards import RowShards
+from jaxclip.data.synth import synthesize
+from jaxclip.fileio import save_npz_atomic
+from jaxclip.train.checkpoint import META_KEY
+from jaxclip.train.rundir import checkpoint_path
 from tests.conftest import SMALL_NET, SMALL_PRIOR, assert_clean_failure
 
 # 600 rows at batch 64: 9 full batches and a 24-row tail. A budget of 3 steps' batches gives

@@ -11,14 +11,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments.sweep_kinds import clip_configs
-from experiments.sweep_spec import group_trials, load_spec
-from jaxclip.checkpoint import META_KEY
-from jaxclip.clip_run import train_clip_run
-from jaxclip.crash_hook import CRASH_ENV
+from experiments.sweep.kinds import clip_configs
+from experiments.sweep.spec import group_trials, load_spec
+from jaxclip.clip.run import train_clip_run
+from jaxclip.data.synth import synthesize
 from jaxclip.fileio import save_npz_atomic
-from jaxclip.rundir import checkpoint_path, read_metrics
-from jaxclip.synth import synthesize
+from jaxclip.train.checkpoint import META_KEY
+from jaxclip.train.crash_hook import CRASH_ENV
+from jaxclip.train.rundir import checkpoint_path, read_metrics
 from tests.conftest import assert_clean_failure, run_python
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -56,7 +56,7 @@ def write_spec(folder: Path, text: str, name="spec.toml") -> Path:
 
 @pytest.fixture(scope="module")
 def clip_sweep(data_dir):
-    from jaxclip.cli import main
+    from experiments.main import main
 
     spec = write_spec(data_dir, CLIP_SPEC)
     out = data_dir / "sweep"
@@ -199,7 +199,7 @@ def test_trials_work_with_the_run_commands(cli, clip_sweep, data_dir, tmp_path):
 def sweep_process(spec, out, *extra, env_extra=None):
     env = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2", **(env_extra or {})}
     return subprocess.run(
-        [sys.executable, "-m", "jaxclip.cli", "sweep", str(spec), "--out", str(out), *extra],
+        [sys.executable, "-m", "experiments.main", "sweep", str(spec), "--out", str(out), *extra],
         cwd=ROOT,
         env=env,
         capture_output=True,
@@ -268,7 +268,7 @@ def test_both_layouts_split_the_trial_axis_over_two_devices():
 def test_a_group_uses_at_most_one_device_per_trial():
     import jax
 
-    from jaxclip.sweep import group_devices
+    from jaxclip.train.trials import group_devices
 
     devices = [jax.devices()[0]] * 4  # Stand-ins: only their count matters.
     assert len(group_devices(devices, 3)) == 3
@@ -353,7 +353,7 @@ def test_resume_with_a_changed_spec_is_refused(cli, clip_sweep, data_dir, tmp_pa
 
 
 def test_a_bf16_sweep_trains_its_trials_in_bf16(cli, data_dir, tmp_path):
-    from jaxclip.data import load_pairs
+    from jaxclip.data.pairs import load_pairs
 
     spec = write_spec(tmp_path, CLIP_SPEC.replace('"train.npz"', f'"{data_dir}/train.npz"'))
     spec.write_text(spec.read_text().replace('"val.npz"', f'"{data_dir}/val.npz"'))
@@ -395,7 +395,7 @@ def test_a_group_side_by_side_runs_single_products_and_vmapped_batched_ones():
     # single run's unbatched dot; vmapped, the products carry the trial axis as a batch axis.
     import jax
 
-    from jaxclip.sweep import MAX_SIDE_BY_SIDE, side_by_side_for
+    from jaxclip.train.trials import MAX_SIDE_BY_SIDE, side_by_side_for
     from tests.sweep_groups import BATCHED_DOT as batched_dot
 
     dots = re.compile(r" dot\(")

@@ -11,9 +11,9 @@ import math
 
 import numpy as np
 
-from experiments.sweep_kinds import clip_configs, prior_configs
-from experiments.sweep_spec import CLIP_SETTINGS, PRIOR_SETTINGS
-from jaxclip.clip_run import train_clip_run
+from experiments.sweep.kinds import clip_configs, prior_configs
+from experiments.sweep.spec import CLIP_SETTINGS, PRIOR_SETTINGS
+from jaxclip.clip.run import train_clip_run
 from prior.training import train_prior_run
 from tests.test_sweep import assert_bitwise_run, params_of
 
@@ -72,7 +72,7 @@ def one_at_a_time_spec(kind: str, train, base: dict, changed: dict) -> str:
 
 
 def run_one_at_a_time(cli, tmp_path, kind, train, base, changed):
-    from experiments.sweep_spec import load_spec
+    from experiments.sweep.spec import load_spec
 
     spec = tmp_path / "spec.toml"
     spec.write_text(one_at_a_time_spec(kind, train, base, changed))
@@ -105,9 +105,9 @@ def assert_every_setting_reaches_its_trial(out, trials, changed, train_alone):
 
 
 def test_every_clip_setting_reaches_its_trial(cli, tmp_path):
-    from jaxclip.data import load_pairs
+    from jaxclip.data.pairs import load_pairs
+    from jaxclip.data.synth import synthesize
     from jaxclip.fileio import save_npz_atomic
-    from jaxclip.synth import synthesize
 
     train_path = tmp_path / "train.npz"
     save_npz_atomic(train_path, synthesize(300, seed=1))
@@ -128,7 +128,7 @@ def test_every_clip_setting_reaches_its_trial(cli, tmp_path):
 
 
 def test_every_prior_setting_reaches_its_trial(cli, pipeline, tmp_path):
-    from prior.commands import load_prior_pairs
+    from prior.data import load_prior_pairs
 
     out, trials = run_one_at_a_time(
         cli, tmp_path, "prior", pipeline["train"], PRIOR_BASE, PRIOR_CHANGED

@@ -5,14 +5,15 @@ import jax
 import numpy as np
 import pytest
 
-from jaxclip.checkpoint import read_checkpoint
-from jaxclip.clip_run import small_variant, train_clip_run
-from jaxclip.clip_training import bind_clip_step, init_clip_train_state
-from jaxclip.config import ClipConfig, TrainConfig
-from jaxclip.epoch import make_epoch_fn
+from jaxclip.clip.config import ClipConfig
+from jaxclip.clip.run import small_variant, train_clip_run
+from jaxclip.clip.training import bind_clip_step, init_clip_train_state
+from jaxclip.data.synth import synthesize
 from jaxclip.errors import TrainingDivergedError
-from jaxclip.rundir import checkpoint_path, read_metrics
-from jaxclip.synth import synthesize
+from jaxclip.train.checkpoint import read_checkpoint
+from jaxclip.train.config import TrainConfig
+from jaxclip.train.epoch import make_epoch_fn
+from jaxclip.train.rundir import checkpoint_path, read_metrics
 
 CONFIG = small_variant(ClipConfig(), hidden_dim=32, num_layers=3)
 TRAIN = TrainConfig(batch_size=64)

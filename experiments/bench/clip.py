@@ -1,0 +1,167 @@
+"""``steve-audio bench clip``: the JAX trainer against torch, float32 eager and bf16 autocast.
+
+The contenders run in one process, alternating round by round, so a slow phase of the machine
+hits them all alike. The JAX trainer is timed as a user runs it: ``train-clip``'s run loop in
+steady-state epochs, bookkeeping included, at ``--precision``. Printed: samples/s of each
+trainer, their ratios, the FLOP rates of the step, jnp.dot and torch.mm, and the GEMM rate of
+each product form of a layer. With ``--precision bf16`` it then trains both precisions for the
+same epochs on ``synth`` data and prints their validation R@10 and loss side by side.
+"""
+
+import functools
+import platform
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments.bench.profile import print_epoch_profile
+from experiments.bench.timing import product_rates, timed_run_epochs
+from jaxclip.clip.config import ClipConfig
+from jaxclip.clip.training import init_clip_train_state, make_clip_epoch_fn
+from jaxclip.nn.mapping import mapping_flops_per_sample
+from jaxclip.train.config import TrainConfig
+from policy_bridge.peers import torch_clip_trainer, torch_description, torch_matmul
+
+
+def clip_step_flops(config: ClipConfig, batch_size: int) -> float:
+    """Matmul FLOPs of one training step: forward plus two backward matmuls per layer."""
+    towers = mapping_flops_per_sample(config.audio) + mapping_flops_per_sample(config.video)
+    similarity = 2 * batch_size * config.audio.out_dim
+    return 3.0 * batch_size * (towers + similarity)
+
+
+def _jax_trainer(config, train_config, data_np, steps):
+    """``train-clip``'s own run loop (``train_clip_run``), resumed for a few epochs a round."""
+    from jaxclip.clip.run import train_clip_run
+
+    train = functools.partial(
+        train_clip_run, config=config, train_config=train_config, train_data=data_np, val_data=None
+    )
+    one_round = timed_run_epochs(train)
+    return lambda: steps * train_config.batch_size / one_round()
+
+
+def _matmul_rate(framework: str, repeats: int = 10):
+    """FLOP/s of a 1024^3 fp32 matmul: ``jnp.dot`` (the target's yardstick) or ``torch.mm``
+    (to show how much of the trainers' gap is the GEMM library rather than the trainer)."""
+    x = np.random.default_rng(0).standard_normal((1024, 1024), np.float32)
+    x, dot = (jnp.asarray(x), jax.jit(jnp.dot)) if framework == "jax" else torch_matmul(x)
+    jax.block_until_ready(dot(x, x))
+
+    def one_round() -> float:
+        started = time.perf_counter()
+        for _ in range(repeats):
+            out = dot(x, x)
+        jax.block_until_ready(out)
+        return repeats * 2 * 1024**3 / (time.perf_counter() - started)
+
+    return one_round
+
+
+TARGETS = {
+    # (contender, precision): the issue's targets for jax / contender.
+    ("torch float32 eager", "float32"): 1.0,
+    ("torch float32 eager", "bf16"): 2.0,
+    ("torch bf16 autocast", "bf16"): 1.0,
+}
+
+
+def run_bench_clip(args) -> int:
+    config, batch_size, steps, precision = ClipConfig(), args.batch_size, args.steps, args.precision
+    train_config = TrainConfig(
+        batch_size=batch_size, precision=precision, matmul_precision=args.matmul_precision
+    )
+    rng = np.random.default_rng(0)
+    data_np = {
+        "audio": rng.standard_normal((steps * batch_size, 527), np.float32),
+        "video": rng.standard_normal((steps * batch_size, 512), np.float32),
+    }
+    print(
+        f"machine: {platform.processor() or platform.machine()}, "
+        f"{jax.devices()[0].device_kind}, jax {jax.__version__}, {torch_description()}"
+    )
+    print(
+        f"paper architecture, batch {batch_size}, {steps} steps an epoch, {args.rounds} rounds; "
+        f"jax --precision {precision} --matmul-precision {args.matmul_precision}, timed "
+        "through train-clip's run loop"
+    )
+    jax_name = f"jax {precision} (train-clip)"
+    contenders = {
+        jax_name: _jax_trainer(config, train_config, data_np, steps),
+        "torch float32 eager": torch_clip_trainer(data_np, batch_size, steps, 0, autocast=False),
+        "torch bf16 autocast": torch_clip_trainer(data_np, batch_size, steps, 0, autocast=True),
+        "dot": _matmul_rate("jax"),
+        "torch_mm": _matmul_rate("torch"),
+    }
+    for name in ("torch float32 eager", "torch bf16 autocast"):
+        contenders[name]()  # Warm-up round: allocator and thread pool start-up.
+    rates = {name: [] for name in contenders}
+    for _ in range(args.rounds):
+        for name, one_round in contenders.items():
+            rates[name].append(one_round())
+    medians = {name: statistics.median(values) for name, values in rates.items()}
+    for name in (jax_name, "torch float32 eager", "torch bf16 autocast"):
+        rounds = ", ".join(f"{r:.0f}" for r in rates[name])
+        print(f"{name:26s} {medians[name]:9.1f} samples/s  (rounds: {rounds})")
+    for torch_name in ("torch float32 eager", "torch bf16 autocast"):
+        target = TARGETS.get((torch_name, precision))
+        wanted = f"  (target >= {target:.1f}x)" if target else ""
+        print(f"jax / {torch_name}: {medians[jax_name] / medians[torch_name]:.2f}x{wanted}")
+    step_flops = clip_step_flops(config, batch_size)
+    dot_flops, torch_mm_flops = medians["dot"], medians["torch_mm"]
+    jax_flops = medians[jax_name] / batch_size * step_flops
+    torch_flops = medians["torch float32 eager"] / batch_size * step_flops
+    print(f"jnp.dot 1024^3 fp32: {dot_flops / 1e9:.1f} GFLOP/s")
+    print(f"jax step: {jax_flops / 1e9:.1f} GFLOP/s = {jax_flops / dot_flops:.1%} of jnp.dot")
+    print(
+        f"torch.mm 1024^3 fp32: {torch_mm_flops / 1e9:.1f} GFLOP/s; torch step: "
+        f"{torch_flops / 1e9:.1f} GFLOP/s = {torch_flops / torch_mm_flops:.1%} of torch.mm"
+    )
+    print("the products of a layer, 1024^3, jax GFLOP/s:")
+    for form, rate in product_rates().items():
+        print(f"  {form:14s} {rate:7.0f}")
+    if args.profile:
+        print_epoch_profile(
+            f"jax {precision} epoch",
+            make_clip_epoch_fn(config, train_config),
+            init_clip_train_state(config, train_config),
+            jax.device_put(data_np),
+            steps,
+        )
+    if precision == "bf16":
+        _print_quality(config, batch_size)
+    return 0
+
+
+QUALITY_EPOCHS, QUALITY_TRAIN_BATCHES, QUALITY_VAL_ROWS = 24, 8, 2048
+
+
+def _print_quality(config, batch_size) -> None:
+    """Trains float32 and bf16 alike on ``synth`` data and prints validation side by side."""
+    from jaxclip.clip.training import validation_metrics
+    from jaxclip.data.synth import synthesize
+
+    train = synthesize(QUALITY_TRAIN_BATCHES * batch_size, seed=0)
+    val = synthesize(QUALITY_VAL_ROWS, seed=1)
+    data = jax.device_put({"audio": train["audio"], "video": train["video"]})
+    results = {}
+    for precision in ("float32", "bf16"):
+        train_config = TrainConfig(batch_size=batch_size, precision=precision)
+        state = init_clip_train_state(config, train_config)
+        run_epoch = make_clip_epoch_fn(config, train_config)
+        for _ in range(QUALITY_EPOCHS):
+            state, _ = run_epoch(state, data)
+        results[precision] = validation_metrics(state, val, config, batch_size)
+    print(
+        f"quality: {QUALITY_EPOCHS} epochs of {QUALITY_TRAIN_BATCHES * batch_size} synth pairs, "
+        f"validation on {QUALITY_VAL_ROWS} held-out pairs"
+    )
+    print(f"  {'metric':14s} {'float32':>9s} {'bf16':>9s} {'bf16/float32':>13s}")
+    for key in ("val_a2v_r10", "val_v2a_r10", "val_loss"):
+        full, half = results["float32"][key], results["bf16"][key]
+        ratio = f"{half / full:.3f}" if full else "-"
+        print(f"  {key:14s} {full:9.4f} {half:9.4f} {ratio:>13s}")
+    print("  (target: R@10 within 5 % of float32)")

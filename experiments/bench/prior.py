@@ -1,0 +1,93 @@
+"""``steve-audio bench prior``: the JAX prior trainer against the original-style torch loop.
+
+The JAX trainer is timed as a user runs it: ``train-prior``'s run loop (no ``--val``, so
+``best`` follows the training loss) in steady-state epochs, its per-epoch bookkeeping
+included, at ``--precision``. The torch loop is written like the original script: a
+DataLoader over a TensorDataset with ``shuffle=True``, run with ``num_workers=2`` and with
+``num_workers=0``, AdamW, and the CVAE of ``policy_bridge.models.torch_prior``. Contenders alternate
+round by round.
+"""
+
+import dataclasses
+import functools
+import statistics
+import warnings
+
+import jax
+import numpy as np
+
+from experiments.bench.profile import print_epoch_profile
+from experiments.bench.timing import timed_run_epochs
+from policy_bridge.peers import torch_description, torch_prior_epoch
+from prior.config import PriorConfig, PriorObjective, default_prior_train_config
+from prior.training import init_prior_train_state, make_prior_epoch_fn, train_prior_run
+
+
+def _jax_epoch(data, train_config):
+    """``train-prior``'s own run loop (``train_prior_run``), resumed for a few epochs a round."""
+    config, objective = PriorConfig(), PriorObjective()
+
+    train = functools.partial(
+        train_prior_run,
+        config=config,
+        objective=objective,
+        train_config=train_config,
+        train_data=data,
+        val_data=None,
+    )
+    return timed_run_epochs(train)
+
+
+def run_bench_prior(args) -> int:
+    train_config = dataclasses.replace(
+        default_prior_train_config(),
+        precision=args.precision,
+        matmul_precision=args.matmul_precision,
+    )
+    batch_size = train_config.batch_size
+    rows = args.steps * batch_size
+    rng = np.random.default_rng(0)
+    data = {
+        "audio": rng.standard_normal((rows, 512), np.float32),
+        "video": rng.standard_normal((rows, 512), np.float32),
+    }
+    print(
+        f"prior 512/256/256, batch {batch_size}, {rows} rows ({args.steps} steps) an epoch, "
+        f"{args.rounds} rounds, jax --precision {args.precision} --matmul-precision "
+        f"{args.matmul_precision}; jax {jax.__version__}, "
+        f"{torch_description()}"
+    )
+    contenders = {
+        f"jax {args.precision} (train-prior)": _jax_epoch(data, train_config),
+        "torch DataLoader num_workers=2": torch_prior_epoch(data, batch_size, 2),
+        "torch DataLoader num_workers=0": torch_prior_epoch(data, batch_size, 0),
+    }
+    # The original's DataLoader forks its workers; they only touch torch tensors, never JAX,
+    # so JAX's warning about forking a multithreaded process does not apply here.
+    warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
+    for one_epoch in contenders.values():
+        one_epoch()  # Warm-up: compilation, allocator, worker start-up paths.
+    seconds = {name: [] for name in contenders}
+    for _ in range(args.rounds):
+        for name, one_epoch in contenders.items():
+            seconds[name].append(one_epoch())
+    rates = {name: rows / statistics.median(times) for name, times in seconds.items()}
+    jax_rate = next(iter(rates.values()))
+    for name, rate in rates.items():
+        print(f"{name:34s} {rate:10.0f} samples/s")
+    names = list(rates)
+    targets = {"float32": ("2x", "1.2x"), "bf16": ("3x", None)}[args.precision]
+    for name, target in zip(names[1:], targets, strict=True):
+        wanted = f"  (target >= {target})" if target else ""
+        workers = name.removeprefix("torch DataLoader ")
+        print(f"jax / {workers}: {jax_rate / rates[name]:.2f}x{wanted}")
+    if args.profile:
+        config, objective = PriorConfig(), PriorObjective()
+        print_epoch_profile(
+            f"jax {args.precision} epoch",
+            make_prior_epoch_fn(config, objective, train_config),
+            init_prior_train_state(config, train_config),
+            jax.device_put(data),
+            args.steps,
+        )
+    return 0

@@ -1,0 +1,163 @@
+"""Argument types shared by the subcommands: each rejects bad values with a one-line error."""
+
+import argparse
+import math
+import re
+
+MAX_INT = 2**31 - 1  # Counts and sizes: what an int32 on the device holds.
+MAX_SEED = 2**63 - 1  # What every seeded generator takes: JAX's keys, numpy's and torch's.
+
+
+def bounded_int(text: str, low: int, high: int, what: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be {what}, got {text}") from None
+    if not low <= value <= high:
+        raise argparse.ArgumentTypeError(f"must be {what} in [{low}, {high}], got {text}")
+    return value
+
+
+def positive_int(text: str) -> int:
+    return bounded_int(text, 1, MAX_INT, "a positive integer")
+
+
+def non_negative_int(text: str) -> int:
+    return bounded_int(text, 0, MAX_INT, "an integer >= 0")
+
+
+def seed(text: str) -> int:
+    return bounded_int(text, 0, MAX_SEED, "an integer seed")
+
+
+def finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    value = finite_float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return value
+
+
+def non_negative_float(text: str) -> float:
+    value = finite_float(text)
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return value
+
+
+def add_precision_argument(parser, default: str | None = "float32") -> None:
+    from jaxclip.nn.layers import PRECISIONS
+
+    parser.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default=default,
+        help="what the training matmuls read: float32 (the recipe, default) or bf16 (bf16 "
+        "operands, float32 accumulation and master weights; reaches AMX on CPU)",
+    )
+
+
+def add_matmul_precision_argument(parser) -> None:
+    from jaxclip.train.config import MATMUL_PRECISIONS
+
+    parser.add_argument(
+        "--matmul-precision",
+        choices=MATMUL_PRECISIONS,
+        default="highest",
+        help="precision of the training step's float32 matmuls: highest (default, full float32 "
+        "as torch), high or default (TF32-like on GPUs)",
+    )
+
+
+SIZE_UNITS = {"": 1, "B": 1, "KB": 1024, "MB": 1024**2, "GB": 1024**3, "TB": 1024**4}
+
+
+def byte_size(text: str) -> int:
+    """``1MB``, ``256MB``, ``4GB``, ``1.5GB``, or a plain byte count; units are powers of 1024
+    (``MiB`` and friends are accepted too)."""
+    match = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*([KMGT]?i?B?)\s*", text, flags=re.IGNORECASE)
+    unit = match[2].upper().replace("I", "") if match else None
+    if not match or unit not in SIZE_UNITS or float(match[1]) <= 0:
+        raise argparse.ArgumentTypeError(f"expected a size such as 256MB or 4GB, got {text!r}")
+    return int(float(match[1]) * SIZE_UNITS[unit])
+
+
+def add_data_placement_arguments(parser) -> None:
+    from jaxclip.train.host_epoch import DATA_ON
+
+    parser.add_argument(
+        "--data-on",
+        choices=DATA_ON,
+        default="auto",
+        help="device: the dataset lives on the devices; host: it stays in host memory (or "
+        "memory-mapped from a directory of .npy files) and is streamed in chunks of steps; "
+        "auto (default): host when it exceeds --device-data-budget",
+    )
+    parser.add_argument(
+        "--device-data-budget",
+        type=byte_size,
+        default=None,
+        help="device memory the dataset may use, e.g. 256MB or 4GB (default: half of an "
+        "accelerator's memory; 2GB on CPU); host streaming sizes its chunks to fit",
+    )
+
+
+def add_devices_argument(parser) -> None:
+    parser.add_argument(
+        "--devices",
+        type=positive_int,
+        default=None,
+        help="data parallel over this many local devices (default: all); the batch is split "
+        "over them and the math is that of one device",
+    )
+
+
+def add_recipe_argument(parser) -> None:
+    from jaxclip.train.config import RECIPES
+
+    parser.add_argument(
+        "--recipe",
+        choices=RECIPES,
+        default="default",
+        help="default: ours (see README); original: what the released training code did",
+    )
+
+
+def add_distributed_arguments(parser) -> None:
+    parser.add_argument(
+        "--coordinator",
+        help="HOST:PORT of process 0: start the multi-process runtime (default: only when a "
+        "cluster environment such as SLURM's names more than one task)",
+    )
+    parser.add_argument("--num-processes", type=positive_int, help="with --coordinator")
+    parser.add_argument("--process-id", type=non_negative_int, help="with --coordinator: 0 .. N-1")
+    parser.add_argument(
+        "--coordinator-timeout",
+        type=positive_int,
+        default=120,
+        help="seconds to wait for every process to join before giving up (120)",
+    )
+
+
+class OneLineErrorParser(argparse.ArgumentParser):
+    """argparse's errors as one ``error:`` line (exit code 2), like every other bad input."""
+
+    def error(self, message):
+        self.exit(2, f"error: {self.prog}: {message} (see {self.prog} --help)\n")
+
+
+def parse_command(register, argv) -> argparse.Namespace:
+    """``argv`` parsed as the command that ``register`` adds, with every default filled in as
+    for a user who types it: how the demo runs the other commands."""
+    parser = OneLineErrorParser(prog="steve-audio")
+    register(parser.add_subparsers(dest="command", required=True))
+    return parser.parse_args([str(arg) for arg in argv])

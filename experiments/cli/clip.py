@@ -1,0 +1,234 @@
+"""Subcommands of the Audio-Video CLIP: synth, train-clip, eval-clip, embed."""
+
+import json
+import sys
+
+import numpy as np
+
+from experiments.cli.arguments import (
+    add_data_placement_arguments,
+    add_devices_argument,
+    add_distributed_arguments,
+    add_matmul_precision_argument,
+    add_precision_argument,
+    add_recipe_argument,
+    non_negative_float,
+    positive_float,
+    positive_int,
+    seed,
+)
+from jaxclip.clip.config import ClipConfig
+from jaxclip.clip.training import MIN_PARTIAL_CLIP_ROWS
+from jaxclip.data.pairs import AST_LOGITS_DIM, fingerprint, load_pairs
+from jaxclip.fileio import save_arrays
+from jaxclip.nn.optim import OptimConfig
+from jaxclip.parallel.distributed import run_agreement, start_distributed
+from jaxclip.train.config import TrainConfig
+from jaxclip.train.recipe import require_min_rows
+
+
+def register(subparsers) -> None:
+    synth = subparsers.add_parser("synth", help="write synthetic paired embeddings")
+    synth.add_argument("--n", type=positive_int, required=True, help="number of samples")
+    synth.add_argument("--seed", type=seed, default=0, help="draws the episodes and the noise")
+    synth.add_argument(
+        "--world-seed",
+        type=seed,
+        default=0,
+        help="fixes the tasks and the audio/video maps; keep it for a held-out split",
+    )
+    synth.add_argument("--out", required=True, help="output .npz")
+    synth.set_defaults(handler=run_synth)
+
+    train = subparsers.add_parser("train-clip", help="train the Audio-Video CLIP")
+    train.add_argument(
+        "--train", required=True, help=".npz or .pt with audio (N,527), video (N,512)"
+    )
+    train.add_argument("--val", help="validation set in the same format")
+    train.add_argument("--out", required=True, help="run directory")
+    train.add_argument("--epochs", type=positive_int, default=100)
+    train.add_argument("--batch-size", type=positive_int, default=1024)
+    train.add_argument("--lr", type=positive_float, default=1e-3)
+    train.add_argument("--weight-decay", type=non_negative_float, default=0.01)
+    train.add_argument("--seed", type=seed, default=0)
+    add_recipe_argument(train)
+    add_precision_argument(train)
+    add_devices_argument(train)
+    add_data_placement_arguments(train)
+    add_distributed_arguments(train)
+    add_matmul_precision_argument(train)
+    train.add_argument("--checkpoint-every", type=positive_int, default=10)
+    train.add_argument("--resume", action="store_true", help="continue the run in --out")
+    train.add_argument("--drop-nonfinite", action="store_true", help="skip rows with NaN/Inf")
+    train.add_argument(
+        "--clamp-logit-scale",
+        action="store_true",
+        help="clamp the logit scale at ln(100) after each step (open_clip)",
+    )
+    train.add_argument(
+        "--hidden-dim", type=positive_int, default=1024, help="mapping-net width (the paper: 1024)"
+    )
+    train.add_argument(
+        "--num-layers",
+        type=positive_int,
+        default=10,
+        help="equalized-LR layers per mapping net (the paper: 10)",
+    )
+    train.set_defaults(handler=run_train_clip)
+
+    evaluate = subparsers.add_parser("eval-clip", help="retrieval metrics of a CLIP run, as JSON")
+    evaluate.add_argument("--run", required=True)
+    evaluate.add_argument("--data", required=True)
+    evaluate.add_argument("--drop-nonfinite", action="store_true")
+    evaluate.set_defaults(handler=run_eval_clip)
+
+    embed = subparsers.add_parser("embed", help="project a dataset with a CLIP run")
+    embed.add_argument("--run", required=True)
+    embed.add_argument("--data", required=True)
+    embed.add_argument("--out", required=True)
+    embed.add_argument("--drop-nonfinite", action="store_true")
+    embed.set_defaults(handler=run_embed)
+
+    split = subparsers.add_parser("split", help="train/val/test splits by episode")
+    split.add_argument("--data", required=True, help="a build-dataset DS/ or an .npz with episode")
+    split.add_argument("--val", type=_share, default=0.1, help="share of episodes (0.1)")
+    split.add_argument("--test", type=_share, default=0.1, help="share of episodes (0.1)")
+    split.add_argument("--seed", type=seed, default=0)
+    split.add_argument("--out-dir", required=True, help="gets train.npz val.npz test.npz")
+    split.set_defaults(handler=run_split)
+
+
+def run_synth(args) -> int:
+    from jaxclip.data.synth import check_fits_in_memory, synthesize
+
+    check_fits_in_memory(args.n)
+    data = synthesize(args.n, args.seed, args.world_seed)
+    save_arrays(args.out, data)
+    print(
+        f"wrote {args.out}: audio {data['audio'].shape}, video {data['video'].shape}, "
+        f"{len(set(data['task'].tolist()))} tasks, {data['episode'].max() + 1} episodes",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def clip_config_from_args(args) -> tuple[ClipConfig, TrainConfig]:
+    from jaxclip.clip.run import small_variant
+
+    config = small_variant(
+        ClipConfig(clamp_logit_scale=args.clamp_logit_scale),
+        hidden_dim=args.hidden_dim,
+        num_layers=args.num_layers,
+    )
+    optim = OptimConfig(learning_rate=args.lr, weight_decay=args.weight_decay)
+    return config, TrainConfig(
+        batch_size=args.batch_size,
+        seed=args.seed,
+        optim=optim,
+        recipe=args.recipe,
+        precision=args.precision,
+        matmul_precision=args.matmul_precision,
+    )
+
+
+def run_train_clip(args) -> int:
+    from jaxclip.clip.run import train_clip_run
+
+    config, train_config = clip_config_from_args(args)
+    train = load_pairs(
+        args.train, audio_dim=AST_LOGITS_DIM, drop_nonfinite=args.drop_nonfinite, mapped=True
+    )
+    require_min_rows(train, train_config.batch_size, args.train, args.recipe, MIN_PARTIAL_CLIP_ROWS)
+    train_fingerprint = fingerprint(train)
+    # Before anything touches a device; the loading above is numpy's alone.
+    start_distributed(args, run_agreement(args, train_fingerprint))
+    val = None
+    if args.val:
+        val = load_pairs(args.val, audio_dim=AST_LOGITS_DIM, drop_nonfinite=args.drop_nonfinite)
+    train_clip_run(
+        args.out,
+        config,
+        train_config,
+        train,
+        val,
+        epochs=args.epochs,
+        checkpoint_every=args.checkpoint_every,
+        resume=args.resume,
+        devices=args.devices,
+        data_on=args.data_on,
+        device_data_budget=args.device_data_budget,
+        data_fingerprint=train_fingerprint,
+    )
+    print(f"finished: {args.out}", file=sys.stderr)
+    return 0
+
+
+def _load_run_and_data(args):
+    from jaxclip.clip.run import load_clip_run
+
+    config, train_config, state, _ = load_clip_run(args.run)
+    data = load_pairs(args.data, audio_dim=config.audio.in_dim, drop_nonfinite=args.drop_nonfinite)
+    return config, train_config, state, data
+
+
+def run_eval_clip(args) -> int:
+    from jaxclip.clip.training import evaluate_clip
+
+    config, train_config, state, data = _load_run_and_data(args)
+    metrics = evaluate_clip(state, data, config, train_config.batch_size)
+    print(json.dumps(metrics, sort_keys=True))
+    return 0
+
+
+def run_embed(args) -> int:
+    from jaxclip.clip.training import embed_dataset
+
+    config, _, state, data = _load_run_and_data(args)
+    audio, video = embed_dataset(state, data, config)
+    save_arrays(args.out, {"audio": audio, "video": video})
+    print(f"wrote {args.out}: audio {audio.shape}, video {video.shape}", file=sys.stderr)
+    return 0
+
+
+def _share(text: str) -> float:
+    import argparse
+
+    value = non_negative_float(text)
+    if value >= 1:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {text}")
+    return value
+
+
+def run_split(args) -> int:
+    from pathlib import Path
+
+    from jaxclip.data.split import content_of_rows, split_episodes
+    from jaxclip.errors import UserInputError
+    from jaxclip.fileio import write_json_atomic
+
+    if args.val + args.test >= 1:
+        raise UserInputError("--val plus --test must leave a share for training")
+    arrays = load_pairs(args.data, audio_dim=AST_LOGITS_DIM)
+    if "episode" not in arrays:
+        raise UserInputError(f"{args.data}: no 'episode' column; splits are made by episode")
+    content = content_of_rows(args.data, arrays["episode"])
+    sides = split_episodes(content, args.val, args.test, args.seed)
+    out = Path(args.out_dir)
+    if out.exists() and not out.is_dir():
+        raise UserInputError(f"{out}: exists and is not a directory")
+    counts, episodes = {}, {}
+    for name, groups in sides.items():
+        keep = np.isin(content, groups)
+        part = {key: value[keep] for key, value in arrays.items()}
+        counts[name] = int(keep.sum())
+        episodes[name] = sorted(int(e) for e in np.unique(part["episode"]))
+        save_arrays(out / f"{name}.npz", part)
+    write_json_atomic(
+        out / "split.json",
+        {"source": str(args.data), "seed": args.seed, "episodes": episodes, "rows": counts},
+    )
+    print(
+        "wrote " + ", ".join(f"{name}.npz ({counts[name]} rows)" for name in sides) + f" to {out}",
+        file=sys.stderr,
+    )
+    return 0

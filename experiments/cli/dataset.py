@@ -1,0 +1,138 @@
+"""Subcommands that build training data from gameplay video: build-dataset, encoders."""
+
+import sys
+
+from experiments.cli.arguments import non_negative_float, non_negative_int, positive_int, seed
+from jaxclip.data.dataset_dir import DONE, DUPLICATE, SKIPPED, STATUSES
+from jaxclip.errors import UserInputError
+from policy_bridge.media.video import RESIZES
+from policy_bridge.media.windows import FRAME_SAMPLINGS
+
+
+def register(subparsers) -> None:
+    build = subparsers.add_parser(
+        "build-dataset", help="gameplay videos -> paired AST / MineCLIP window embeddings"
+    )
+    build.add_argument(
+        "--videos", required=True, help="a directory of videos, or a text file of video paths"
+    )
+    build.add_argument(
+        "--encoders", help="the original full avclip.pth: MineCLIP and AST from one file"
+    )
+    build.add_argument("--mineclip", help="MineCLIP's attn.pth (with --ast)")
+    build.add_argument("--ast", help="AST: an HF directory or audioset_10_10_0.4593.pth")
+    build.add_argument("--out", required=True, help="dataset directory DS/ (rerun to continue)")
+    build.add_argument(
+        "--skip-seconds",
+        type=non_negative_float,
+        default=120.0,
+        help="seconds skipped at each video's start (the paper: 120, intros)",
+    )
+    build.add_argument(
+        "--overlap", type=_overlap, default=0.75, help="window overlap in [0, 0.96] (0.75)"
+    )
+    build.add_argument(
+        "--frame-sampling",
+        choices=FRAME_SAMPLINGS,
+        default="floor",
+        help="which 16 of a window's 32 frames: floor, the authors' "
+        "np.linspace(s, e - 1, 16, dtype=int) (0, 2, ..., 28, 31); stride, every second "
+        "(default: floor)",
+    )
+    build.add_argument(
+        "--resize",
+        choices=RESIZES,
+        default="linear",
+        help="OpenCV filter to 160x256: linear (MineCLIP's and STEVE-1's INTER_LINEAR) or area "
+        "(INTER_AREA, for sources above about 320x512) (default: linear)",
+    )
+    build.add_argument(
+        "--audio-stream",
+        type=non_negative_int,
+        default=0,
+        help="which audio stream to pair, counting from 0 (default: 0, the first)",
+    )
+    build.add_argument("--batch-size", type=positive_int, default=64)
+    build.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    build.add_argument(
+        "--autocast", action="store_true", help="CUDA only: run the encoders in float16"
+    )
+    build.add_argument(
+        "--task-from-folder", action="store_true", help="label rows with the parent folder name"
+    )
+    build.set_defaults(handler=run_build_dataset)
+
+    encoders = subparsers.add_parser(
+        "encoders", help="random-init MineCLIP and AST files in the official layouts"
+    )
+    encoders.add_argument("action", choices=["random"])
+    encoders.add_argument("--out", required=True, help="directory to write")
+    encoders.add_argument(
+        "--size",
+        choices=("small", "full"),
+        default="small",
+        help="small: shrunk widths and depths; full: the real architectures",
+    )
+    encoders.add_argument("--seed", type=seed, default=0)
+    encoders.set_defaults(handler=run_encoders)
+
+
+def _overlap(text: str) -> float:
+    import argparse
+
+    value = non_negative_float(text)
+    if value > 0.96:  # A hop shorter than two 32 fps ticks would repeat windows.
+        raise argparse.ArgumentTypeError(f"must be in [0, 0.96], got {text}")
+    return value
+
+
+def run_build_dataset(args) -> int:
+    from policy_bridge.dataset.build import BuildSettings, build_dataset, collect_videos
+    from policy_bridge.dataset.encoders import load_dataset_encoders, pick_device
+    from policy_bridge.dataset.window_encoder import WindowEncoder
+
+    videos = collect_videos(args.videos)  # Every listed file must exist before any work.
+    device = pick_device(args.device)
+    if args.autocast and device != "cuda":
+        raise UserInputError("--autocast needs --device cuda")
+    video_encoder, ast, identity = load_dataset_encoders(args.encoders, args.mineclip, args.ast)
+    settings = BuildSettings(
+        skip_seconds=args.skip_seconds,
+        overlap=args.overlap,
+        frame_sampling=args.frame_sampling,
+        resize=args.resize,
+        audio_stream=args.audio_stream,
+        task_from_folder=args.task_from_folder,
+    )
+    encoder = WindowEncoder(
+        video_encoder, ast, device=device, batch_size=args.batch_size, autocast=args.autocast
+    )
+    report = build_dataset(videos, encoder, args.out, settings, identity)
+    print(closing_line(args.out, report), file=sys.stderr)
+    return 0
+
+
+def closing_line(out, report) -> str:
+    """Says what this run did: "wrote" only for shards it wrote, "checked" for those it
+    verified."""
+    sources = report.manifest["sources"]
+    count = {status: sum(s["status"] == status for s in sources) for status in STATUSES}
+    windows = sum(s.get("rows", 0) for s in sources)
+    totals = f"{windows} windows in {count[DONE]} shards, {count[SKIPPED]} videos skipped" + (
+        f", {count[DUPLICATE]} duplicates left out" if count[DUPLICATE] else ""
+    )
+    if not report.built and not report.rebuilt:
+        return f"checked {out}: all {report.checked} shards intact, nothing to build ({totals})"
+    rebuilt = len(report.rebuilt)
+    again = f"; {rebuilt} missing or damaged shards built again" if rebuilt else ""
+    verified = f"; {report.checked} finished shards checked intact" if report.checked else ""
+    return f"wrote {out}: {totals} ({report.built} videos encoded now{again}{verified})"
+
+
+def run_encoders(args) -> int:
+    from policy_bridge.dataset.encoders import RANDOM_NOTICE, write_random_encoders
+
+    paths = write_random_encoders(args.out, args.size, args.seed)
+    print(RANDOM_NOTICE.strip(), file=sys.stderr)
+    print(f"wrote {paths['mineclip']} and {paths['ast']}/", file=sys.stderr)
+    return 0

@@ -1,0 +1,201 @@
+"""Subcommands of the prior: prior-data, train-prior, eval-prior, predict-goal."""
+
+import json
+import sys
+
+import numpy as np
+
+from experiments.cli.arguments import (
+    add_data_placement_arguments,
+    add_devices_argument,
+    add_distributed_arguments,
+    add_matmul_precision_argument,
+    add_precision_argument,
+    add_recipe_argument,
+    non_negative_float,
+    positive_float,
+    positive_int,
+    seed,
+)
+from jaxclip.data.pairs import (
+    AST_LOGITS_DIM,
+    fingerprint,
+    load_conditions,
+    load_pairs,
+)
+from jaxclip.fileio import save_arrays
+from jaxclip.nn.optim import OptimConfig
+from jaxclip.parallel.distributed import run_agreement, start_distributed
+from jaxclip.train.config import TrainConfig
+from jaxclip.train.recipe import (
+    require_min_rows,
+)
+from prior.config import PriorConfig, PriorObjective
+from prior.data import PRIOR_AUDIO_HINT, load_prior_pairs
+from prior.evaluate import MODES
+from prior.loss import KL_REDUCTIONS
+
+
+def register(subparsers) -> None:
+    data = subparsers.add_parser("prior-data", help="build the prior's dataset with a CLIP run")
+    data.add_argument("--clip", required=True, help="finished train-clip run directory")
+    data.add_argument("--data", required=True, help="AV-CLIP dataset: audio (N,527), video")
+    data.add_argument("--out", required=True, help="prior dataset: audio (N,512), video (N,512)")
+    data.add_argument("--drop-nonfinite", action="store_true")
+    data.set_defaults(handler=run_prior_data)
+
+    train = subparsers.add_parser("train-prior", help="train the CVAE prior")
+    train.add_argument("--train", required=True, help="prior dataset from prior-data")
+    train.add_argument("--val", help="held-out prior dataset; picks the best epoch")
+    train.add_argument("--out", required=True, help="run directory")
+    train.add_argument("--epochs", type=positive_int, default=500)
+    train.add_argument("--batch-size", type=positive_int, default=2048)
+    train.add_argument("--lr", type=positive_float, default=1e-4)
+    train.add_argument("--weight-decay", type=non_negative_float, default=0.01)
+    train.add_argument(
+        "--beta", type=non_negative_float, default=1.0, help="weight of the KL term (>= 0)"
+    )
+    train.add_argument(
+        "--kl-reduction",
+        choices=KL_REDUCTIONS,
+        default="sum",
+        help="sum over batch and latent (the original) or mean per sample",
+    )
+    train.add_argument("--latent-dim", type=positive_int, default=256)
+    train.add_argument("--hidden-dim", type=positive_int, default=256)
+    train.add_argument("--seed", type=seed, default=0)
+    add_recipe_argument(train)
+    add_precision_argument(train)
+    add_devices_argument(train)
+    add_data_placement_arguments(train)
+    add_distributed_arguments(train)
+    add_matmul_precision_argument(train)
+    train.add_argument("--checkpoint-every", type=positive_int, default=50)
+    train.add_argument("--resume", action="store_true")
+    train.add_argument("--drop-nonfinite", action="store_true")
+    train.set_defaults(handler=run_train_prior)
+
+    for name, helptext in (
+        ("eval-prior", "metrics of a prior run, as JSON"),
+        ("predict-goal", "visual goals for audio-CLIP embeddings"),
+    ):
+        command = subparsers.add_parser(name, help=helptext)
+        command.add_argument("--run", required=True, help="finished train-prior run directory")
+        command.add_argument("--data", required=True, help="prior dataset (audio (N,512))")
+        command.add_argument(
+            "--mode",
+            choices=MODES,
+            default="stochastic" if name == "predict-goal" else "deterministic",
+            help="z = 0, or z ~ N(0, I) (seeded by --seed), as the originals sample it",
+        )
+        command.add_argument(
+            "--samples",
+            type=positive_int,
+            default=1,
+            help="stochastic mode: average the decodings of K draws",
+        )
+        command.add_argument("--seed", type=seed, default=0)
+        command.add_argument("--drop-nonfinite", action="store_true")
+        if name == "predict-goal":
+            command.add_argument("--out", required=True, help="G.npz with goal (N,512)")
+    subparsers.choices["eval-prior"].set_defaults(handler=run_eval_prior)
+    subparsers.choices["predict-goal"].set_defaults(handler=run_predict_goal)
+
+
+def run_prior_data(args) -> int:
+    from jaxclip.clip.run import load_clip_run
+    from jaxclip.clip.training import embed_dataset
+
+    config, _, state, _ = load_clip_run(args.clip)
+    data = load_pairs(args.data, audio_dim=AST_LOGITS_DIM, drop_nonfinite=args.drop_nonfinite)
+    audio, _ = embed_dataset(state, data, config)
+    extras = {key: value for key, value in data.items() if key not in ("audio", "video")}
+    save_arrays(args.out, {"audio": audio, "video": data["video"], **extras})
+    print(
+        f"wrote {args.out}: audio {audio.shape} (audio-CLIP), video {data['video'].shape}"
+        + (f", carried {', '.join(sorted(extras))}" if extras else ""),
+        file=sys.stderr,
+    )
+    return 0
+
+
+def run_train_prior(args) -> int:
+    from prior.training import train_prior_run
+
+    config = PriorConfig(hidden_dim=args.hidden_dim, latent_dim=args.latent_dim)
+    objective = PriorObjective(beta=args.beta, kl_reduction=args.kl_reduction)
+    train_config = TrainConfig(
+        batch_size=args.batch_size,
+        seed=args.seed,
+        optim=OptimConfig(learning_rate=args.lr, weight_decay=args.weight_decay),
+        recipe=args.recipe,
+        precision=args.precision,
+        matmul_precision=args.matmul_precision,
+    )
+    train = load_prior_pairs(args.train, args.drop_nonfinite)
+    require_min_rows(train, args.batch_size, args.train, args.recipe)
+    train_fingerprint = fingerprint(train)
+    # Before anything touches a device; the loading above is numpy's alone.
+    start_distributed(args, run_agreement(args, train_fingerprint))
+    val = load_prior_pairs(args.val, args.drop_nonfinite) if args.val else None
+    train_prior_run(
+        args.out,
+        config,
+        objective,
+        train_config,
+        train,
+        val,
+        epochs=args.epochs,
+        checkpoint_every=args.checkpoint_every,
+        resume=args.resume,
+        devices=args.devices,
+        data_on=args.data_on,
+        device_data_budget=args.device_data_budget,
+        data_fingerprint=train_fingerprint,
+    )
+    print(f"finished: {args.out} (best epoch in checkpoints/best.npz)", file=sys.stderr)
+    return 0
+
+
+def _load_prior(args):
+    from prior.training import load_prior_run
+
+    config, _, params, record = load_prior_run(args.run)
+    return config, params, record
+
+
+def run_eval_prior(args) -> int:
+    from prior.evaluate import evaluate_prior
+
+    config, params, record = _load_prior(args)
+    data = load_prior_pairs(args.data, args.drop_nonfinite)
+    metrics = evaluate_prior(
+        params,
+        data,
+        config,
+        record["train_video_mean"],
+        mode=args.mode,
+        samples=args.samples,
+        seed=args.seed,
+    )
+    print(json.dumps(metrics, sort_keys=True))
+    return 0
+
+
+def run_predict_goal(args) -> int:
+    from prior.evaluate import predict_goals
+
+    config, params, _ = _load_prior(args)
+    # Goals need only the conditions: a file of audio-CLIP embeddings without video will do.
+    data = load_conditions(
+        args.data,
+        dim=config.condition_dim,
+        drop_nonfinite=args.drop_nonfinite,
+        hint=PRIOR_AUDIO_HINT,
+    )
+    goal = predict_goals(
+        params, data["audio"], config, mode=args.mode, samples=args.samples, seed=args.seed
+    )
+    save_arrays(args.out, {"goal": goal.astype(np.float32)})
+    print(f"wrote {args.out}: goal {goal.shape}", file=sys.stderr)
+    return 0

@@ -1,0 +1,42 @@
+"""``steve-audio sweep``: a grid of configs, each group of equal shapes one compiled program."""
+
+from experiments.cli.arguments import add_precision_argument, positive_int
+from experiments.sweep.spec import DEFAULT_MAX_TRIALS
+
+
+def register(subparsers) -> None:
+    sweep = subparsers.add_parser(
+        "sweep", help="train a grid of configs, each group of equal shapes as one compiled program"
+    )
+    sweep.add_argument("spec", help="SPEC.toml: kind, train, val, base settings, [grid], [zip]")
+    sweep.add_argument("--out", required=True, help="sweep directory")
+    sweep.add_argument("--resume", action="store_true", help="continue a killed sweep")
+    sweep.add_argument(
+        "--max-parallel",
+        type=positive_int,
+        default=None,
+        help="train at most K trials of a group at once (memory); default: the whole group",
+    )
+    sweep.add_argument(
+        "--cpu-devices",
+        type=positive_int,
+        default=None,
+        help="on CPU, split the host into N devices that train a group's trials concurrently "
+        "(default: one per usable core; 1 keeps a single device)",
+    )
+    sweep.add_argument(
+        "--max-trials",
+        type=positive_int,
+        default=DEFAULT_MAX_TRIALS,
+        help=f"refuse a spec of more trials than this (default: {DEFAULT_MAX_TRIALS:,})",
+    )
+    add_precision_argument(sweep, default=None)
+    sweep.set_defaults(handler=_run_sweep)
+
+
+def _run_sweep(args) -> int:
+    from experiments.sweep.run import run_sweep
+    from jaxclip.parallel.devices import split_cpu_into_devices
+
+    split_cpu_into_devices(args.cpu_devices)  # Before the sweep's first JAX operation.
+    return run_sweep(args)

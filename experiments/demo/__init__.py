@@ -1,0 +1,1 @@
+"""The demo: synthesise, train, evaluate, export and plot, end to end."""

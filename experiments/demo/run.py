@@ -1,0 +1,153 @@
+"""``steve-audio demo``: the whole pipeline on synthetic data, in a few CPU minutes.
+
+Builds a small dataset from generated videos with random-init encoders (the plumbing of the
+first stage), synthesises train/val/test splits with disjoint episodes, trains the AV-CLIP,
+evaluates it on the held-out split, sweeps six small configs as grouped programs, trains the
+prior on its embeddings, exports both to
+torch, turns demo audio prompts into STEVE-1 goals, prints tables and writes ``curves.png``.
+"""
+
+import sys
+from pathlib import Path
+
+from experiments.demo.bridge import run_bridge_demo
+from experiments.demo.dataset import run_dataset_demo
+from experiments.demo.plots import plot_curves
+from experiments.demo.sweep import run_sweep_demo
+from jaxclip.clip.config import ClipConfig
+from jaxclip.clip.run import train_clip_run
+from jaxclip.clip.training import embed_dataset, evaluate_clip
+from jaxclip.data.synth import synthesize
+from jaxclip.fileio import save_npz_atomic
+from jaxclip.train.config import TrainConfig
+from jaxclip.train.rundir import read_metrics
+from prior.config import PriorConfig, PriorObjective, default_prior_train_config
+from prior.evaluate import evaluate_prior
+from prior.training import load_prior_run, train_prior_run
+
+TRAIN_ROWS, HELD_OUT_ROWS = 12_288, 3_072
+# What the demo assumes the paper AV-CLIP trains on a 2-core CPU at batch 1024, to fit its
+# epochs into --minutes (BENCHMARKS.md has the measured rates).
+SAMPLES_PER_SECOND_ESTIMATE = 1_800
+PRIOR_EPOCHS = 150  # About a minute of CPU at the demo's size.
+
+
+def _splits(out: Path) -> dict[str, dict]:
+    splits = {
+        "train": synthesize(TRAIN_ROWS, seed=1),
+        "val": synthesize(HELD_OUT_ROWS, seed=2),
+        "test": synthesize(HELD_OUT_ROWS, seed=3),
+    }
+    for name, data in splits.items():
+        save_npz_atomic(out / f"{name}.npz", data)
+    return splits
+
+
+def print_table(title: str, rows: list[tuple[str, str, str]]) -> None:
+    width = max(len(name) for name, _, _ in rows)
+    print(f"\n{title}")
+    print(f"  {'metric':<{width}}  {'model':>10}  {'reference':>10}")
+    for name, value, reference in rows:
+        print(f"  {name:<{width}}  {value:>10}  {reference:>10}")
+
+
+def run_demo(args) -> int:
+    out = Path(args.out)
+    if out.exists() and any(out.iterdir()):
+        print(f"demo: reusing {out}; delete it for a fresh run", file=sys.stderr)
+    out.mkdir(parents=True, exist_ok=True)
+    run_dataset_demo(out)
+    splits = _splits(out)
+    epochs = max(3, round(args.minutes * 60 * SAMPLES_PER_SECOND_ESTIMATE / TRAIN_ROWS))
+    config, train_config = ClipConfig(), TrainConfig()
+    print(
+        f"demo: AV-CLIP, paper architecture, {TRAIN_ROWS} pairs, {epochs} epochs", file=sys.stderr
+    )
+    clip_dir = out / "clip_run"
+    resume = (clip_dir / "run.json").is_file()
+    state = train_clip_run(
+        clip_dir,
+        config,
+        train_config,
+        splits["train"],
+        splits["val"],
+        epochs=epochs,
+        checkpoint_every=5,
+        resume=resume,
+    )
+    metrics = evaluate_clip(state, splits["test"], config, train_config.batch_size)
+    n = metrics["n"]
+    print_table(
+        f"AV-CLIP on {n} held-out pairs (reference: chance)",
+        [
+            (f"{d}_{k}", f"{metrics[f'{d}_{k}']:.3f}", f"{int(k[1:]) / n:.3f}")
+            for d in ("a2v", "v2a")
+            for k in ("r1", "r5", "r10")
+        ]
+        + [
+            (f"{d}_median_rank", f"{metrics[f'{d}_median_rank']:.0f}", f"{(n + 1) / 2:.0f}")
+            for d in ("a2v", "v2a")
+        ]
+        + [
+            (f"top1_1200_{d}", f"{metrics[f'top1_1200_{d}']:.3f}", f"{1 / 1200:.4f}")
+            for d in ("a2v", "v2a")
+        ],
+    )
+    run_sweep_demo(out)
+    prior_dir, _ = _train_and_evaluate_prior(out, state, splits, config)
+    run_bridge_demo(out, clip_dir, prior_dir)
+    records = read_metrics(clip_dir)
+    prior_records = read_metrics(prior_dir)
+    plot_curves(
+        [
+            ("AV-CLIP loss", records, ["train_loss", "val_loss"]),
+            (
+                "AV-CLIP validation retrieval",
+                records,
+                ["val_a2v_r1", "val_a2v_r5", "val_a2v_r10", "val_v2a_r1"],
+            ),
+            ("prior loss (beta*KL + MSE)", prior_records, ["train_loss", "val_loss"], True),
+            ("prior training terms", prior_records, ["train_mse", "train_kl"], True),
+        ],
+        out / "curves.png",
+    )
+    print(f"\nwrote {out / 'curves.png'}, the runs {clip_dir} and {prior_dir}")
+    return 0
+
+
+def _train_and_evaluate_prior(out: Path, clip_state, splits, config):
+    """prior-data for each split, the prior's training, and its table against the baseline."""
+    prior_splits = {}
+    for name, data in splits.items():
+        audio, _ = embed_dataset(clip_state, data, config)
+        prior_splits[name] = {"audio": audio, "video": data["video"], "task": data["task"]}
+        save_npz_atomic(out / f"prior_{name}.npz", prior_splits[name])
+    prior_config, objective = PriorConfig(), PriorObjective()
+    train_config = default_prior_train_config()
+    print(f"demo: prior 512/256/256, {PRIOR_EPOCHS} epochs", file=sys.stderr)
+    prior_dir = out / "prior_run"
+    train_prior_run(
+        prior_dir,
+        prior_config,
+        objective,
+        train_config,
+        prior_splits["train"],
+        prior_splits["val"],
+        epochs=PRIOR_EPOCHS,
+        checkpoint_every=50,
+        resume=(prior_dir / "run.json").is_file(),
+    )
+    _, _, best_params, record = load_prior_run(prior_dir)
+    metrics = evaluate_prior(
+        best_params, prior_splits["test"], prior_config, record["train_video_mean"]
+    )
+    print_table(
+        f"prior on {metrics['n']} held-out pairs, best epoch (reference: predict the training "
+        "mean)",
+        [
+            (key, f"{metrics[key]:.4f}", f"{metrics['baseline_' + key]:.4f}")
+            for key in ("mse", "cosine_mean", "r1", "r5", "r10")
+        ]
+        + [("task_accuracy", f"{metrics['task_accuracy']:.3f}", f"{1 / 12:.3f} (chance)")],
+    )
+    return prior_dir, metrics

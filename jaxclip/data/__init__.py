@@ -1,0 +1,1 @@
+"""Data readers: paired embedding arrays, built DS/ folders, splits and synthetic data."""

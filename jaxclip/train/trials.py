@@ -1,0 +1,286 @@
+"""Many runs of one shape trained as one compiled program over a leading trial axis.
+
+Every trial is an ordinary run directory: it is opened, initialised, checkpointed, logged and
+finished by the same code as a single run (``jaxclip.train.trainer``), so its ``run.json``,
+``metrics.jsonl`` and checkpoints are those of the equivalent single run. Only the epoch is
+shared: the trials' states are stacked, their hyperparameters are arrays with a leading trial
+axis (never Python constants baked into the trace), and one jitted epoch advances them all,
+``vmap``-ped over the trial axis.
+
+On CPU devices the group's program holds its trials side by side instead: the same per-trial
+epoch, written once per trial (a Python loop at trace time), its hyperparameters still read
+from the arrays. XLA's CPU runtime runs the batched products of a vmapped step through a
+slower path than single products; side by side, every trial runs its single run's products
+(BENCHMARKS.md, ``bench sweep``, has the figures). The ``sweep`` command splits the CPU into
+one device per core (``jaxclip.parallel.devices.split_cpu_into_devices``) and spreads a
+group's trials over them, each device holding its share side by side (``shard_map``): the
+devices run concurrently, where one device's program can leave the second core mostly idle.
+Accelerators and groups of more than ``MAX_SIDE_BY_SIDE`` trials a device keep ``vmap``, which
+is what fills a GPU with small networks.
+
+A trial advances only when it is at the group's previous epoch and below its own epoch count,
+so a trial with fewer epochs keeps its state from its last epoch, and a resumed group whose
+trials were checkpointed at different epochs lets the laggards catch up first. With more than
+one device the trial axis is sharded over a 1-D mesh (``TRIAL_AXIS``), the data replicated; a
+group uses at most one device per trial and is padded with never-active copies to a multiple of
+its device count.
+"""
+
+import contextlib
+import dataclasses
+import math
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from tqdm import tqdm
+
+from jaxclip.fileio import read_json
+from jaxclip.train.rundir import RUN_FILE, checkpoint_path
+from jaxclip.train.trainer import (
+    BestEpoch,
+    FitSpec,
+    epoch_record,
+    finish_run,
+    open_run,
+    record_epoch,
+)
+
+
+@dataclasses.dataclass
+class Trial:
+    """One run of a group: where it lives, what its single run would record, its hyperparameters
+    (the same keys for every trial of a group) and its epoch count."""
+
+    name: str
+    spec: FitSpec
+    record: dict
+    init_state: Callable[[], dict]
+    hyper: dict
+    epochs: int
+    diverged: bool = False
+
+
+def is_finished(trial: Trial) -> bool:
+    run_file = trial.spec.run_dir / RUN_FILE
+    if not run_file.is_file() or not checkpoint_path(trial.spec.run_dir).is_file():
+        return False
+    record = read_json(run_file)
+    finished = isinstance(record, dict) and record.get("finished")
+    return bool(finished) and record.get("epochs") == trial.epochs
+
+
+TRIAL_AXIS = "trials"
+
+
+def group_epoch_fn(
+    make_body: Callable[[dict], Callable], *, side_by_side: bool = False, mesh: Mesh | None = None
+):
+    """``(states, hyper, limits, epoch, data) -> (states, metrics)`` over stacked trials.
+
+    ``make_body(hyper)`` returns the unjitted epoch of one trial whose hyperparameters are the
+    traced scalars in ``hyper``. The trials are vmapped, or with ``side_by_side`` written out
+    one by one (see the module's notes); both compute each trial's own epoch. ``mesh``: the
+    devices the trial axis is sharded over. Vmapped, the inputs' shardings carry it (XLA
+    partitions the batched program); side by side, each device writes out its own trials.
+    """
+
+    def one_trial(state, hyper, limit, epoch, data):
+        new_state, metrics = make_body(hyper)(state, data)
+        active = (state["epoch"] == epoch - 1) & (epoch <= limit)
+        new_state = jax.tree.map(lambda new, old: jnp.where(active, new, old), new_state, state)
+        return new_state, metrics
+
+    def vmapped(states, hyper, limits, epoch, data):
+        return jax.vmap(one_trial, in_axes=(0, 0, 0, None, None))(
+            states, hyper, limits, epoch, data
+        )
+
+    def trial_by_trial(states, hyper, limits, epoch, data):
+        lanes = range(limits.shape[0])
+        return stack_trials(
+            [one_trial(_lane(states, i), _lane(hyper, i), limits[i], epoch, data) for i in lanes]
+        )
+
+    if not side_by_side:
+        return vmapped
+    if mesh is None or mesh.size == 1:
+        return trial_by_trial
+    by_trial, everywhere = PartitionSpec(TRIAL_AXIS), PartitionSpec()
+    # Each device's trials never meet another device's, so the body holds no collective and
+    # the varying-across-devices check has nothing to verify.
+    return jax.shard_map(
+        trial_by_trial,
+        mesh=mesh,
+        in_specs=(by_trial, by_trial, by_trial, everywhere, everywhere),
+        out_specs=(by_trial, by_trial),
+        check_vma=False,
+    )
+
+
+# Side by side, the program holds one copy of the epoch per trial of a device, so its compile
+# grows with the group (small size: 12 trials compiled 4x as long as 4), where a vmapped group's
+# compile does not. Larger groups stay vmapped; ``--max-parallel`` can chunk them instead.
+MAX_SIDE_BY_SIDE = 8
+
+
+def group_devices(devices, trials: int) -> list:
+    """The devices a group of ``trials`` uses: one per trial at most, since a padded lane costs
+    a whole trial's work."""
+    return list(devices)[: max(1, min(len(devices), trials))]
+
+
+def side_by_side_for(devices, trials: int) -> bool:
+    """Whether a group of ``trials`` on ``devices`` holds them side by side: on CPU devices, up
+    to ``MAX_SIDE_BY_SIDE`` trials a device."""
+    on_cpu = all(device.platform == "cpu" for device in devices)
+    return on_cpu and math.ceil(trials / len(devices)) <= MAX_SIDE_BY_SIDE
+
+
+def _lane(tree, index: int):
+    return jax.tree.map(lambda leaf: leaf[index], tree)
+
+
+def stack_trials(trees):
+    """Trees of equal structure stacked on a new leading trial axis."""
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
+
+
+def trial_mesh(devices) -> Mesh | None:
+    """The 1-D mesh over ``devices`` that the trial axis is sharded over; None for one device."""
+    return Mesh(np.array(devices), (TRIAL_AXIS,)) if len(devices) > 1 else None
+
+
+def _hyper_arrays(trials: list[Trial]) -> dict:
+    return {key: jnp.asarray([trial.hyper[key] for trial in trials]) for key in trials[0].hyper}
+
+
+def place_group(states, hyper, limits, data, mesh: Mesh | None):
+    """The group's inputs on its devices: trial-stacked trees split over ``mesh``'s trial axis,
+    the data replicated."""
+    if mesh is None:
+        return jax.device_put((states, hyper, limits, data))
+    by_trial, replicated = (
+        NamedSharding(mesh, PartitionSpec(TRIAL_AXIS)),
+        NamedSharding(mesh, PartitionSpec()),
+    )
+    return (
+        jax.device_put(states, by_trial),
+        jax.device_put(hyper, by_trial),
+        jax.device_put(limits, by_trial),
+        jax.device_put(data, replicated),
+    )
+
+
+def train_trials(
+    trials: list[Trial],
+    make_body,
+    train_data: dict,
+    *,
+    resume: bool,
+    label: str,
+    devices=None,
+    on_epoch_end=None,
+) -> list[Trial]:
+    """Trains one group (trials of equal shapes and batch size) to each trial's epochs.
+
+    Finished trials are left alone on resume. Returns the trials that trained here.
+    """
+    todo = [t for t in trials if not (resume and is_finished(t))]
+    if not todo:
+        return []
+    devices = group_devices(devices or jax.local_devices(), len(todo))
+    mesh = trial_mesh(devices)
+    with contextlib.ExitStack() as stack:
+        opened = [
+            stack.enter_context(
+                open_run(
+                    t.spec.run_dir,
+                    t.record,
+                    t.init_state,
+                    resume=resume and (t.spec.run_dir / RUN_FILE).is_file(),
+                    epochs=t.epochs,
+                )
+            )
+            for t in todo
+        ]
+        states = [state for state, _, _ in opened]
+        bests = [BestEpoch(best) for _, _, best in opened]
+        scores = [math.inf] * len(todo)  # Each trial's lowest validation (or training) loss.
+        done = [int(state["epoch"]) for state in states]
+        padding = -len(todo) % len(devices)
+        lanes = todo + [todo[0]] * padding  # Padded lanes never advance: their limit is 0.
+        limits = jnp.asarray([t.epochs for t in todo] + [0] * padding, jnp.int32)
+        placed = place_group(
+            stack_trials(states + [states[0]] * padding),
+            _hyper_arrays(lanes),
+            limits,
+            {"audio": train_data["audio"], "video": train_data["video"]},
+            mesh,
+        )
+        stacked, hyper, limits, data = placed
+        side_by_side = side_by_side_for(devices, len(todo))
+        body = group_epoch_fn(make_body, side_by_side=side_by_side, mesh=mesh)
+        step = jax.jit(body, donate_argnums=0)
+        started = time.perf_counter()
+        compiled = step.lower(stacked, hyper, limits, jnp.int32(1), data).compile()
+        print(
+            f"{label}: compiled one epoch of {_count(todo, 'trial')} "
+            f"({'side by side' if side_by_side else 'vmapped'} on "
+            f"{_count(devices, devices[0].platform + ' device')}) in "
+            f"{time.perf_counter() - started:.1f} s",
+            file=sys.stderr,
+        )
+        first, last = min(done), max(t.epochs for t in todo)
+        bar = tqdm(total=last, initial=first, desc=label, unit="epoch", file=sys.stderr)
+        try:
+            for epoch in range(first + 1, last + 1):
+                started = time.perf_counter()
+                stacked, metrics = compiled(stacked, hyper, limits, jnp.int32(epoch), data)
+                host = jax.device_get(metrics)
+                seconds = time.perf_counter() - started
+                for lane, trial in enumerate(todo):
+                    if trial.diverged or done[lane] != epoch - 1 or epoch > trial.epochs:
+                        continue
+                    train = {key: float(np.mean(value[lane])) for key, value in host.items()}
+                    if not math.isfinite(train["loss"]):
+                        trial.diverged = True
+                        bests[lane].write(trial.spec)
+                        tqdm.write(
+                            f"warning: {trial.name}: training loss is {train['loss']} at epoch "
+                            f"{epoch}; the trial stops, its last good checkpoint is kept",
+                            file=sys.stderr,
+                        )
+                        continue
+                    state = _lane(stacked, lane)
+                    record = epoch_record(trial.spec, epoch, train, state, seconds)
+                    record_epoch(trial.spec, epoch, record, state, bests[lane])
+                    scores[lane] = min(scores[lane], record.get("val_loss", record["train_loss"]))
+                    done[lane] = epoch
+                    if epoch == trial.epochs:
+                        finish_run(trial.spec.run_dir, trial.record, trial.epochs)
+                bar.update(1)
+                bar.set_postfix(_best_so_far(todo, scores))
+                if on_epoch_end:
+                    on_epoch_end(epoch)
+        finally:
+            bar.close()
+    return todo
+
+
+def _count(items, noun: str) -> str:
+    return f"{len(items)} {noun}{'s' if len(items) > 1 else ''}"
+
+
+def _best_so_far(trials: list[Trial], scores: list[float]) -> dict:
+    value, name = min(zip(scores, (t.name for t in trials), strict=True))
+    return {"best": f"{name} {value:.4f}"} if math.isfinite(value) else {}
+
+
+def trial_dir(sweep_dir, name: str) -> Path:
+    return Path(sweep_dir) / "trials" / name

@@ -1,0 +1,132 @@
+"""Video frames on the container's clock, sampled on a 32 fps timeline.
+
+PyAV demuxes and decodes: each frame keeps its presentation time (pts × time_base), so
+variable frame rates and streams that start late keep their place. Tick g of the timeline
+(g/32 s after the container's start) takes the latest frame shown at or before it, converted
+to RGB and resized to 160x256 (HxW) with ``cv2.INTER_LINEAR`` (STEVE-1's and MineCLIP's
+resize) or ``cv2.INTER_AREA``.
+"""
+
+import dataclasses
+from collections.abc import Iterable, Iterator
+
+import numpy as np
+
+from policy_bridge.media.timeline import HOLE_SECONDS, MediaError, StreamSpan, container_origin
+from policy_bridge.media.windows import TIMELINE_FPS
+from policy_bridge.models.mineclip_model import FRAME_HEIGHT, FRAME_WIDTH
+
+TICK_EPSILON = 1e-6  # Seconds; a frame stamped exactly on a tick belongs to it.
+RESIZES = ("linear", "area")
+
+
+@dataclasses.dataclass(frozen=True)
+class VideoTrack:
+    """A video stream's frame times (seconds from ``origin_s``) and what it shows."""
+
+    origin_s: float
+    frame_times: np.ndarray
+    span: StreamSpan  # Seconds from origin_s.
+    frame_rate: float  # The stream's average frame rate (its timestamps' median if unknown).
+    width: int
+    height: int
+
+    def record(self) -> dict:
+        return {
+            **self.span.record(),
+            "frames": int(self.frame_times.size),
+            "fps": round(self.frame_rate, 3),
+            "width": self.width,
+            "height": self.height,
+        }
+
+
+def _open_video(path):
+    import av
+
+    try:
+        container = av.open(str(path))
+    except (av.FFmpegError, OSError, ValueError) as error:
+        raise MediaError(f"unreadable or corrupt video ({error})") from None
+    if not container.streams.video:
+        container.close()
+        raise MediaError("no video stream")
+    return container
+
+
+def probe_video(path) -> VideoTrack:
+    """The first video stream's frame times from its packets (no decoding), its span and
+    its holes: a gap between frames longer than the median frame period plus
+    ``HOLE_SECONDS`` (missing frames, a frozen capture)."""
+    import av
+
+    container = _open_video(path)
+    try:
+        stream = container.streams.video[0]
+        origin = container_origin(container)
+        stamps = [
+            packet.pts
+            for packet in container.demux(stream)
+            if packet.pts is not None and packet.size and not packet.is_discard
+        ]
+        width, height = stream.codec_context.width, stream.codec_context.height
+        time_base, nominal_rate = stream.time_base, stream.average_rate
+    except av.FFmpegError as error:
+        raise MediaError(f"unreadable or corrupt video ({error})") from None
+    finally:
+        container.close()
+    if not stamps:
+        raise MediaError("no decodable video frames")
+    times = np.unique(np.asarray(stamps, np.int64)) * float(time_base) - origin
+    period = float(np.median(np.diff(times))) if times.size > 1 else 1 / TIMELINE_FPS
+    gaps = np.flatnonzero(np.diff(times) > period + HOLE_SECONDS)
+    holes = tuple((float(times[i] + period), float(times[i + 1])) for i in gaps)
+    span = StreamSpan(float(times[0]), float(times[-1] + period), holes)
+    rate = float(nominal_rate) if nominal_rate else 1 / period
+    return VideoTrack(origin, times, span, rate, width, height)
+
+
+def resize_frame(rgb: np.ndarray, resize: str = "linear") -> np.ndarray:
+    """(H, W, 3) uint8 -> (160, 256, 3) uint8 with OpenCV's bilinear or area filter."""
+    import cv2
+
+    flags = {"linear": cv2.INTER_LINEAR, "area": cv2.INTER_AREA}
+    if resize not in flags:
+        raise ValueError(f"unknown resize {resize!r}")
+    return cv2.resize(rgb, (FRAME_WIDTH, FRAME_HEIGHT), interpolation=flags[resize])
+
+
+def timeline_frames(
+    path, ticks: Iterable[int], *, origin_s: float | None = None, resize: str = "linear"
+) -> Iterator[tuple[int, np.ndarray]]:
+    """Yields (tick, (160, 256, 3) uint8 RGB) for the sorted 32 fps ``ticks``, decoding the
+    video once; tick g is ``origin_s + g/32`` s (default: the container's start) and gets the
+    latest frame shown at or before it (the first frame serves ticks before it)."""
+    import av
+
+    container = _open_video(path)
+    try:
+        stream = container.streams.video[0]
+        stream.thread_type = "AUTO"
+        origin = container_origin(container) if origin_s is None else origin_s
+        frames = (f for f in container.decode(stream) if f.time is not None)
+
+        def read():
+            frame = next(frames, None)
+            return None if frame is None else (float(frame.time) - origin, frame)
+
+        current = read()
+        if current is None:
+            raise MediaError("no decodable video frames")
+        upcoming, resized = read(), None
+        for tick in ticks:
+            moment = tick / TIMELINE_FPS + TICK_EPSILON
+            while upcoming is not None and upcoming[0] <= moment:
+                current, upcoming, resized = upcoming, read(), None
+            if resized is None:  # Ticks sharing a source frame share its conversion.
+                resized = resize_frame(current[1].to_ndarray(format="rgb24"), resize)
+            yield tick, resized
+    except av.FFmpegError as error:
+        raise MediaError(f"unreadable or corrupt video ({error})") from None
+    finally:
+        container.close()

@@ -1,0 +1,2 @@
+"""Torch modules and files in the original layouts: AST, MineCLIP, the mapping networks and
+the prior."""
