@@ -45,7 +45,10 @@ def run_bridge_demo(out: Path, clip_dir: Path, prior_dir: Path) -> None:
     ast = save_random_ast(out / "ast_random")
     prompts = write_demo_prompts(out / "prompts")
     goals_path = out / "goals.npz"
-    goal = ["goal", "--wav", prompts, "--bridge", bridge, "--ast", ast, "--out", goals_path]
+    goal = [
+        "goal", "--wav", prompts, "--bridge", bridge, "--ast", ast, "--mode", "deterministic",
+        "--out", goals_path,
+    ]  # fmt: skip
     run_goal(parse_command(register_bridge, goal))
     with np.load(goals_path) as goals:
         print(
