@@ -77,7 +77,7 @@ def test_a_wheel_holds_every_package_and_its_entry_point_runs_help(tmp_path):
     build leaves nothing in the checkout; ``--help`` runs from the unpacked wheel alone."""
     source = tmp_path / "source"
     source.mkdir()
-    for name in ("pyproject.toml", "README.md"):
+    for name in ("pyproject.toml", "README.md", "LICENSE"):
         shutil.copy(ROOT / name, source / name)
     for package in PACKAGES:
         shutil.copytree(ROOT / package, source / package, ignore=IGNORED)
@@ -97,6 +97,9 @@ def test_a_wheel_holds_every_package_and_its_entry_point_runs_help(tmp_path):
         for init in (ROOT / top).rglob("__init__.py")
     }
     assert packages and all(f"{package}/__init__.py" in names for package in packages)
+    (metadata,) = [name for name in names if name.endswith(".dist-info/METADATA")]
+    assert "License-Expression: MIT" in (tmp_path / "unpacked" / metadata).read_text()
+    assert any(name.endswith(".dist-info/licenses/LICENSE") for name in names)
     (entry_points,) = [name for name in names if name.endswith("entry_points.txt")]
     assert (
         "steve-audio = experiments.main:main" in (tmp_path / "unpacked" / entry_points).read_text()

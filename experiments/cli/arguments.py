@@ -54,6 +54,23 @@ def non_negative_float(text: str) -> float:
     return value
 
 
+def add_schedule_arguments(parser, *, epochs: int, batch_size: int, lr: float, rows: str) -> None:
+    """The options every training command shares, its model's recipe as their defaults."""
+    parser.add_argument(
+        "--epochs", type=positive_int, default=epochs, help="passes over the training set"
+    )
+    parser.add_argument(
+        "--batch-size", type=positive_int, default=batch_size, help=f"{rows} per step"
+    )
+    parser.add_argument("--lr", type=positive_float, default=lr, help="AdamW learning rate")
+    parser.add_argument(
+        "--weight-decay",
+        type=non_negative_float,
+        default=0.01,
+        help="AdamW decoupled weight decay, on every parameter",
+    )
+
+
 def add_precision_argument(parser, default: str | None = "float32") -> None:
     from jaxclip.nn.layers import PRECISIONS
 
@@ -144,7 +161,7 @@ def add_distributed_arguments(parser) -> None:
         "--coordinator-timeout",
         type=positive_int,
         default=120,
-        help="seconds to wait for every process to join before giving up (120)",
+        help="seconds to wait for every process to join before giving up",
     )
 
 

@@ -11,7 +11,9 @@ from experiments.cli.arguments import (
 def register(subparsers) -> None:
     bench = subparsers.add_parser("bench", help="benchmarks that print figures")
     bench.add_argument(
-        "target", choices=["clip", "prior", "dataset", "sweep", "stream", "checksum"]
+        "target",
+        choices=["clip", "prior", "dataset", "sweep", "stream", "checksum"],
+        help="which bench",
     )
     bench.add_argument(
         "--batch-size",

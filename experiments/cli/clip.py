@@ -12,8 +12,8 @@ from experiments.cli.arguments import (
     add_matmul_precision_argument,
     add_precision_argument,
     add_recipe_argument,
+    add_schedule_arguments,
     non_negative_float,
-    positive_float,
     positive_int,
     seed,
 )
@@ -46,18 +46,22 @@ def register(subparsers) -> None:
     )
     train.add_argument("--val", help="validation set in the same format")
     train.add_argument("--out", required=True, help="run directory")
-    train.add_argument("--epochs", type=positive_int, default=100)
-    train.add_argument("--batch-size", type=positive_int, default=1024)
-    train.add_argument("--lr", type=positive_float, default=1e-3)
-    train.add_argument("--weight-decay", type=non_negative_float, default=0.01)
-    train.add_argument("--seed", type=seed, default=0)
+    add_schedule_arguments(train, epochs=100, batch_size=1024, lr=1e-3, rows="pairs")
+    train.add_argument(
+        "--seed", type=seed, default=0, help="seeds the init and the epochs' permutations"
+    )
     add_recipe_argument(train)
     add_precision_argument(train)
     add_devices_argument(train)
     add_data_placement_arguments(train)
     add_distributed_arguments(train)
     add_matmul_precision_argument(train)
-    train.add_argument("--checkpoint-every", type=positive_int, default=10)
+    train.add_argument(
+        "--checkpoint-every",
+        type=positive_int,
+        default=10,
+        help="write checkpoints/last.npz every N epochs, and at the end",
+    )
     train.add_argument("--resume", action="store_true", help="continue the run in --out")
     train.add_argument("--drop-nonfinite", action="store_true", help="skip rows with NaN/Inf")
     train.add_argument(
@@ -77,23 +81,25 @@ def register(subparsers) -> None:
     train.set_defaults(handler=run_train_clip)
 
     evaluate = subparsers.add_parser("eval-clip", help="retrieval metrics of a CLIP run, as JSON")
-    evaluate.add_argument("--run", required=True)
-    evaluate.add_argument("--data", required=True)
-    evaluate.add_argument("--drop-nonfinite", action="store_true")
+    evaluate.add_argument("--run", required=True, help="finished train-clip run directory")
+    evaluate.add_argument("--data", required=True, help="paired dataset, as train-clip --train")
+    evaluate.add_argument("--drop-nonfinite", action="store_true", help="skip rows with NaN/Inf")
     evaluate.set_defaults(handler=run_eval_clip)
 
     embed = subparsers.add_parser("embed", help="project a dataset with a CLIP run")
-    embed.add_argument("--run", required=True)
-    embed.add_argument("--data", required=True)
-    embed.add_argument("--out", required=True)
-    embed.add_argument("--drop-nonfinite", action="store_true")
+    embed.add_argument("--run", required=True, help="finished train-clip run directory")
+    embed.add_argument("--data", required=True, help="paired dataset, as train-clip --train")
+    embed.add_argument(
+        "--out", required=True, help="output .npz (or .pt): audio and video (N, 512) embeddings"
+    )
+    embed.add_argument("--drop-nonfinite", action="store_true", help="skip rows with NaN/Inf")
     embed.set_defaults(handler=run_embed)
 
     split = subparsers.add_parser("split", help="train/val/test splits by episode")
     split.add_argument("--data", required=True, help="a build-dataset DS/ or an .npz with episode")
-    split.add_argument("--val", type=_share, default=0.1, help="share of episodes (0.1)")
-    split.add_argument("--test", type=_share, default=0.1, help="share of episodes (0.1)")
-    split.add_argument("--seed", type=seed, default=0)
+    split.add_argument("--val", type=_share, default=0.1, help="share of episodes")
+    split.add_argument("--test", type=_share, default=0.1, help="share of episodes")
+    split.add_argument("--seed", type=seed, default=0, help="seeds which episodes go where")
     split.add_argument("--out-dir", required=True, help="gets train.npz val.npz test.npz")
     split.set_defaults(handler=run_split)
 

@@ -28,9 +28,7 @@ def register(subparsers) -> None:
         default=120.0,
         help="seconds skipped at each video's start (the paper: 120, intros)",
     )
-    build.add_argument(
-        "--overlap", type=_overlap, default=0.75, help="window overlap in [0, 0.96] (0.75)"
-    )
+    build.add_argument("--overlap", type=_overlap, default=0.75, help="window overlap in [0, 0.96]")
     build.add_argument(
         "--frame-sampling",
         choices=FRAME_SAMPLINGS,
@@ -52,8 +50,15 @@ def register(subparsers) -> None:
         default=0,
         help="which audio stream to pair, counting from 0 (default: 0, the first)",
     )
-    build.add_argument("--batch-size", type=positive_int, default=64)
-    build.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    build.add_argument(
+        "--batch-size", type=positive_int, default=64, help="windows per encoder call"
+    )
+    build.add_argument(
+        "--device",
+        choices=("auto", "cpu", "cuda"),
+        default="auto",
+        help="where the encoders run; auto: cuda when torch sees one",
+    )
     build.add_argument(
         "--autocast", action="store_true", help="CUDA only: run the encoders in float16"
     )
@@ -65,7 +70,7 @@ def register(subparsers) -> None:
     encoders = subparsers.add_parser(
         "encoders", help="random-init MineCLIP and AST files in the official layouts"
     )
-    encoders.add_argument("action", choices=["random"])
+    encoders.add_argument("action", choices=["random"], help="random: random-init weights")
     encoders.add_argument("--out", required=True, help="directory to write")
     encoders.add_argument(
         "--size",
@@ -73,7 +78,7 @@ def register(subparsers) -> None:
         default="small",
         help="small: shrunk widths and depths; full: the real architectures",
     )
-    encoders.add_argument("--seed", type=seed, default=0)
+    encoders.add_argument("--seed", type=seed, default=0, help="seeds the random weights")
     encoders.set_defaults(handler=run_encoders)
 
 

@@ -12,8 +12,8 @@ from experiments.cli.arguments import (
     add_matmul_precision_argument,
     add_precision_argument,
     add_recipe_argument,
+    add_schedule_arguments,
     non_negative_float,
-    positive_float,
     positive_int,
     seed,
 )
@@ -41,17 +41,14 @@ def register(subparsers) -> None:
     data.add_argument("--clip", required=True, help="finished train-clip run directory")
     data.add_argument("--data", required=True, help="AV-CLIP dataset: audio (N,527), video")
     data.add_argument("--out", required=True, help="prior dataset: audio (N,512), video (N,512)")
-    data.add_argument("--drop-nonfinite", action="store_true")
+    data.add_argument("--drop-nonfinite", action="store_true", help="skip rows with NaN/Inf")
     data.set_defaults(handler=run_prior_data)
 
     train = subparsers.add_parser("train-prior", help="train the CVAE prior")
     train.add_argument("--train", required=True, help="prior dataset from prior-data")
     train.add_argument("--val", help="held-out prior dataset; picks the best epoch")
     train.add_argument("--out", required=True, help="run directory")
-    train.add_argument("--epochs", type=positive_int, default=500)
-    train.add_argument("--batch-size", type=positive_int, default=2048)
-    train.add_argument("--lr", type=positive_float, default=1e-4)
-    train.add_argument("--weight-decay", type=non_negative_float, default=0.01)
+    add_schedule_arguments(train, epochs=500, batch_size=2048, lr=1e-4, rows="rows")
     train.add_argument(
         "--beta", type=non_negative_float, default=1.0, help="weight of the KL term (>= 0)"
     )
@@ -61,18 +58,29 @@ def register(subparsers) -> None:
         default="sum",
         help="sum over batch and latent (the original) or mean per sample",
     )
-    train.add_argument("--latent-dim", type=positive_int, default=256)
-    train.add_argument("--hidden-dim", type=positive_int, default=256)
-    train.add_argument("--seed", type=seed, default=0)
+    train.add_argument(
+        "--latent-dim", type=positive_int, default=256, help="width of z (STEVE-1's prior: 512)"
+    )
+    train.add_argument(
+        "--hidden-dim", type=positive_int, default=256, help="MLP width (STEVE-1's prior: 512)"
+    )
+    train.add_argument(
+        "--seed", type=seed, default=0, help="seeds the init, the permutations and z"
+    )
     add_recipe_argument(train)
     add_precision_argument(train)
     add_devices_argument(train)
     add_data_placement_arguments(train)
     add_distributed_arguments(train)
     add_matmul_precision_argument(train)
-    train.add_argument("--checkpoint-every", type=positive_int, default=50)
-    train.add_argument("--resume", action="store_true")
-    train.add_argument("--drop-nonfinite", action="store_true")
+    train.add_argument(
+        "--checkpoint-every",
+        type=positive_int,
+        default=50,
+        help="write checkpoints/last.npz every N epochs, and at the end",
+    )
+    train.add_argument("--resume", action="store_true", help="continue the run in --out")
+    train.add_argument("--drop-nonfinite", action="store_true", help="skip rows with NaN/Inf")
     train.set_defaults(handler=run_train_prior)
 
     for name, helptext in (
@@ -94,8 +102,8 @@ def register(subparsers) -> None:
             default=1,
             help="stochastic mode: average the decodings of K draws",
         )
-        command.add_argument("--seed", type=seed, default=0)
-        command.add_argument("--drop-nonfinite", action="store_true")
+        command.add_argument("--seed", type=seed, default=0, help="seeds z where it is drawn")
+        command.add_argument("--drop-nonfinite", action="store_true", help="skip rows with NaN/Inf")
         if name == "predict-goal":
             command.add_argument("--out", required=True, help="G.npz with goal (N,512)")
     subparsers.choices["eval-prior"].set_defaults(handler=run_eval_prior)
