@@ -30,7 +30,8 @@ def torch_matmul(x: np.ndarray):
 
 def torch_clip_trainer(data_np, batch_size, steps, seed, autocast: bool, device: str = "cpu"):
     """The faithful torch loop; ``autocast`` runs it under ``torch.autocast(device, bf16)``,
-    what a torch user who wants speed would do (on this CPU it also reaches AMX)."""
+    what a torch user who wants speed would do (on CPUs with AMX it reaches AMX). Returns a
+    function that trains ``steps`` batches and returns their samples/s."""
     import torch
 
     from policy_bridge.models.torch_mapping import AudioVideoProjections
