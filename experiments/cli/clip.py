@@ -17,14 +17,13 @@ from experiments.cli.arguments import (
     positive_int,
     seed,
 )
+from experiments.cli.training import run_options, start_training
 from jaxclip.clip.config import ClipConfig
 from jaxclip.clip.training import MIN_PARTIAL_CLIP_ROWS
-from jaxclip.data.pairs import AST_LOGITS_DIM, fingerprint, load_pairs
+from jaxclip.data.pairs import AST_LOGITS_DIM, load_pairs
 from jaxclip.fileio import save_arrays
 from jaxclip.nn.optim import OptimConfig
-from jaxclip.parallel.distributed import run_agreement, start_distributed
 from jaxclip.train.config import TrainConfig
-from jaxclip.train.recipe import require_min_rows
 
 
 def register(subparsers) -> None:
@@ -144,26 +143,12 @@ def run_train_clip(args) -> int:
     train = load_pairs(
         args.train, audio_dim=AST_LOGITS_DIM, drop_nonfinite=args.drop_nonfinite, mapped=True
     )
-    require_min_rows(train, train_config.batch_size, args.train, args.recipe, MIN_PARTIAL_CLIP_ROWS)
-    train_fingerprint = fingerprint(train)
-    # Before anything touches a device; the loading above is numpy's alone.
-    start_distributed(args, run_agreement(args, train_fingerprint))
+    train_fingerprint = start_training(args, train, train_config.batch_size, MIN_PARTIAL_CLIP_ROWS)
     val = None
     if args.val:
         val = load_pairs(args.val, audio_dim=AST_LOGITS_DIM, drop_nonfinite=args.drop_nonfinite)
     train_clip_run(
-        args.out,
-        config,
-        train_config,
-        train,
-        val,
-        epochs=args.epochs,
-        checkpoint_every=args.checkpoint_every,
-        resume=args.resume,
-        devices=args.devices,
-        data_on=args.data_on,
-        device_data_budget=args.device_data_budget,
-        data_fingerprint=train_fingerprint,
+        args.out, config, train_config, train, val, **run_options(args, train_fingerprint)
     )
     print(f"finished: {args.out}", file=sys.stderr)
     return 0

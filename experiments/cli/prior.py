@@ -17,19 +17,15 @@ from experiments.cli.arguments import (
     positive_int,
     seed,
 )
+from experiments.cli.training import run_options, start_training
 from jaxclip.data.pairs import (
     AST_LOGITS_DIM,
-    fingerprint,
     load_conditions,
     load_pairs,
 )
 from jaxclip.fileio import save_arrays
 from jaxclip.nn.optim import OptimConfig
-from jaxclip.parallel.distributed import run_agreement, start_distributed
 from jaxclip.train.config import TrainConfig
-from jaxclip.train.recipe import (
-    require_min_rows,
-)
 from prior.config import PriorConfig, PriorObjective
 from prior.data import PRIOR_AUDIO_HINT, load_prior_pairs
 from prior.evaluate import MODES
@@ -141,10 +137,7 @@ def run_train_prior(args) -> int:
         matmul_precision=args.matmul_precision,
     )
     train = load_prior_pairs(args.train, args.drop_nonfinite)
-    require_min_rows(train, args.batch_size, args.train, args.recipe)
-    train_fingerprint = fingerprint(train)
-    # Before anything touches a device; the loading above is numpy's alone.
-    start_distributed(args, run_agreement(args, train_fingerprint))
+    train_fingerprint = start_training(args, train, train_config.batch_size)
     val = load_prior_pairs(args.val, args.drop_nonfinite) if args.val else None
     train_prior_run(
         args.out,
@@ -153,13 +146,7 @@ def run_train_prior(args) -> int:
         train_config,
         train,
         val,
-        epochs=args.epochs,
-        checkpoint_every=args.checkpoint_every,
-        resume=args.resume,
-        devices=args.devices,
-        data_on=args.data_on,
-        device_data_budget=args.device_data_budget,
-        data_fingerprint=train_fingerprint,
+        **run_options(args, train_fingerprint),
     )
     print(f"finished: {args.out} (best epoch in checkpoints/best.npz)", file=sys.stderr)
     return 0
