@@ -73,6 +73,24 @@ def synthetic_files(tmp_path_factory) -> dict[str, Path]:
     return files
 
 
+def write_dataset_dir(root: Path, pairs: dict[str, np.ndarray], bounds) -> Path:
+    """``pairs`` as a build-dataset DS/ with one finished shard per ``(start, stop)`` of rows."""
+    from jaxclip.data.dataset_dir import DONE, MANIFEST_FILE, shard_path
+
+    for episode, (start, stop) in enumerate(bounds):
+        rows = {key: value[start:stop] for key, value in pairs.items()}
+        shard_path(root, episode).parent.mkdir(parents=True, exist_ok=True)
+        save_npz_atomic(shard_path(root, episode), rows)
+    sources = [
+        {"path": f"v{episode}.mp4", "hash": f"{episode:032x}", "episode": episode,
+         "status": DONE, "rows": stop - start}
+        for episode, (start, stop) in enumerate(bounds)
+    ]  # fmt: skip
+    manifest = {"settings": {}, "encoders": {}, "sources": sources}
+    (root / MANIFEST_FILE).write_text(json.dumps(manifest))
+    return root
+
+
 def assert_clean_failure(result: CliResult, *fragments: str) -> None:
     """Exit code 2, one ``error:`` line naming the problem, and no traceback."""
     assert result.code == 2, (result.code, result.err)

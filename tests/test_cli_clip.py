@@ -208,3 +208,51 @@ def test_original_recipe_trains_every_row_and_records_itself(cli, synthetic_file
     )
     seconds = metrics[-1]["epoch_seconds"]
     assert metrics[-1]["samples_per_s"] * seconds == pytest.approx(512, rel=1e-6)
+
+
+def episodes_file(path, rows_per_episode) -> None:
+    """Pairs whose episode column has ``rows_per_episode[e]`` rows for episode e."""
+    episode = np.repeat(np.arange(len(rows_per_episode)), rows_per_episode)
+    rng = np.random.default_rng(0)
+    np.savez(
+        path,
+        audio=rng.normal(size=(episode.size, 527)).astype(np.float32),
+        video=rng.normal(size=(episode.size, 512)).astype(np.float32),
+        episode=episode,
+    )
+
+
+def test_split_refuses_shares_whole_episodes_cannot_make(cli, tmp_path):
+    """3 episodes of 13 rows, 10% / 10% asked: each side gets one episode, so train would hold
+    13 of 39 rows (33%, asked 80%); nothing is written."""
+    episodes_file(tmp_path / "three.npz", [13, 13, 13])
+    out = tmp_path / "splits"
+    argv = ["split", "--data", tmp_path / "three.npz", "--out-dir", out]
+    result = cli(*argv, "--val", "0.1", "--test", "0.1")
+    assert_clean_failure(result, "train would get 33% of the rows, not 80% within --tolerance 0.1")
+    assert not out.exists()
+    result = cli(*argv, "--val", "0.1", "--test", "0.1", "--tolerance", "0.5")
+    assert result.code == 0, result.err
+    assert "train 13 rows (33%, asked 80%), val 13 rows (33%, asked 10%)" in result.err
+
+
+def test_split_prints_the_sizes_it_chose(cli, tmp_path):
+    """10 episodes of 4 rows, 20% / 10%: 7 / 2 / 1 episodes, 28 / 8 / 4 rows."""
+    episodes_file(tmp_path / "ten.npz", [4] * 10)
+    out = tmp_path / "splits"
+    result = cli(
+        "split", "--data", tmp_path / "ten.npz", "--val", "0.2", "--test", "0.1", "--out-dir", out
+    )
+    assert result.code == 0, result.err
+    assert "train 28 rows (70%, asked 70%), val 8 rows (20%, asked 20%)" in result.err
+    assert "test 4 rows (10%, asked 10%)" in result.err
+    assert "train.npz (28 rows, 7 episodes), val.npz (8 rows, 2 episodes)" in result.err
+    assert np.load(out / "val.npz")["audio"].shape == (8, 527)
+
+
+def test_a_side_asked_for_but_empty_is_refused():
+    from jaxclip.data.split import check_shares
+    from jaxclip.errors import UserInputError
+
+    with pytest.raises(UserInputError, match="val would be empty"):
+        check_shares({"train": 9, "val": 0, "test": 1}, {"train": 0.8, "val": 0.1, "test": 0.1}, 1)

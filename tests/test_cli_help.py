@@ -7,6 +7,7 @@ import tomllib
 import pytest
 
 from experiments.cli.parser import DefaultsHelpFormatter, build_parser
+from tests.conftest import assert_clean_failure, write_dataset_dir
 from tests.import_rules import ROOT
 
 
@@ -46,7 +47,7 @@ def test_every_default_is_shown_once():
                 continue
             assert str(default) in text or "default" in text, (name, action.dest, text)
             checked += 1
-    assert checked > 60
+    assert checked > 50
 
 
 @pytest.mark.parametrize(
@@ -81,3 +82,112 @@ def test_version_is_the_package_version(cli):
     result = cli("--version")
     assert result.code == 0
     assert result.out.strip() == f"steve-audio {version}"
+
+
+def write_each_input_form(root, pairs) -> dict[str, object]:
+    """The same pairs in every form a dataset argument's help names, keyed by how it names it."""
+    import numpy as np
+    import torch
+
+    np.savez(root / "pairs.npz", **pairs)
+    torch.save({key: torch.from_numpy(value) for key, value in pairs.items()}, root / "pairs.pt")
+    torch.save({key: torch.from_numpy(value) for key, value in pairs.items()}, root / "p.pth")
+    (root / "npy").mkdir()
+    for key, value in pairs.items():
+        np.save(root / "npy" / f"{key}.npy", value)
+    return {
+        ".npz": root / "pairs.npz",
+        ".pt": root / "pairs.pt",
+        ".pth": root / "p.pth",
+        "DS/": write_dataset_dir(root / "DS", pairs, [(0, 3), (3, 7)]),
+        ".npy": root / "npy",
+    }
+
+
+@pytest.mark.parametrize(
+    ("command", "option"),
+    [("train-clip", "--train"), ("train-clip", "--val"), ("train-prior", "--train"),
+     ("eval-clip", "--data"), ("prior-data", "--data"), ("split", "--data")],
+)  # fmt: skip
+def test_a_dataset_option_names_every_form_the_loader_reads(tmp_path, command, option):
+    import numpy as np
+
+    from jaxclip.data.pairs import load_arrays
+
+    rng = np.random.default_rng(0)
+    pairs = {"audio": rng.normal(size=(7, 527)).astype(np.float32),
+             "video": rng.normal(size=(7, 512)).astype(np.float32)}  # fmt: skip
+    (action,) = [a for a in subcommands()[command]._actions if option in a.option_strings]
+    for form, path in write_each_input_form(tmp_path, pairs).items():
+        assert form in action.help, (command, option, form)
+        loaded = load_arrays(path)
+        for key, value in pairs.items():
+            np.testing.assert_array_equal(loaded[key], value, err_msg=form)
+
+
+BENCH_MODULES = {"clip": "clip", "clip --device": "device", "prior": "prior", "sweep": "sweep",
+                 "stream": "stream", "checksum": "checksum", "dataset": "dataset"}  # fmt: skip
+
+
+def test_each_bench_option_applies_to_exactly_the_benches_that_read_it():
+    """The oracle is each bench's own source: the ``args.<option>`` it reads."""
+    from experiments.cli.bench import APPLIES
+
+    for bench, module in BENCH_MODULES.items():
+        source = (ROOT / "experiments" / "bench" / f"{module}.py").read_text()
+        read = set(re.findall(r"args\.([a-z_]+)", source))
+        assert read <= set(APPLIES), (bench, read - set(APPLIES))
+        for dest, benches in APPLIES.items():
+            if dest == "device":  # Not read by a bench: it picks which one runs.
+                continue
+            assert (dest in read) == (bench in benches), (bench, dest)
+
+
+@pytest.mark.parametrize(
+    ("argv", "named"),
+    [
+        (["clip", "--gigabytes", "4"], ["--gigabytes", "checksum, stream"]),
+        (["dataset", "--precision", "bf16"], ["bench dataset", "--precision"]),
+        (["clip", "--device", "cpu", "--profile"], ["bench clip --device", "--profile"]),
+        (["clip", "--devices", "2"], ["bench clip does not use --devices"]),
+        (["prior", "--batch-size", "1024"], ["bench prior", "--batch-size"]),
+    ],
+)
+def test_a_bench_refuses_an_option_it_would_ignore(argv, named):
+    from experiments.cli.bench import check_bench_options
+    from jaxclip.errors import UserInputError
+
+    with pytest.raises(UserInputError) as refused:
+        check_bench_options(build_parser().parse_args(["bench", *argv]))
+    for fragment in named:
+        assert fragment in str(refused.value), fragment
+
+
+def test_the_refusal_is_one_line_and_runs_no_bench(cli, monkeypatch):
+    import experiments.bench.stream
+
+    def never(args):
+        raise AssertionError("the bench ran")
+
+    monkeypatch.setattr(experiments.bench.stream, "run_bench_stream", never)
+    assert_clean_failure(cli("bench", "stream", "--steps", "2"), "bench stream", "--steps")
+
+
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (["clip"], {"steps": 5, "batch_size": 1024, "rounds": 3, "precision": "float32"}),
+        (["prior"], {"steps": 20, "matmul_precision": "highest"}),
+        (["sweep", "--steps", "7"], {"steps": 7}),
+        (["sweep"], {"steps": 3}),
+        (["checksum"], {"gigabytes": 4.0}),
+        (["dataset"], {"seconds": 60.0, "size": "small"}),
+    ],
+)
+def test_bench_defaults_are_filled_after_the_check(argv, expected):
+    from experiments.cli.bench import check_bench_options
+
+    args = build_parser().parse_args(["bench", *argv])
+    check_bench_options(args)
+    for dest, value in expected.items():
+        assert getattr(args, dest) == value, dest

@@ -227,7 +227,10 @@ def test_bad_videos_are_listed_and_skipped_the_rest_is_built(cli, media, tmp_pat
 
 def test_split_keeps_each_episode_on_one_side_and_training_reads_ds(cli, built, tmp_path):
     out = tmp_path / "splits"
-    result = cli("split", "--data", built, "--val", "0.25", "--test", "0.25", "--out-dir", out)
+    result = cli(
+        "split", "--data", built, "--val", "0.25", "--test", "0.25", "--tolerance", "0.2",
+        "--out-dir", out,
+    )  # fmt: skip
     assert result.code == 0, result.err
     sides = {name: np.load(out / f"{name}.npz") for name in ("train", "val", "test")}
     episodes = {name: set(data["episode"].tolist()) for name, data in sides.items()}

@@ -84,7 +84,8 @@ def test_split_keeps_copies_of_one_video_on_one_side(cli, media, videos, tmp_pat
     for seed in range(8):  # With 3 episodes and 2 held-out sides, a copy split apart is likely.
         split = tmp_path / f"split{seed}"
         result = cli(
-            "split", "--data", out, "--val", "0.34", "--test", "0", "--seed", seed,
+            "split", "--data", out, "--val", "0.34", "--test", "0", "--tolerance", "0.5",
+            "--seed", seed,
             "--out-dir", split,
         )  # fmt: skip
         assert result.code == 0, result.err

@@ -9,14 +9,14 @@ import pytest
 
 from experiments.cli.arguments import byte_size
 from jaxclip.data.arrays import load_npy_dir, read_rows
-from jaxclip.data.dataset_dir import DONE, MANIFEST_FILE, shard_path
+from jaxclip.data.dataset_dir import shard_path
 from jaxclip.data.pairs import load_arrays
 from jaxclip.data.row_shards import RowShards
 from jaxclip.data.synth import synthesize
 from jaxclip.fileio import save_npz_atomic
 from jaxclip.train.checkpoint import META_KEY
 from jaxclip.train.rundir import checkpoint_path
-from tests.conftest import SMALL_NET, SMALL_PRIOR, assert_clean_failure
+from tests.conftest import SMALL_NET, SMALL_PRIOR, assert_clean_failure, write_dataset_dir
 
 # 600 rows at batch 64: 9 full batches and a 24-row tail. A budget of 3 steps' batches gives
 # chunks of one step (two in flight); 10 gives 5 steps, so the last chunk is shorter (4).
@@ -159,22 +159,9 @@ def test_rows_of_a_memory_map_are_read_without_mapping_its_pages(tmp_path):
 @pytest.fixture(scope="module")
 def dataset_dir(data):
     """The same 600 pairs as a build-dataset DS/ of three shards (200, 150 and 250 rows)."""
-    root = data / "DS"
     with np.load(data / "pairs.npz") as archive:
         pairs = {key: archive[key] for key in archive.files}
-    bounds = [(0, 200), (200, 350), (350, 600)]
-    for episode, (start, stop) in enumerate(bounds):
-        rows = {key: value[start:stop] for key, value in pairs.items()}
-        shard_path(root, episode).parent.mkdir(parents=True, exist_ok=True)
-        save_npz_atomic(shard_path(root, episode), rows)
-    sources = [
-        {"path": f"v{episode}.mp4", "hash": f"{episode:032x}", "episode": episode,
-         "status": DONE, "rows": stop - start}
-        for episode, (start, stop) in enumerate(bounds)
-    ]  # fmt: skip
-    manifest = {"settings": {}, "encoders": {}, "sources": sources}
-    (root / MANIFEST_FILE).write_text(json.dumps(manifest))
-    return root
+    return write_dataset_dir(data / "DS", pairs, [(0, 200), (200, 350), (350, 600)])
 
 
 def test_a_dataset_dir_streams_from_its_mapped_shards_bitwise(cli, data, dataset_dir, tmp_path):

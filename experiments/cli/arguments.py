@@ -7,6 +7,17 @@ import re
 MAX_INT = 2**31 - 1  # Counts and sizes: what an int32 on the device holds.
 MAX_SEED = 2**63 - 1  # What every seeded generator takes: JAX's keys, numpy's and torch's.
 
+# Every form jaxclip.data.pairs.load_arrays reads, named once for each command's help.
+ARRAY_INPUTS = (
+    "an .npz, a torch .pt/.pth dict of tensors, a build-dataset DS/ directory, "
+    "or a directory of .npy files (audio.npy, video.npy, ...)"
+)
+
+
+def array_input_help(contents: str) -> str:
+    """One line of help for a dataset argument: what it must hold and every form it may take."""
+    return f"{contents}; given as {ARRAY_INPUTS}"
+
 
 def bounded_int(text: str, low: int, high: int, what: str) -> int:
     try:
@@ -83,13 +94,13 @@ def add_precision_argument(parser, default: str | None = "float32") -> None:
     )
 
 
-def add_matmul_precision_argument(parser) -> None:
+def add_matmul_precision_argument(parser, default: str | None = "highest") -> None:
     from jaxclip.train.config import MATMUL_PRECISIONS
 
     parser.add_argument(
         "--matmul-precision",
         choices=MATMUL_PRECISIONS,
-        default="highest",
+        default=default,
         help="precision of the training step's float32 matmuls: highest (default, full float32 "
         "as torch), high or default (TF32-like on GPUs)",
     )

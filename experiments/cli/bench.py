@@ -6,48 +6,84 @@ from experiments.cli.arguments import (
     positive_float,
     positive_int,
 )
+from jaxclip.errors import UserInputError
+
+TARGETS = ("clip", "prior", "dataset", "sweep", "stream", "checksum")
+DEVICE_REPORT = "clip --device"  # bench clip --device is a report of its own, with other options.
+# Option -> the benches that read it. Options default to None in the parser, so one typed for a
+# bench that would ignore it is refused, even when typed with its default value.
+APPLIES = {
+    "batch_size": {"clip", DEVICE_REPORT, "sweep", "stream"},
+    "rounds": {"clip", DEVICE_REPORT, "prior", "sweep", "checksum"},
+    "steps": {"clip", DEVICE_REPORT, "prior", "sweep"},
+    "seconds": {"dataset"},
+    "size": {"dataset"},
+    "precision": {"clip", "prior", "sweep"},
+    "matmul_precision": {"clip", DEVICE_REPORT, "prior"},
+    "profile": {"clip", "prior"},
+    "gigabytes": {"stream", "checksum"},
+    "device": {"clip", DEVICE_REPORT},
+    "devices": {DEVICE_REPORT},
+}
+DEFAULTS = {
+    "batch_size": 1024,
+    "rounds": 3,
+    "seconds": 60.0,
+    "size": "small",
+    "precision": "float32",
+    "matmul_precision": "highest",
+    "gigabytes": 4.0,
+}
+DEFAULT_STEPS = {"clip": 5, DEVICE_REPORT: 5, "prior": 20, "sweep": 3}
+
+
+def _benches(dest: str) -> str:
+    return ", ".join(sorted(APPLIES[dest]))
 
 
 def register(subparsers) -> None:
     bench = subparsers.add_parser("bench", help="benchmarks that print figures")
-    bench.add_argument(
-        "target",
-        choices=["clip", "prior", "dataset", "sweep", "stream", "checksum"],
-        help="which bench",
-    )
+    bench.add_argument("target", choices=TARGETS, help="which bench")
     bench.add_argument(
         "--batch-size",
         type=positive_int,
-        default=1024,
-        help="clip only; the prior uses the original's 2048",
+        help=f"pairs per step; the prior uses the original's 2048 ({_benches('batch_size')}; "
+        f"default: {DEFAULTS['batch_size']})",
     )
     bench.add_argument(
-        "--rounds", type=positive_int, default=3, help="alternating rounds of each contender"
+        "--rounds",
+        type=positive_int,
+        help=f"alternating rounds of each contender ({_benches('rounds')}; "
+        f"default: {DEFAULTS['rounds']})",
     )
     bench.add_argument(
         "--steps",
         type=positive_int,
-        default=None,
-        help="timed steps per round (default: clip 5, prior 20)",
+        help="timed steps per round (default: "
+        + ", ".join(f"{name} {steps}" for name, steps in DEFAULT_STEPS.items())
+        + ")",
     )
     bench.add_argument(
-        "--seconds", type=positive_float, default=60.0, help="dataset only: video length"
+        "--seconds",
+        type=positive_float,
+        help=f"video length in seconds (dataset; default: {DEFAULTS['seconds']:g})",
     )
     bench.add_argument(
-        "--size", choices=("small", "full"), default="small", help="dataset only: encoder sizes"
+        "--size", choices=("small", "full"), help="encoder sizes (dataset; default: small)"
     )
-    add_precision_argument(bench)
-    add_matmul_precision_argument(bench)
+    add_precision_argument(bench, default=None)
+    add_matmul_precision_argument(bench, default=None)
     bench.add_argument(
         "--profile",
         action="store_true",
-        help="clip and prior: also print where one epoch's time goes, by kind of XLA operation",
+        help="also print where one epoch's time goes, by kind of XLA operation "
+        f"({_benches('profile')})",
     )
     bench.add_argument(
         "--gigabytes",
         type=positive_float,
-        default=4.0,
-        help="stream and checksum only: size of the synthetic dataset (default: 4)",
+        help=f"size of the synthetic dataset ({_benches('gigabytes')}; "
+        f"default: {DEFAULTS['gigabytes']:g})",
     )
     bench.add_argument(
         "--device",
@@ -65,14 +101,28 @@ def register(subparsers) -> None:
     bench.set_defaults(handler=_run_bench)
 
 
+def check_bench_options(args) -> None:
+    """Refuses an option the chosen bench would ignore, then fills in the defaults."""
+    bench = DEVICE_REPORT if args.target == "clip" and args.device else args.target
+    for dest, benches in APPLIES.items():
+        if getattr(args, dest) not in (None, False) and bench not in benches:
+            raise UserInputError(
+                f"bench {bench} does not use --{dest.replace('_', '-')} "
+                f"(it applies to: {_benches(dest)})"
+            )
+    for dest, value in DEFAULTS.items():
+        if getattr(args, dest) is None:
+            setattr(args, dest, value)
+    args.steps = args.steps or DEFAULT_STEPS.get(bench)
+
+
 def _run_bench(args) -> int:
+    check_bench_options(args)
     if args.target == "sweep":
         from experiments.bench.sweep import run_bench_sweep
         from jaxclip.parallel.devices import split_cpu_into_devices
 
         split_cpu_into_devices()  # As the sweep command does; its single runs use one.
-
-        args.steps = args.steps or 3
         return run_bench_sweep(args)
     if args.target == "checksum":
         from experiments.bench.checksum import run_bench_checksum
@@ -89,14 +139,11 @@ def _run_bench(args) -> int:
     if args.target == "clip" and args.device:
         from experiments.bench.device import run_device_report
 
-        args.steps = args.steps or 5
         return run_device_report(args)
     if args.target == "clip":
         from experiments.bench.clip import run_bench_clip
 
-        args.steps = args.steps or 5
         return run_bench_clip(args)
     from experiments.bench.prior import run_bench_prior
 
-    args.steps = args.steps or 20
     return run_bench_prior(args)

@@ -13,6 +13,7 @@ from experiments.cli.arguments import (
     add_precision_argument,
     add_recipe_argument,
     add_schedule_arguments,
+    array_input_help,
     non_negative_float,
     positive_int,
     seed,
@@ -41,9 +42,11 @@ def register(subparsers) -> None:
 
     train = subparsers.add_parser("train-clip", help="train the Audio-Video CLIP")
     train.add_argument(
-        "--train", required=True, help=".npz or .pt with audio (N,527), video (N,512)"
+        "--train",
+        required=True,
+        help=array_input_help("paired training set: audio (N,527) AST logits, video (N,512)"),
     )
-    train.add_argument("--val", help="validation set in the same format")
+    train.add_argument("--val", help=array_input_help("validation set with the same keys"))
     train.add_argument("--out", required=True, help="run directory")
     add_schedule_arguments(train, epochs=100, batch_size=1024, lr=1e-3, rows="pairs")
     train.add_argument(
@@ -81,13 +84,21 @@ def register(subparsers) -> None:
 
     evaluate = subparsers.add_parser("eval-clip", help="retrieval metrics of a CLIP run, as JSON")
     evaluate.add_argument("--run", required=True, help="finished train-clip run directory")
-    evaluate.add_argument("--data", required=True, help="paired dataset, as train-clip --train")
+    evaluate.add_argument(
+        "--data",
+        required=True,
+        help=array_input_help("paired dataset: audio (N,527), video (N,512)"),
+    )
     evaluate.add_argument("--drop-nonfinite", action="store_true", help="skip rows with NaN/Inf")
     evaluate.set_defaults(handler=run_eval_clip)
 
     embed = subparsers.add_parser("embed", help="project a dataset with a CLIP run")
     embed.add_argument("--run", required=True, help="finished train-clip run directory")
-    embed.add_argument("--data", required=True, help="paired dataset, as train-clip --train")
+    embed.add_argument(
+        "--data",
+        required=True,
+        help=array_input_help("paired dataset: audio (N,527), video (N,512)"),
+    )
     embed.add_argument(
         "--out", required=True, help="output .npz (or .pt): audio and video (N, 512) embeddings"
     )
@@ -95,9 +106,20 @@ def register(subparsers) -> None:
     embed.set_defaults(handler=run_embed)
 
     split = subparsers.add_parser("split", help="train/val/test splits by episode")
-    split.add_argument("--data", required=True, help="a build-dataset DS/ or an .npz with episode")
-    split.add_argument("--val", type=_share, default=0.1, help="share of episodes")
-    split.add_argument("--test", type=_share, default=0.1, help="share of episodes")
+    split.add_argument(
+        "--data", required=True, help=array_input_help("a dataset with an episode (N,) key")
+    )
+    for side in ("val", "test"):
+        split.add_argument(
+            f"--{side}", type=_share, default=0.1, help="share of the rows, made of whole episodes"
+        )
+    split.add_argument(
+        "--tolerance",
+        type=_share,
+        default=0.1,
+        help="refuse a split whose share of the rows on any side is further than this from "
+        "the asked one",
+    )
     split.add_argument("--seed", type=seed, default=0, help="seeds which episodes go where")
     split.add_argument("--out-dir", required=True, help="gets train.npz val.npz test.npz")
     split.set_defaults(handler=run_split)
@@ -193,7 +215,7 @@ def _share(text: str) -> float:
 def run_split(args) -> int:
     from pathlib import Path
 
-    from jaxclip.data.split import content_of_rows, split_episodes
+    from jaxclip.data.split import check_shares, content_of_rows, split_episodes
     from jaxclip.errors import UserInputError
     from jaxclip.fileio import write_json_atomic
 
@@ -207,19 +229,21 @@ def run_split(args) -> int:
     out = Path(args.out_dir)
     if out.exists() and not out.is_dir():
         raise UserInputError(f"{out}: exists and is not a directory")
-    counts, episodes = {}, {}
-    for name, groups in sides.items():
-        keep = np.isin(content, groups)
+    keeps = {name: np.isin(content, sides[name]) for name in ("train", "val", "test")}
+    counts = {name: int(keep.sum()) for name, keep in keeps.items()}
+    asked = {"train": 1 - args.val - args.test, "val": args.val, "test": args.test}
+    print(f"split: {check_shares(counts, asked, args.tolerance)}", file=sys.stderr)
+    episodes = {}
+    for name, keep in keeps.items():
         part = {key: value[keep] for key, value in arrays.items()}
-        counts[name] = int(keep.sum())
         episodes[name] = sorted(int(e) for e in np.unique(part["episode"]))
         save_arrays(out / f"{name}.npz", part)
     write_json_atomic(
         out / "split.json",
         {"source": str(args.data), "seed": args.seed, "episodes": episodes, "rows": counts},
     )
-    print(
-        "wrote " + ", ".join(f"{name}.npz ({counts[name]} rows)" for name in sides) + f" to {out}",
-        file=sys.stderr,
+    written = (
+        f"{name}.npz ({counts[name]} rows, {len(episodes[name])} episodes)" for name in keeps
     )
+    print(f"wrote {', '.join(written)} to {out}", file=sys.stderr)
     return 0

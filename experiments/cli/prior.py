@@ -13,6 +13,7 @@ from experiments.cli.arguments import (
     add_precision_argument,
     add_recipe_argument,
     add_schedule_arguments,
+    array_input_help,
     non_negative_float,
     positive_int,
     seed,
@@ -35,14 +36,22 @@ from prior.loss import KL_REDUCTIONS
 def register(subparsers) -> None:
     data = subparsers.add_parser("prior-data", help="build the prior's dataset with a CLIP run")
     data.add_argument("--clip", required=True, help="finished train-clip run directory")
-    data.add_argument("--data", required=True, help="AV-CLIP dataset: audio (N,527), video")
+    data.add_argument(
+        "--data", required=True, help=array_input_help("AV-CLIP dataset: audio (N,527), video")
+    )
     data.add_argument("--out", required=True, help="prior dataset: audio (N,512), video (N,512)")
     data.add_argument("--drop-nonfinite", action="store_true", help="skip rows with NaN/Inf")
     data.set_defaults(handler=run_prior_data)
 
     train = subparsers.add_parser("train-prior", help="train the CVAE prior")
-    train.add_argument("--train", required=True, help="prior dataset from prior-data")
-    train.add_argument("--val", help="held-out prior dataset; picks the best epoch")
+    train.add_argument(
+        "--train",
+        required=True,
+        help=array_input_help("prior dataset from prior-data: audio (N,512), video (N,512)"),
+    )
+    train.add_argument(
+        "--val", help=array_input_help("held-out prior dataset; picks the best epoch")
+    )
     train.add_argument("--out", required=True, help="run directory")
     add_schedule_arguments(train, epochs=500, batch_size=2048, lr=1e-4, rows="rows")
     train.add_argument(
@@ -85,7 +94,9 @@ def register(subparsers) -> None:
     ):
         command = subparsers.add_parser(name, help=helptext)
         command.add_argument("--run", required=True, help="finished train-prior run directory")
-        command.add_argument("--data", required=True, help="prior dataset (audio (N,512))")
+        command.add_argument(
+            "--data", required=True, help=array_input_help("prior dataset: audio (N,512)")
+        )
         command.add_argument(
             "--mode",
             choices=MODES,

@@ -30,6 +30,26 @@ def split_episodes(episodes: np.ndarray, val: float, test: float, seed: int) -> 
     return {name: [int(e) for e in ids] for name, ids in sides.items()}
 
 
+def check_shares(rows: dict[str, int], asked: dict[str, float], tolerance: float) -> str:
+    """One line with each side's rows and share; raises UserInputError if a side with a share
+    got no rows, or its share of the rows is off the asked one by more than ``tolerance``."""
+    total = sum(rows.values())
+    line = ", ".join(
+        f"{name} {rows[name]} rows ({rows[name] / total:.0%}, asked {asked[name]:.0%})"
+        for name in asked
+    )
+    for name, share in asked.items():
+        if share > 0 and rows[name] == 0:
+            raise UserInputError(f"split: {name} would be empty ({line})")
+        if abs(rows[name] / total - share) > tolerance:
+            raise UserInputError(
+                f"split: {name} would get {rows[name] / total:.0%} of the rows, not "
+                f"{share:.0%} within --tolerance {tolerance:g} ({line}); whole episodes are "
+                "too coarse here: add episodes, change --val/--test or widen --tolerance"
+            )
+    return line
+
+
 def content_of_rows(data_path, episodes: np.ndarray) -> np.ndarray:
     """Each row's content group: its episode, or for a ``build-dataset`` DS/ the first episode
     with the same content hash, so that copies of a video stay on one side (a DS/ built
