@@ -70,6 +70,10 @@ def cvae_loss(
         kl_rows.append(gaussian_kl_rows(mu, logvar))
         error_rows.append(jnp.mean(jnp.square(reconstruction - visual), axis=-1))
     mse = reduce_rows(jnp.concatenate(error_rows), "mean", mask)
-    kl = reduce_rows(jnp.concatenate(kl_rows), objective.kl_reduction, mask)
+    kl_rows = jnp.concatenate(kl_rows)
+    kl = reduce_rows(kl_rows, objective.kl_reduction, mask)
     loss = objective.beta * kl + mse
-    return loss, {"loss": loss, "kl": kl, "mse": mse}
+    # The summed KL, and so the loss, grows with the rows of a batch: a partial batch (a
+    # validation set's last) scores lower. Per sample, batches of any size compare.
+    kl_per_sample = reduce_rows(kl_rows, "mean", mask)
+    return loss, {"loss": loss, "kl": kl, "mse": mse, "kl_per_sample": kl_per_sample}

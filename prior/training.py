@@ -128,14 +128,22 @@ def make_prior_epoch_fn(
 
 
 @functools.partial(jax.jit, static_argnames=("config", "objective"))
-def _batch_loss(params, batch, key, config, objective):
-    return cvae_loss(params, batch, key, config, objective)[0]
+def _batch_metrics(params, batch, key, config, objective):
+    return cvae_loss(params, batch, key, config, objective)[1]
 
 
 def validation_loss(
     params, data: dict, config, objective, batch_size: int, epoch: int | None = None
 ) -> float:
-    """The training objective on held-out pairs, averaged over batches (all rows).
+    """The training objective on held-out pairs, averaged over batches (all rows)."""
+    return validation_metrics(params, data, config, objective, batch_size, epoch)["loss"]
+
+
+def validation_metrics(
+    params, data: dict, config, objective, batch_size: int, epoch: int | None = None
+) -> dict[str, float]:
+    """The objective and its terms (``cvae_loss``'s metrics) on held-out pairs, each averaged
+    over batches (all rows).
 
     ``epoch=None``: one fixed key for every batch, so validation losses compare across epochs.
     With an epoch, each batch of each epoch draws its own z, as train_audio_prior.py's
@@ -145,11 +153,13 @@ def validation_loss(
     arrays = {"audio": data["audio"], "video": data["video"]}
     if epoch is None:
         return mean_over_batches(
-            lambda batch, _: _batch_loss(params, batch, key, config, objective), arrays, batch_size
+            lambda batch, _: _batch_metrics(params, batch, key, config, objective),
+            arrays,
+            batch_size,
         )
     epoch_key = jax.random.fold_in(key, epoch)
     return mean_over_batches(
-        lambda batch, index: _batch_loss(
+        lambda batch, index: _batch_metrics(
             params, batch, jax.random.fold_in(epoch_key, index), config, objective
         ),
         arrays,
@@ -212,11 +222,10 @@ def prior_fit_spec(
 
         def evaluate(s):
             epoch = int(s["epoch"]) if fresh_z else None
-            return {
-                "val_loss": validation_loss(
-                    s["params"], val_data, config, objective, batch_size, epoch
-                )
-            }
+            metrics = validation_metrics(
+                s["params"], val_data, config, objective, batch_size, epoch
+            )
+            return {f"val_{key}": value for key, value in metrics.items()}
 
     return FitSpec(
         run_dir=Path(run_dir),
@@ -248,6 +257,7 @@ def train_prior_run(
     data_on: str = "auto",
     device_data_budget: int | None = None,
     data_fingerprint: str | None = None,
+    tensorboard_dir=None,
 ) -> dict:
     """Trains (or resumes) a prior run. With validation data, ``best`` keeps the epoch of the
     lowest validation loss; without it, ``best`` is the lowest training loss. ``devices``:
@@ -274,6 +284,7 @@ def train_prior_run(
         checkpoint_every=checkpoint_every,
         on_epoch_end=on_epoch_end,
     )
+    spec.tensorboard_dir = tensorboard_dir
     return train_run(
         spec,
         record,

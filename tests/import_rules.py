@@ -20,6 +20,7 @@ JAXCLIP_ROOT = (
     "jaxclip.threefry_cpu",
     "jaxclip.fileio",
     "jaxclip.memory",
+    "jaxclip.progress",
 )
 # Floors of groups, lowest first; a group is a package and everything under it. Groups on one
 # floor never import each other.

@@ -29,6 +29,14 @@ def expected() -> dict:
     return json.loads((FIXTURE / "expected.json").read_text())
 
 
+def assert_printed(metrics: dict, printed: dict) -> None:
+    """The metrics the commit printed: counts and ranks exactly, means to float32 rounding
+    (numpy's summation order may differ between its releases)."""
+    assert sorted(metrics) == sorted(printed)
+    for key, value in printed.items():
+        assert metrics[key] == pytest.approx(value, rel=1e-6, abs=1e-9), key
+
+
 def eval_json(result) -> dict:
     assert result.code == 0, result.err
     return json.loads(result.out)
@@ -36,7 +44,7 @@ def eval_json(result) -> dict:
 
 def test_an_old_clip_run_evaluates_and_resumes_to_what_its_commit_printed(cli, old_runs, expected):
     run, data = old_runs / "clip_run", old_runs / "train.npz"
-    assert eval_json(cli("eval-clip", "--run", run, "--data", data)) == expected["eval_clip"]
+    assert_printed(eval_json(cli("eval-clip", "--run", run, "--data", data)), expected["eval_clip"])
 
     resumed = cli(
         "train-clip", "--train", data, "--out", run, "--epochs", "3", *CLIP_SHAPE,
@@ -44,7 +52,7 @@ def test_an_old_clip_run_evaluates_and_resumes_to_what_its_commit_printed(cli, o
     )  # fmt: skip
     assert resumed.code == 0, resumed.err
     after = eval_json(cli("eval-clip", "--run", run, "--data", data))
-    assert after == expected["eval_clip_after_resume_to_3_epochs"]
+    assert_printed(after, expected["eval_clip_after_resume_to_3_epochs"])
 
 
 def test_an_old_prior_run_evaluates_on_prior_data_from_an_old_clip_run(cli, old_runs, expected):
@@ -55,7 +63,7 @@ def test_an_old_prior_run_evaluates_on_prior_data_from_an_old_clip_run(cli, old_
     )  # fmt: skip
     assert made.code == 0, made.err
     metrics = eval_json(cli("eval-prior", "--run", old_runs / "prior_run", "--data", prior_data))
-    assert metrics == expected["eval_prior"]
+    assert_printed(metrics, expected["eval_prior"])
 
 
 def test_old_runs_export_the_same_tensors(cli, old_runs, expected, tmp_path):

@@ -79,6 +79,7 @@ def test_loss_matches_numpy_reference(groups):
     kl = -0.5 * np.sum(1 + logvar - mu**2 - np.exp(logvar))
     np.testing.assert_allclose(metrics["mse"], mse, rtol=1e-5)
     np.testing.assert_allclose(metrics["kl"], kl, rtol=1e-5)
+    np.testing.assert_allclose(metrics["kl_per_sample"], kl / 9, rtol=1e-5)
     np.testing.assert_allclose(loss, 0.5 * kl + mse, rtol=1e-5)
 
 
@@ -252,6 +253,9 @@ def test_best_checkpoint_is_the_epoch_of_lowest_validation_loss(tmp_path):
     records = read_metrics(tmp_path)
     best_epoch = min(records, key=lambda r: r["val_loss"])["epoch"]
     assert best_epoch != 12
+    for record in records:  # The objective's terms, and the KL per sample, beside the loss.
+        assert record["val_loss"] == pytest.approx(record["val_kl"] + record["val_mse"])
+        assert record["val_kl_per_sample"] < record["val_kl"]
     _, meta = read_checkpoint(checkpoint_path(tmp_path, "best"))
     assert meta["epoch"] == best_epoch
     _, last_meta = read_checkpoint(checkpoint_path(tmp_path, "last"))

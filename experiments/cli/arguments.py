@@ -82,6 +82,15 @@ def add_schedule_arguments(parser, *, epochs: int, batch_size: int, lr: float, r
     )
 
 
+def add_tensorboard_argument(parser) -> None:
+    parser.add_argument(
+        "--tensorboard",
+        metavar="DIR",
+        help="also write each epoch's metrics as TensorBoard scalars under DIR (needs the "
+        "tensorboard extra: pip install 'steve-audio[tensorboard]')",
+    )
+
+
 def add_precision_argument(parser, default: str | None = "float32") -> None:
     from jaxclip.nn.layers import PRECISIONS
 

@@ -157,9 +157,9 @@ def run_export(args) -> int:
 
 def run_goal(args) -> int:
     import numpy as np
-    from tqdm import tqdm
 
     from jaxclip.fileio import save_arrays
+    from jaxclip.progress import progress
     from policy_bridge.goal_encoder import AudioGoalEncoder, video_goal
     from policy_bridge.media.audio_io import collect_wavs
 
@@ -177,7 +177,7 @@ def run_goal(args) -> int:
     rows = []  # (goal, file, task, modality)
     if wavs:
         encoder = AudioGoalEncoder(args.bridge, args.ast, mode=args.mode, seed=args.seed)
-        for path, task in tqdm(wavs, desc="goal", unit="wav", file=sys.stderr):
+        for path, task in progress(wavs, desc="goal", unit="wav", file=sys.stderr):
             goal, warnings = encoder.encode_file(path)
             for warning in warnings:
                 print(f"warning: {warning}", file=sys.stderr)
@@ -186,7 +186,7 @@ def run_goal(args) -> int:
         from policy_bridge.models.mineclip_checkpoint import load_mineclip
 
         mineclip = load_mineclip(args.mineclip)
-        for path, task in tqdm(videos, desc="goal", unit="video", file=sys.stderr):
+        for path, task in progress(videos, desc="goal", unit="video", file=sys.stderr):
             goal, warnings = video_goal(mineclip, path)
             for warning in warnings:
                 print(f"warning: {warning}", file=sys.stderr)

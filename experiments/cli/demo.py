@@ -10,7 +10,8 @@ def register(subparsers) -> None:
         "--minutes",
         type=positive_float,
         default=3.0,
-        help="rough CPU time budget of the AV-CLIP training",
+        help="time budget of the AV-CLIP's training: the first epoch is timed and the run gets "
+        "as many epochs as fit (at least 3; validation and the other stages come on top)",
     )
     demo.set_defaults(handler=_run_demo)
 

@@ -13,6 +13,7 @@ from experiments.cli.arguments import (
     add_precision_argument,
     add_recipe_argument,
     add_schedule_arguments,
+    add_tensorboard_argument,
     array_input_help,
     non_negative_float,
     positive_int,
@@ -77,6 +78,7 @@ def register(subparsers) -> None:
     add_devices_argument(train)
     add_data_placement_arguments(train)
     add_distributed_arguments(train)
+    add_tensorboard_argument(train)
     add_matmul_precision_argument(train)
     train.add_argument(
         "--checkpoint-every",

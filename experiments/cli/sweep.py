@@ -1,6 +1,10 @@
 """``steve-audio sweep``: a grid of configs, each group of equal shapes one compiled program."""
 
-from experiments.cli.arguments import add_precision_argument, positive_int
+from experiments.cli.arguments import (
+    add_precision_argument,
+    add_tensorboard_argument,
+    positive_int,
+)
 from experiments.sweep.spec import DEFAULT_MAX_TRIALS
 
 
@@ -31,6 +35,7 @@ def register(subparsers) -> None:
         help=f"refuse a spec of more trials than this (default: {DEFAULT_MAX_TRIALS:,})",
     )
     add_precision_argument(sweep, default=None)
+    add_tensorboard_argument(sweep)
     sweep.set_defaults(handler=_run_sweep)
 
 

@@ -7,18 +7,20 @@ prior on its embeddings, exports both to
 torch, turns demo audio prompts into STEVE-1 goals, prints tables and writes ``curves.png``.
 """
 
+import math
 import sys
+import time
 from pathlib import Path
 
 from experiments.demo.bridge import run_bridge_demo
 from experiments.demo.dataset import run_dataset_demo
-from experiments.demo.plots import plot_curves
+from experiments.demo.plots import Panel, plot_curves
 from experiments.demo.sweep import run_sweep_demo
 from jaxclip.clip.config import ClipConfig
 from jaxclip.clip.run import train_clip_run
 from jaxclip.clip.training import embed_dataset, evaluate_clip
 from jaxclip.data.synth import synthesize
-from jaxclip.fileio import save_npz_atomic
+from jaxclip.fileio import read_json, save_npz_atomic, write_json_atomic
 from jaxclip.train.config import TrainConfig
 from jaxclip.train.rundir import read_metrics
 from prior.config import PriorConfig, PriorObjective, default_prior_train_config
@@ -26,9 +28,9 @@ from prior.evaluate import evaluate_prior
 from prior.training import load_prior_run, train_prior_run
 
 TRAIN_ROWS, HELD_OUT_ROWS = 12_288, 3_072
-# What the demo assumes the paper AV-CLIP trains on a 2-core CPU at batch 1024, to fit its
-# epochs into --minutes (BENCHMARKS.md has the measured rates).
-SAMPLES_PER_SECOND_ESTIMATE = 1_800
+MIN_CLIP_EPOCHS = 3
+CLIP_RUN = "clip_run"
+PLAN_FILE = "demo_plan.json"  # The AV-CLIP's epochs, fixed by the first run's calibration.
 PRIOR_EPOCHS = 150  # About a minute of CPU at the demo's size.
 
 
@@ -51,30 +53,61 @@ def print_table(title: str, rows: list[tuple[str, str, str]]) -> None:
         print(f"  {name:<{width}}  {value:>10}  {reference:>10}")
 
 
+def clip_epochs(out: Path, minutes: float, train_one_epoch) -> int:
+    """How many epochs the AV-CLIP trains: ``minutes`` of training over the first epoch's
+    time on this machine (``train_one_epoch`` trains it and returns its seconds), at least
+    three. The count is kept in ``PLAN_FILE``, so a rerun trains to the same epoch and prints
+    the same numbers."""
+    plan_path = out / PLAN_FILE
+    if plan_path.is_file():
+        return int(read_json(plan_path)["clip_epochs"])
+    run_record = out / CLIP_RUN / "run.json"
+    if run_record.is_file() and read_json(run_record)["epochs"] > 1:
+        return int(read_json(run_record)["epochs"])  # A run planned before the plan file.
+    seconds = train_one_epoch()
+    epochs = max(MIN_CLIP_EPOCHS, round(minutes * 60 / seconds))
+    print(
+        f"demo: the first epoch trained in {seconds:.1f} s, so --minutes {minutes:g} is "
+        f"{epochs} epochs",
+        file=sys.stderr,
+    )
+    write_json_atomic(plan_path, {"clip_epochs": epochs, "first_epoch_seconds": seconds})
+    return epochs
+
+
 def run_demo(args) -> int:
+    started = time.perf_counter()
     out = Path(args.out)
     if out.exists() and any(out.iterdir()):
         print(f"demo: reusing {out}; delete it for a fresh run", file=sys.stderr)
     out.mkdir(parents=True, exist_ok=True)
     run_dataset_demo(out)
     splits = _splits(out)
-    epochs = max(3, round(args.minutes * 60 * SAMPLES_PER_SECOND_ESTIMATE / TRAIN_ROWS))
     config, train_config = ClipConfig(), TrainConfig()
+    clip_dir = out / CLIP_RUN
+
+    def train_clip(epochs: int) -> dict:
+        return train_clip_run(
+            clip_dir,
+            config,
+            train_config,
+            splits["train"],
+            splits["val"],
+            epochs=epochs,
+            checkpoint_every=5,
+            resume=(clip_dir / "run.json").is_file(),
+        )
+
+    def train_one_epoch() -> float:
+        print(f"demo: AV-CLIP, timing its first epoch on {TRAIN_ROWS} pairs", file=sys.stderr)
+        train_clip(1)
+        return read_metrics(clip_dir)[0]["epoch_seconds"]
+
+    epochs = clip_epochs(out, args.minutes, train_one_epoch)
     print(
         f"demo: AV-CLIP, paper architecture, {TRAIN_ROWS} pairs, {epochs} epochs", file=sys.stderr
     )
-    clip_dir = out / "clip_run"
-    resume = (clip_dir / "run.json").is_file()
-    state = train_clip_run(
-        clip_dir,
-        config,
-        train_config,
-        splits["train"],
-        splits["val"],
-        epochs=epochs,
-        checkpoint_every=5,
-        resume=resume,
-    )
+    state = train_clip(epochs)
     metrics = evaluate_clip(state, splits["test"], config, train_config.batch_size)
     n = metrics["n"]
     print_table(
@@ -94,25 +127,57 @@ def run_demo(args) -> int:
         ],
     )
     run_sweep_demo(out)
-    prior_dir, _ = _train_and_evaluate_prior(out, state, splits, config)
+    prior_dir, prior_metrics = _train_and_evaluate_prior(out, state, splits, config)
     run_bridge_demo(out, clip_dir, prior_dir)
-    records = read_metrics(clip_dir)
-    prior_records = read_metrics(prior_dir)
     plot_curves(
-        [
-            ("AV-CLIP loss", records, ["train_loss", "val_loss"]),
-            (
-                "AV-CLIP validation retrieval",
-                records,
-                ["val_a2v_r1", "val_a2v_r5", "val_a2v_r10", "val_v2a_r1"],
-            ),
-            ("prior loss (beta*KL + MSE)", prior_records, ["train_loss", "val_loss"], True),
-            ("prior training terms", prior_records, ["train_mse", "train_kl"], True),
-        ],
+        demo_panels(
+            read_metrics(clip_dir),
+            read_metrics(prior_dir),
+            batch_size=train_config.batch_size,
+            val_rows=HELD_OUT_ROWS,
+            baseline_mse=prior_metrics["baseline_mse"],
+        ),
         out / "curves.png",
     )
     print(f"\nwrote {out / 'curves.png'}, the runs {clip_dir} and {prior_dir}")
+    print(f"demo: done in {(time.perf_counter() - started) / 60:.1f} min", file=sys.stderr)
     return 0
+
+
+def demo_panels(clip_records, prior_records, *, batch_size, val_rows, baseline_mse) -> list:
+    """curves.png: the AV-CLIP's loss and retrieval, and the prior's two terms per sample
+    (its summed-KL loss is not comparable between a full training batch and a partial one)."""
+    return [
+        Panel(
+            "AV-CLIP loss",
+            clip_records,
+            ["train_loss", "val_loss"],
+            "symmetric InfoNCE (nats)",
+            references={f"chance: ln {batch_size}": math.log(batch_size)},
+        ),
+        Panel(
+            f"AV-CLIP validation retrieval ({val_rows:,} pairs)",
+            clip_records,
+            ["val_a2v_r1", "val_a2v_r5", "val_a2v_r10", "val_v2a_r1"],
+            "recall@k (fraction of queries)",
+            references={f"chance R@10 = 10/{val_rows:,}": 10 / val_rows},
+        ),
+        Panel(
+            "prior reconstruction",
+            prior_records,
+            ["train_mse", "val_mse"],
+            "MSE per goal dimension",
+            log_y=True,
+            references={"predict the training mean (test)": baseline_mse},
+        ),
+        Panel(
+            "prior KL per sample",
+            prior_records,
+            ["train_kl_per_sample", "val_kl_per_sample"],
+            "KL(q(z|x,c) || N(0, I)) (nats)",
+            log_y=True,
+        ),
+    ]
 
 
 def _train_and_evaluate_prior(out: Path, clip_state, splits, config):

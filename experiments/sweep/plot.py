@@ -7,8 +7,13 @@ import numpy as np
 
 matplotlib.use("Agg")  # No display where sweeps run.
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from jaxclip.fileio import atomic_path  # noqa: E402
+
+LINE_STYLES = ("-", "--", ":", "-.")
+MARKERS = ("o", "s", "^", "v", "D", "x")
+MAX_LEGEND_TRIALS = 16  # Past this a legend hides the curves; results.csv names every trial.
 
 
 def plot_sweep(path, rows: list[dict], axes: list[str], metrics: dict[str, list[dict]]) -> None:
@@ -16,15 +21,25 @@ def plot_sweep(path, rows: list[dict], axes: list[str], metrics: dict[str, list[
         "val_loss" if any("val_loss" in r for m in metrics.values() for r in m) else ("train_loss")
     )
     best_key = f"best_{curve_key}"
-    figure, (curves, summary) = plt.subplots(1, 2, figsize=(13, 4.8))
-    for name, records in metrics.items():
+    settings = {row["trial"]: ", ".join(f"{axis}={row[axis]}" for axis in axes) for row in rows}
+    figure, (curves, summary) = plt.subplots(1, 2, figsize=(14, 5))
+    for number, (name, records) in enumerate(metrics.items()):
         points = [(r["epoch"], r[curve_key]) for r in records if curve_key in r]
         if points:
-            curves.plot(*zip(*points, strict=True), marker=".", label=name)
+            # Colour, dash and marker all vary, so trials that overlap stay apart.
+            curves.plot(
+                *zip(*points, strict=True),
+                linestyle=LINE_STYLES[number % len(LINE_STYLES)],
+                marker=MARKERS[number % len(MARKERS)],
+                markersize=4,
+                label=settings.get(name, name),
+            )
     curves.set_title(f"{curve_key} per trial")
     curves.set_xlabel("epoch")
+    curves.set_ylabel(curve_key)
+    curves.xaxis.set_major_locator(MaxNLocator(integer=True))
     curves.grid(alpha=0.3)
-    if len(metrics) <= 12:
+    if len(metrics) <= MAX_LEGEND_TRIALS:
         curves.legend(fontsize="small")
     if len(axes) >= 2:
         _heatmap(summary, rows, axes[0], axes[1], best_key, figure)
@@ -47,15 +62,20 @@ def _heatmap(axis, rows, x_axis: str, y_axis: str, key: str, figure) -> None:
         cell = (ys.index(row[y_axis]), xs.index(row[x_axis]))
         grid[cell] = value if np.isnan(grid[cell]) else min(grid[cell], value)
     image = axis.imshow(grid, cmap="viridis_r", aspect="auto")
+    finite = grid[np.isfinite(grid)]
+    low, high = (finite.min(), finite.max()) if finite.size else (0.0, 1.0)
     axis.set_xticks(range(len(xs)), [str(x) for x in xs])
     axis.set_yticks(range(len(ys)), [str(y) for y in ys])
     axis.set_xlabel(x_axis)
     axis.set_ylabel(y_axis)
     for (i, j), value in np.ndenumerate(grid):
         if not np.isnan(value):
-            axis.text(j, i, f"{value:.3g}", ha="center", va="center", color="white", fontsize=8)
+            # viridis_r is light at its low end: dark text there, light text on the dark cells.
+            light_cell = high == low or (value - low) / (high - low) < 0.5
+            colour = "black" if light_cell else "white"
+            axis.text(j, i, f"{value:.4g}", ha="center", va="center", color=colour, fontsize=10)
     axis.set_title(f"{key} (lower is better)")
-    figure.colorbar(image, ax=axis)
+    figure.colorbar(image, ax=axis, label=key)
 
 
 def _bars(axis, rows, x_axis: str, key: str) -> None:

@@ -14,7 +14,6 @@ import sys
 from pathlib import Path
 
 import jax
-from tqdm import tqdm
 
 from experiments.sweep.kinds import KINDS, load_kind_data
 from experiments.sweep.plot import plot_sweep
@@ -25,8 +24,10 @@ from jaxclip.data.pairs import fingerprint
 from jaxclip.errors import UserInputError
 from jaxclip.fileio import read_json, write_json_atomic, write_text_atomic
 from jaxclip.memory import check_fits
+from jaxclip.progress import progress
 from jaxclip.train.recipe import require_min_rows
 from jaxclip.train.rundir import read_metrics
+from jaxclip.train.scalars import check_scalar_dir
 from jaxclip.train.trials import group_devices, train_trials, trial_dir
 
 SWEEP_FILE = "sweep.json"
@@ -74,6 +75,7 @@ def run_sweep(args) -> int:
         "train_fingerprint": fingerprint(train),
         "val_fingerprint": fingerprint(val) if val is not None else None,
     }
+    check_scalar_dir(args.tensorboard)
     groups = group_trials(spec)
     chunk_size = args.max_parallel or max(len(names) for names in groups)
     for names in groups:  # Every group is checked before anything is written.
@@ -98,7 +100,7 @@ def run_sweep(args) -> int:
                     val,
                     identity["train_fingerprint"],
                 )
-                for name in tqdm(
+                for name in progress(
                     chunk,
                     desc=f"sweep group {number}/{len(groups)}: preparing",
                     unit="trial",
@@ -107,6 +109,8 @@ def run_sweep(args) -> int:
                     disable=len(chunk) < PREPARE_BAR_FROM,
                 )
             ]
+            for trial in trials if args.tensorboard else ():
+                trial.spec.tensorboard_dir = Path(args.tensorboard) / trial.name
             train_trials(
                 trials,
                 make_body(spec["trials"][chunk[0]]),

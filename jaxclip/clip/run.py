@@ -97,6 +97,7 @@ def train_clip_run(
     data_on: str = "auto",
     device_data_budget: int | None = None,
     data_fingerprint: str | None = None,
+    tensorboard_dir=None,
 ) -> dict:
     """Trains (or resumes) a run in ``run_dir``; returns the final train state.
 
@@ -124,6 +125,7 @@ def train_clip_run(
         checkpoint_every=checkpoint_every,
         on_epoch_end=on_epoch_end,
     )
+    spec.tensorboard_dir = tensorboard_dir
     batch_size, num_rows = train_config.batch_size, train_data["audio"].shape[0]
     one_row_tail = train_config.rules().train_partial_batch and num_rows % batch_size == 1
     notes = (

@@ -1,5 +1,6 @@
 """Evaluation-mode forward passes over whole datasets, in fixed-size chunks."""
 
+import jax
 import numpy as np
 
 
@@ -24,8 +25,9 @@ def apply_in_chunks(jitted_fn, *arrays: np.ndarray, chunk_size: int = 4096) -> n
     return np.concatenate(outputs, axis=0)
 
 
-def mean_over_batches(batch_fn, arrays: dict, batch_size: int) -> float:
-    """Mean of ``batch_fn(batch, index) -> scalar`` over consecutive batches, in order.
+def mean_over_batches(batch_fn, arrays: dict, batch_size: int):
+    """Mean of ``batch_fn(batch, index)`` over consecutive batches, in order: of a scalar, or
+    of each value of a dict of scalars.
 
     Every row counts: the trailing partial batch is a batch of its own, as the original's
     DataLoader (drop_last=False) makes it, and the mean is over batches, as its test loops
@@ -33,7 +35,7 @@ def mean_over_batches(batch_fn, arrays: dict, batch_size: int) -> float:
     """
     num_rows = next(iter(arrays.values())).shape[0]
     values = [
-        float(
+        jax.device_get(
             batch_fn(
                 {key: value[start : start + batch_size] for key, value in arrays.items()},
                 index,
@@ -41,4 +43,6 @@ def mean_over_batches(batch_fn, arrays: dict, batch_size: int) -> float:
         )
         for index, start in enumerate(range(0, num_rows, batch_size))
     ]
+    if isinstance(values[0], dict):
+        return {key: float(np.mean([value[key] for value in values])) for key in values[0]}
     return float(np.mean(values))

@@ -17,7 +17,6 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm import tqdm
 
 from jaxclip.errors import TrainingDivergedError, UserInputError
 from jaxclip.parallel.devices import replicated
@@ -27,6 +26,7 @@ from jaxclip.parallel.distributed import (
     is_multi_process,
     place_replicated,
 )
+from jaxclip.progress import progress
 from jaxclip.runlock import lock_run_dir
 from jaxclip.train.checkpoint import load_checkpoint, save_checkpoint
 from jaxclip.train.crash_hook import crash_point
@@ -43,6 +43,7 @@ from jaxclip.train.rundir import (
     write_metrics,
     write_run_record,
 )
+from jaxclip.train.scalars import scalar_logs
 
 
 @dataclasses.dataclass
@@ -65,6 +66,10 @@ class FitSpec:
     progress_label: str = "train"
     # Stored in every checkpoint beside the epoch: the run's config and data fingerprint.
     identity: dict = dataclasses.field(default_factory=dict)
+    # Where each epoch's metrics also go as TensorBoard scalars (jaxclip.train.scalars).
+    tensorboard_dir: Path | None = None
+    # The open ScalarLog while the run trains (set by scalar_logs), else None.
+    scalars: object = dataclasses.field(default=None, repr=False, compare=False)
 
 
 def run_identity(record: dict) -> dict:
@@ -272,6 +277,8 @@ def record_epoch(spec: FitSpec, epoch: int, record: dict, state: dict, best: Bes
     the ``last`` that names it.
     """
     append_metrics(spec.run_dir, record)
+    if spec.scalars is not None:
+        spec.scalars.write(record)
     crash_point("metrics-appended", epoch)
     best.offer(spec, epoch, record, state)
     if is_checkpoint_epoch(spec, epoch):
@@ -306,7 +313,7 @@ def fit(spec: FitSpec, run_epoch, state: dict, data: dict, records: list[dict], 
         seconds = time.perf_counter() - started
         print(f"{spec.progress_label}: compiled the epoch in {seconds:.1f} s", file=sys.stderr)
     saved_epoch = start
-    bar = tqdm(
+    bar = progress(
         total=spec.epochs,
         initial=start,
         desc=spec.progress_label,
@@ -315,32 +322,33 @@ def fit(spec: FitSpec, run_epoch, state: dict, data: dict, records: list[dict], 
         dynamic_ncols=True,
         disable=not main,
     )
-    try:
-        for epoch in range(start + 1, spec.epochs + 1):
-            started = time.perf_counter()
-            # Any hidden host<->device copy inside the epoch would be a bug: make it raise.
-            with jax.transfer_guard("disallow"):
-                state, metrics = compiled(state, data)
-            train = epoch_means(metrics)  # Reading the means back waits for the epoch.
-            seconds = time.perf_counter() - started
-            if main and not math.isfinite(train["loss"]):
-                best.write(spec)
-            check_finite_loss(train, epoch, checkpoint_path(spec.run_dir), saved_epoch)
-            if is_checkpoint_epoch(spec, epoch):
-                saved_epoch = epoch
-            if main:
-                # With several processes the bookkeeping reads process 0's own replica, so
-                # validation and checkpoints involve no other process.
-                local = host_copy(state) if several else state
-                record = epoch_record(spec, epoch, train, local, seconds)
-                records.append(record)
-                record_epoch(spec, epoch, record, local, best)
-                bar.update(1)
-                bar.set_postfix(_postfix(record, spec.select_best))
-            if spec.on_epoch_end:
-                spec.on_epoch_end(epoch)
-    finally:
-        bar.close()
+    with scalar_logs([(spec, start + 1)] if main else []):
+        try:
+            for epoch in range(start + 1, spec.epochs + 1):
+                started = time.perf_counter()
+                # Any hidden host<->device copy inside the epoch would be a bug: make it raise.
+                with jax.transfer_guard("disallow"):
+                    state, metrics = compiled(state, data)
+                train = epoch_means(metrics)  # Reading the means back waits for the epoch.
+                seconds = time.perf_counter() - started
+                if main and not math.isfinite(train["loss"]):
+                    best.write(spec)
+                check_finite_loss(train, epoch, checkpoint_path(spec.run_dir), saved_epoch)
+                if is_checkpoint_epoch(spec, epoch):
+                    saved_epoch = epoch
+                if main:
+                    # With several processes the bookkeeping reads process 0's own replica, so
+                    # validation and checkpoints involve no other process.
+                    local = host_copy(state) if several else state
+                    record = epoch_record(spec, epoch, train, local, seconds)
+                    records.append(record)
+                    record_epoch(spec, epoch, record, local, best)
+                    bar.set_postfix(_postfix(record, spec.select_best), refresh=False)
+                    bar.update(1)
+                if spec.on_epoch_end:
+                    spec.on_epoch_end(epoch)
+        finally:
+            bar.close()
     return state
 
 

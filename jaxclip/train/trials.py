@@ -41,7 +41,9 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm import tqdm
 
 from jaxclip.fileio import read_json
+from jaxclip.progress import progress
 from jaxclip.train.rundir import RUN_FILE, checkpoint_path
+from jaxclip.train.scalars import scalar_logs
 from jaxclip.train.trainer import (
     BestEpoch,
     FitSpec,
@@ -213,6 +215,7 @@ def train_trials(
         bests = [BestEpoch(best) for _, _, best in opened]
         scores = [math.inf] * len(todo)  # Each trial's lowest validation (or training) loss.
         done = [int(state["epoch"]) for state in states]
+        stack.enter_context(scalar_logs((t.spec, d + 1) for t, d in zip(todo, done, strict=True)))
         padding = -len(todo) % len(devices)
         lanes = todo + [todo[0]] * padding  # Padded lanes never advance: their limit is 0.
         limits = jnp.asarray([t.epochs for t in todo] + [0] * padding, jnp.int32)
@@ -237,7 +240,7 @@ def train_trials(
             file=sys.stderr,
         )
         first, last = min(done), max(t.epochs for t in todo)
-        bar = tqdm(total=last, initial=first, desc=label, unit="epoch", file=sys.stderr)
+        bar = progress(total=last, initial=first, desc=label, unit="epoch", file=sys.stderr)
         try:
             for epoch in range(first + 1, last + 1):
                 started = time.perf_counter()
@@ -264,8 +267,8 @@ def train_trials(
                     done[lane] = epoch
                     if epoch == trial.epochs:
                         finish_run(trial.spec.run_dir, trial.record, trial.epochs)
+                bar.set_postfix(_best_so_far(todo, scores), refresh=False)
                 bar.update(1)
-                bar.set_postfix(_best_so_far(todo, scores))
                 if on_epoch_end:
                     on_epoch_end(epoch)
         finally:

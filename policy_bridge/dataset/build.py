@@ -37,6 +37,7 @@ from jaxclip.data.dataset_dir import (
 )
 from jaxclip.errors import UserInputError
 from jaxclip.fileio import save_npz_atomic, write_json_atomic
+from jaxclip.progress import progress
 from jaxclip.runlock import LOCK_FILE, lock_run_dir
 from policy_bridge.dataset.window_encoder import EncoderCalls
 from policy_bridge.media.audio_io import decode_audio
@@ -224,7 +225,7 @@ def _verify_finished(manifest: dict, out: Path) -> list[str]:
     named in the list returned."""
     finished = [s for s in manifest["sources"] if s["status"] == DONE]
     damaged = []
-    for source in tqdm(
+    for source in progress(
         finished,
         desc="build-dataset: checking shards",
         unit="shard",
@@ -320,7 +321,7 @@ def _build_pending(manifest, videos, encoder, out: Path, settings: BuildSettings
     manifest["rows"] = sum(s.get("rows", 0) for s in manifest["sources"])
     write_json_atomic(out / MANIFEST_FILE, manifest)
     calls, windows, built, started = EncoderCalls(), 0, 0, time.perf_counter()
-    bar = tqdm(pending, desc="build-dataset", unit="video", file=sys.stderr, dynamic_ncols=True)
+    bar = progress(pending, desc="build-dataset", unit="video", file=sys.stderr, dynamic_ncols=True)
     for source in bar:
         path = videos[source["episode"]]
         task = path.parent.name if settings.task_from_folder else None

@@ -5,7 +5,7 @@ from pathlib import Path
 
 from jaxclip.errors import UserInputError
 from jaxclip.fileio import write_text_atomic
-from policy_bridge.models.ast_model import load_ast
+from policy_bridge.models.ast_model import hf_without_bars, load_ast
 from policy_bridge.models.mineclip_checkpoint import load_mineclip, official_attn_state_dict
 from policy_bridge.models.torch_files import save_torch_atomic
 
@@ -116,6 +116,7 @@ def write_random_encoders(out, size: str = "small", seed: int = 0) -> dict[str, 
     ast.classifier.layernorm.eps = HEAD_LAYER_NORM_EPS
     paths = {"mineclip": out / "mineclip_attn.pth", "ast": out / "ast"}
     save_torch_atomic(paths["mineclip"], {"state_dict": official_attn_state_dict(video)})
-    ast.save_pretrained(paths["ast"])
+    with hf_without_bars():
+        ast.save_pretrained(paths["ast"])
     write_text_atomic(out / "README.txt", RANDOM_NOTICE)
     return paths

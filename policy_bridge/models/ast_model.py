@@ -4,6 +4,7 @@ Loads an HF-format directory, or the original ``audioset_10_10_0.4593.pth`` (a D
 state_dict, ``module.``-prefixed, with a timm DeiT body) through ``convert_original_ast``.
 """
 
+import contextlib
 from pathlib import Path
 
 import numpy as np
@@ -142,6 +143,21 @@ def original_ast_state_dict(raw: dict) -> dict:
     return {key.removeprefix("module."): value for key, value in raw.items()}
 
 
+@contextlib.contextmanager
+def hf_without_bars():
+    """transformers draws its own bars for loading and saving a small model's weights, which
+    only clutter this project's output; they are off inside, as they were before, after."""
+    from transformers.utils import logging as hf_logging
+
+    enabled = hf_logging.is_progress_bar_enabled()
+    hf_logging.disable_progress_bar()
+    try:
+        yield
+    finally:
+        if enabled:
+            hf_logging.enable_progress_bar()
+
+
 def _load_hf_ast_dir(path: Path, model_class):
     """An HF directory: ``config.json`` and safetensors weights. A pickled
     ``pytorch_model.bin`` alone is refused, as every pickle is."""
@@ -154,7 +170,9 @@ def _load_hf_ast_dir(path: Path, model_class):
             + ("; its pytorch_model.bin is a pickle, which is refused" if pickled else "")
         )
     try:
-        return model_class.from_pretrained(path, local_files_only=True, use_safetensors=True).eval()
+        with hf_without_bars():
+            model = model_class.from_pretrained(path, local_files_only=True, use_safetensors=True)
+        return model.eval()
     except Exception as error:  # transformers and safetensors raise many types for bad files.
         first_line = (str(error).strip().splitlines() or [type(error).__name__])[0]
         raise UserInputError(f"{path}: not a loadable HF AST directory ({first_line})") from None
@@ -208,5 +226,6 @@ def save_random_ast(path: Path) -> Path:
         intermediate_size=384,
         num_labels=527,
     )
-    ASTForAudioClassification(config).save_pretrained(path)
+    with hf_without_bars():
+        ASTForAudioClassification(config).save_pretrained(path)
     return path

@@ -12,11 +12,11 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from jaxclip.data.pairs import load_arrays
 from jaxclip.errors import UserInputError
 from jaxclip.fileio import write_json_atomic, write_text_atomic
+from jaxclip.progress import progress
 from policy_bridge.rollout.metrics import ITEM_WORDS, EpisodeMetrics, task_metric
 from policy_bridge.rollout.recording import EpisodeRecorder
 
@@ -136,7 +136,7 @@ def run_rollouts(goals: dict, env, agent, *, seeds, steps: int, cond_scale: floa
     skipped = len(goals["goal"]) * len(seeds) - len(todo)
     if skipped:
         print(f"rollout: {skipped} finished episodes kept, {len(todo)} to run", file=sys.stderr)
-    with tqdm(total=len(todo) * steps, desc="rollout", unit="step", file=sys.stderr) as bar:
+    with progress(total=len(todo) * steps, desc="rollout", unit="step", file=sys.stderr) as bar:
         for goal_index, seed in todo:
             name = episode_name(goal_index, seed)
             goal = goals["goal"][goal_index][None]  # STEVE-1 wants (1, 512) float32.

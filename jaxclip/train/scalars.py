@@ -1,0 +1,64 @@
+"""Each epoch's metrics as TensorBoard scalars (``--tensorboard DIR``), beside metrics.jsonl.
+
+tensorboardX writes the event files; it is an optional extra (``steve-audio[tensorboard]``),
+imported only when a run asks for scalars. Every numeric field of an epoch's metrics line is
+one scalar, tagged with the field's name, at the epoch as its step.
+"""
+
+import contextlib
+from pathlib import Path
+
+from jaxclip.errors import UserInputError
+
+INSTALL_HINT = "pip install 'steve-audio[tensorboard]' (or pip install tensorboardX)"
+
+
+def check_scalar_dir(log_dir) -> None:
+    """Refuses ``--tensorboard DIR`` before training starts: tensorboardX missing, or DIR a
+    file."""
+    if log_dir is None:
+        return
+    try:
+        import tensorboardX  # noqa: F401
+    except ImportError:
+        raise UserInputError(f"--tensorboard needs tensorboardX: {INSTALL_HINT}") from None
+    if Path(log_dir).exists() and not Path(log_dir).is_dir():
+        raise UserInputError(f"--tensorboard {log_dir}: exists and is not a directory")
+
+
+class ScalarLog:
+    """One run's event file. ``first_epoch`` > 1 is a resume: the events of that epoch and
+    later, written before the run was stopped, are purged so TensorBoard shows each epoch
+    once, as metrics.jsonl (truncated to its checkpoint) does."""
+
+    def __init__(self, log_dir, first_epoch: int):
+        from tensorboardX import SummaryWriter
+
+        purge = first_epoch if first_epoch > 1 else None
+        self.writer = SummaryWriter(str(log_dir), purge_step=purge)
+
+    def write(self, record: dict) -> None:
+        for key, value in record.items():
+            if key != "epoch" and isinstance(value, int | float) and not isinstance(value, bool):
+                self.writer.add_scalar(key, value, record["epoch"])
+        self.writer.flush()  # A watcher sees each epoch as it ends.
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+@contextlib.contextmanager
+def scalar_logs(runs):
+    """Opens a ScalarLog (as ``spec.scalars``) for every ``(FitSpec, next epoch)`` whose spec
+    has a ``tensorboard_dir``; closes them all on the way out."""
+    opened = []
+    try:
+        for spec, first in runs:
+            if spec.tensorboard_dir is not None:
+                spec.scalars = ScalarLog(spec.tensorboard_dir, first)
+                opened.append(spec)
+        yield
+    finally:
+        for spec in opened:
+            spec.scalars.close()
+            spec.scalars = None
