@@ -34,7 +34,10 @@ def assert_printed(metrics: dict, printed: dict) -> None:
     (numpy's summation order may differ between its releases)."""
     assert sorted(metrics) == sorted(printed)
     for key, value in printed.items():
-        assert metrics[key] == pytest.approx(value, rel=1e-6, abs=1e-9), key
+        if isinstance(value, float):
+            assert metrics[key] == pytest.approx(value, rel=1e-6, abs=1e-9), key
+        else:  # Counts, the mode's name, a null task accuracy.
+            assert metrics[key] == value, key
 
 
 def eval_json(result) -> dict:
