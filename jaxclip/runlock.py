@@ -34,9 +34,10 @@ def _holder(fd: int) -> str:
     return "unknown"
 
 
-def lock_run_dir(run_dir, shown_as=None) -> RunLock:
-    """Takes the run's lock without waiting; a held lock is a one-line error naming its pid."""
-    fd = os.open(Path(run_dir) / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+def lock_run_dir(run_dir, shown_as=None, lock_file: str = LOCK_FILE) -> RunLock:
+    """Takes the run's lock without waiting; a held lock is a one-line error naming its pid.
+    ``lock_file``: another lock in the same directory, for writers of disjoint files."""
+    fd = os.open(Path(run_dir) / lock_file, os.O_RDWR | os.O_CREAT, 0o644)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PAIRING = ("tests/test_pairing.py", "tests/test_dataset.py")
+SCALE = ("tests/test_dataset_scale.py",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,9 +39,10 @@ MUTATIONS = (
     ),
     Mutation(
         "the skip applied to the audio only",
-        "policy_bridge/dataset/build.py",
-        "            starts,\n            settings.frame_sampling,",
-        "            starts - settings.skip_seconds,\n            settings.frame_sampling,",
+        "policy_bridge/dataset/decode.py",
+        "PreparedVideo(audio.waveform, starts, ticks, video.origin_s, streams)",
+        "PreparedVideo(audio.waveform, starts, ticks, video.origin_s - settings.skip_seconds, "
+        "streams)",
     ),
     Mutation(
         "audio offsets at 44.1 kHz",
@@ -128,6 +130,20 @@ MUTATIONS = (
         "        origin = container_origin(container) if origin_s is None else origin_s\n",
         "        origin = container_origin(container) if origin_s is None else origin_s\n"
         "        origin += probe_video(path).span.start_s\n",
+    ),
+    Mutation(
+        "a decode worker's frames reach the encoder out of order",
+        "policy_bridge/dataset/decode.py",
+        "yield from zip(ticks.tolist(), frames, strict=True)",
+        "yield from zip(ticks.tolist(), frames[::-1], strict=True)",
+        SCALE,
+    ),
+    Mutation(
+        "a copy in another shard keeps its rows in the merge",
+        "policy_bridge/dataset/merge.py",
+        'if first_episode == source["episode"]:',
+        'if first_episode == source["episode"] or source["status"] == DONE:',
+        SCALE,
     ),
 )
 

@@ -171,27 +171,26 @@ def test_resume_redoes_only_the_interrupted_video(cli, media, monkeypatch, tmp_p
     import policy_bridge.dataset.build as build
 
     out = tmp_path / "DS"
-    real, seen = build.video_rows, []
+    real, seen = build.encode_rows, []
 
-    def interrupt_on_third(*args, **kwargs):
-        seen.append(args[1].name)
+    def interrupt_on_third(encoder, prepared, frames, episode, *rest):
+        seen.append(episode)
         if len(seen) == 3:
             raise KeyboardInterrupt
-        return real(*args, **kwargs)
+        return real(encoder, prepared, frames, episode, *rest)
 
-    monkeypatch.setattr(build, "video_rows", interrupt_on_third)
-    assert cli(*build_args(media, out)).code == 130
+    here = ["--decode-workers", "0"]  # The patched encoder runs in this process.
+    monkeypatch.setattr(build, "encode_rows", interrupt_on_third)
+    assert cli(*build_args(media, out, *here)).code == 130
     first_shard = shard_path(out, 0).read_bytes()
-    monkeypatch.setattr(
-        build, "video_rows", lambda *a, **k: (seen.append(a[1].name), real(*a, **k))[1]
-    )
+    monkeypatch.setattr(build, "encode_rows", lambda *a: (seen.append(a[3]), real(*a))[1])
     seen.clear()
-    assert cli(*build_args(media, out)).code == 0
-    assert seen == ["d.mp4", "a.mp4"]  # Episodes 2 and 3; 0 and 1 were finished.
+    assert cli(*build_args(media, out, *here)).code == 0
+    assert seen == [2, 3]  # cave/d.mp4 and forest/a.mp4; episodes 0 and 1 were finished.
     assert shard_path(out, 0).read_bytes() == first_shard
     before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
     seen.clear()
-    assert cli(*build_args(media, out)).code == 0 and seen == []  # Finished: nothing changes.
+    assert cli(*build_args(media, out, *here)).code == 0 and seen == []  # Finished: no change.
     assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
     result = cli(*build_args(media, out, "--frame-sampling", "stride"))
     assert_clean_failure(result, "other settings")

@@ -58,7 +58,7 @@ def _hours(rate: float) -> str:
 
 
 def run_device_report(args, config: ClipConfig | None = None) -> int:
-    platform = args.device
+    platform = "gpu" if args.device == "cuda" else args.device
     _check_platform(platform)
     config = config or ClipConfig()
     batch_size, steps = args.batch_size, args.steps

@@ -14,7 +14,7 @@ DEVICE_REPORT = "clip --device"  # bench clip --device is a report of its own, w
 # bench that would ignore it is refused, even when typed with its default value.
 APPLIES = {
     "batch_size": {"clip", DEVICE_REPORT, "sweep", "stream"},
-    "rounds": {"clip", DEVICE_REPORT, "prior", "sweep", "checksum"},
+    "rounds": {"clip", DEVICE_REPORT, "prior", "sweep", "checksum", "dataset"},
     "steps": {"clip", DEVICE_REPORT, "prior", "sweep"},
     "seconds": {"dataset"},
     "size": {"dataset"},
@@ -22,8 +22,9 @@ APPLIES = {
     "matmul_precision": {"clip", DEVICE_REPORT, "prior"},
     "profile": {"clip", "prior"},
     "gigabytes": {"stream", "checksum"},
-    "device": {"clip", DEVICE_REPORT},
+    "device": {"clip", DEVICE_REPORT, "dataset"},
     "devices": {DEVICE_REPORT},
+    "decode_workers": {"dataset"},
 }
 DEFAULTS = {
     "batch_size": 1024,
@@ -87,16 +88,24 @@ def register(subparsers) -> None:
     )
     bench.add_argument(
         "--device",
-        choices=("cpu", "gpu"),
+        choices=("cpu", "gpu", "cuda"),
         default=None,
-        help="clip only: report samples/s, torch on the same device and the paper recipe's "
-        "projected wall time on this platform (gpu: a CUDA machine)",
+        help="clip: report samples/s, torch on the same device and the paper recipe's "
+        "projected wall time on this platform; dataset: where the encoders run (gpu and cuda "
+        "both mean a CUDA GPU)",
     )
     bench.add_argument(
         "--devices",
         type=positive_int,
         default=None,
         help="clip --device only: train on N devices and report the scaling from 1",
+    )
+    bench.add_argument(
+        "--decode-workers",
+        type=positive_int,
+        default=None,
+        help="dataset: decode workers of the whole build, against 0 (default: the usable "
+        "cores minus one, at least 1)",
     )
     bench.set_defaults(handler=_run_bench)
 

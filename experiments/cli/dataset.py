@@ -14,7 +14,7 @@ def register(subparsers) -> None:
         "build-dataset", help="gameplay videos -> paired AST / MineCLIP window embeddings"
     )
     build.add_argument(
-        "--videos", required=True, help="a directory of videos, or a text file of video paths"
+        "--videos", help="a directory of videos, or a text file of video paths (or --merge)"
     )
     build.add_argument(
         "--encoders", help="the original full avclip.pth: MineCLIP and AST from one file"
@@ -60,10 +60,39 @@ def register(subparsers) -> None:
         help="where the encoders run; auto: cuda when torch sees one",
     )
     build.add_argument(
-        "--autocast", action="store_true", help="CUDA only: run the encoders in float16"
+        "--autocast",
+        action="store_true",
+        help="run the encoders under torch.autocast: float16 on CUDA, bfloat16 on CPU (fast "
+        "where the CPU has AMX, slow where it has not); outputs stay float32",
+    )
+    build.add_argument(
+        "--decode-workers",
+        type=non_negative_int,
+        default=None,
+        help="processes that decode videos while this one encodes; 0 decodes here (default: "
+        "with --device cuda the usable cores minus one, on a CPU 0: the encoders use every core)",
     )
     build.add_argument(
         "--task-from-folder", action="store_true", help="label rows with the parent folder name"
+    )
+    build.add_argument(
+        "--num-shards",
+        type=positive_int,
+        default=1,
+        help="split the build over N processes (machines, array tasks); each builds the videos "
+        "whose episode number is --shard-index mod N, with a manifest of its own",
+    )
+    build.add_argument(
+        "--shard-index",
+        type=non_negative_int,
+        default=0,
+        help="which of the --num-shards processes this is, from 0",
+    )
+    build.add_argument(
+        "--merge",
+        nargs="+",
+        metavar="DS",
+        help="instead of building: join the shard builds in these DS/ directories into --out",
     )
     build.set_defaults(handler=run_build_dataset)
 
@@ -92,16 +121,25 @@ def _overlap(text: str) -> float:
 
 
 def run_build_dataset(args) -> int:
-    from policy_bridge.dataset.build import BuildSettings, build_dataset, collect_videos
+    from policy_bridge.dataset.build import BuildSettings, Shard, build_dataset, collect_videos
+    from policy_bridge.dataset.decode import default_decode_workers
     from policy_bridge.dataset.encoders import load_dataset_encoders, pick_device
-    from policy_bridge.dataset.window_encoder import WindowEncoder
+    from policy_bridge.dataset.window_encoder import WindowEncoder, encoder_precision
 
+    if args.merge:
+        return _run_merge(args)
+    if not args.videos:
+        raise UserInputError("build-dataset needs --videos (or --merge DS ... to join shards)")
+    if args.shard_index >= args.num_shards:
+        raise UserInputError(
+            f"--shard-index {args.shard_index} is not below --num-shards {args.num_shards}"
+        )
+    shard = Shard(args.shard_index, args.num_shards) if args.num_shards > 1 else None
     videos = collect_videos(args.videos)  # Every listed file must exist before any work.
     device = pick_device(args.device)
-    if args.autocast and device != "cuda":
-        raise UserInputError("--autocast needs --device cuda")
     video_encoder, ast, identity = load_dataset_encoders(args.encoders, args.mineclip, args.ast)
     settings = BuildSettings(
+        encoder_precision=encoder_precision(device, args.autocast),
         skip_seconds=args.skip_seconds,
         overlap=args.overlap,
         frame_sampling=args.frame_sampling,
@@ -112,8 +150,38 @@ def run_build_dataset(args) -> int:
     encoder = WindowEncoder(
         video_encoder, ast, device=device, batch_size=args.batch_size, autocast=args.autocast
     )
-    report = build_dataset(videos, encoder, args.out, settings, identity)
+    workers = args.decode_workers
+    if workers is None:
+        workers = default_decode_workers(device)
+    report = build_dataset(videos, encoder, args.out, settings, identity, workers, shard)
     print(closing_line(args.out, report), file=sys.stderr)
+    if shard:
+        print(
+            f"build-dataset: shard {shard.index} of {shard.count} done; once every shard is, "
+            f"join them: steve-audio build-dataset --merge DS... --out {args.out}",
+            file=sys.stderr,
+        )
+    return 0
+
+
+BUILD_ONLY = ("videos", "encoders", "mineclip", "ast", "autocast", "decode_workers")
+
+
+def _run_merge(args) -> int:
+    from policy_bridge.dataset.merge import merge_datasets
+
+    given = [name for name in BUILD_ONLY if getattr(args, name) not in (None, False)]
+    if given or args.num_shards != 1:
+        flags = [f"--{name.replace('_', '-')}" for name in given or ["num_shards"]]
+        raise UserInputError(f"--merge joins finished shards; it takes no {', '.join(flags)}")
+    manifest = merge_datasets(args.merge, args.out)
+    sources = manifest["sources"]
+    built = sum(s["status"] == DONE for s in sources)
+    print(
+        f"merged {len(args.merge)} DS/ into {args.out}: {manifest['rows']} windows in {built} "
+        f"shards from {len(sources)} videos",
+        file=sys.stderr,
+    )
     return 0
 
 

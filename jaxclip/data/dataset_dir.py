@@ -16,6 +16,9 @@ from jaxclip.errors import UserInputError
 from jaxclip.fileio import read_json
 
 MANIFEST_FILE = "manifest.json"
+# One process of a build split over N (``--num-shards N --shard-index I``) writes its own
+# manifest; ``build-dataset --merge`` joins them into MANIFEST_FILE, its only writer.
+SHARD_MANIFEST_GLOB = "manifest.shard-*-of-*.json"
 SHARDS_DIR = "shards"
 DONE = "done"
 SKIPPED = "skipped"
@@ -35,9 +38,15 @@ def shard_path(dataset_dir, episode: int) -> Path:
     return Path(dataset_dir) / SHARDS_DIR / f"{episode:05d}.npz"
 
 
-def read_manifest(dataset_dir) -> dict:
-    """The manifest, every field the readers use checked for presence and type."""
-    path = Path(dataset_dir) / MANIFEST_FILE
+def shard_manifest_name(index: int, count: int) -> str:
+    return f"manifest.shard-{index}-of-{count}.json"
+
+
+def read_manifest(dataset_dir, name: str = MANIFEST_FILE, episodes=None) -> dict:
+    """A manifest, every field the readers use checked for presence and type. ``episodes``:
+    the episode each source must have, in order (default 0, 1, 2, ...; a shard's manifest
+    lists every N-th)."""
+    path = Path(dataset_dir) / name
     manifest = read_json(path)
     if not isinstance(manifest, dict) or not isinstance(manifest.get("sources"), list):
         raise UserInputError(f"{path}: not a build-dataset manifest (no list of sources)")
@@ -60,7 +69,8 @@ def read_manifest(dataset_dir) -> dict:
                     f"sources[{number}] {field!r} is {type(value).__name__}, not "
                     + " or ".join(t.__name__ for t in types),
                 )
-        if source["episode"] != number:
+        expected = number if episodes is None else episodes[number]
+        if source["episode"] != expected:
             raise _damaged(path, f"sources[{number}] is numbered episode {source['episode']}")
     return manifest
 

@@ -163,13 +163,18 @@ def load_arrays(path, mapped: bool = False) -> dict[str, np.ndarray]:
     """Arrays from an .npz, a torch ``.pt``/``.pth`` dict of tensors, a built ``DS/``, or a
     directory of ``.npy`` files (memory-mapped). ``mapped``: a ``DS/``'s shards stay
     memory-mapped, not concatenated (``RowShards``), for a dataset streamed from the host."""
-    from jaxclip.data.dataset_dir import is_dataset_dir, load_dataset_dir
+    from jaxclip.data.dataset_dir import SHARD_MANIFEST_GLOB, is_dataset_dir, load_dataset_dir
 
     path = Path(path)
     if is_dataset_dir(path):
         return load_dataset_dir(path, mapped)
     if is_npy_dir(path):
         return load_npy_dir(path)
+    if path.is_dir() and any(path.glob(SHARD_MANIFEST_GLOB)):
+        raise UserInputError(
+            f"{path}: holds the shards of a split build but no manifest.json; join them with "
+            f"steve-audio build-dataset --merge {path} --out {path}"
+        )
     if path.is_dir():
         raise UserInputError(
             f"{path}: is a directory, expected an .npz or .pt file, a directory with "

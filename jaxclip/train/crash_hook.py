@@ -5,7 +5,8 @@ kill lands exactly there rather than after a guessed delay. Unset, it does nothi
 
 Points: ``metrics-appended`` (the epoch's line is in metrics.jsonl, its checkpoint not yet
 written), ``checkpoint-unrenamed`` (the checkpoint's temporary file is complete, not yet
-renamed), ``checkpoint-renamed`` (the checkpoint is in place).
+renamed), ``checkpoint-renamed`` (the checkpoint is in place); for ``build-dataset``,
+``shard-written:EPISODE`` (the video's shard file is in place, the manifest not yet updated).
 """
 
 import os

@@ -29,9 +29,11 @@ from jaxclip.data.dataset_dir import (
     DUPLICATE,
     MANIFEST_FILE,
     PENDING,
+    SHARD_MANIFEST_GLOB,
     SHARDS_DIR,
     SKIPPED,
     read_manifest,
+    shard_manifest_name,
     shard_path,
     shard_problem,
 )
@@ -39,11 +41,10 @@ from jaxclip.errors import UserInputError
 from jaxclip.fileio import save_npz_atomic, write_json_atomic
 from jaxclip.progress import progress
 from jaxclip.runlock import LOCK_FILE, lock_run_dir
+from jaxclip.train.crash_hook import crash_point
+from policy_bridge.dataset.decode import PreparedVideo, decoded_videos, prepare_video, video_frames
 from policy_bridge.dataset.window_encoder import EncoderCalls
-from policy_bridge.media.audio_io import decode_audio
 from policy_bridge.media.timeline import MediaError
-from policy_bridge.media.video import probe_video
-from policy_bridge.media.windows import WINDOW_SECONDS, paired_window_starts
 
 VIDEO_SUFFIXES = (".mp4", ".mkv", ".webm", ".mov", ".avi", ".m4v")
 
@@ -58,6 +59,13 @@ class BuildSettings:
     resize: str = "linear"  # cv2's filter to 160x256: linear (MineCLIP's, STEVE-1's) or area.
     audio_stream: int = 0  # Which audio stream: recordings with a microphone track have two.
     task_from_folder: bool = False  # Label rows with the video's parent folder name.
+    # What the encoders computed in: float32, or under --autocast bfloat16 (CPU) or float16
+    # (CUDA). Rows of different precisions never share a DS/.
+    encoder_precision: str = "float32"
+
+
+# Manifests written before a setting existed were built with its default.
+SETTINGS_ADDED_SINCE = {"encoder_precision": "float32"}
 
 
 def file_digest(path, chunk_size: int = 1 << 22) -> str:
@@ -118,50 +126,26 @@ def unusable_entry(path: Path) -> str | None:
     return None
 
 
-def video_rows(encoder, path: Path, episode: int, task: str | None, settings, calls):
-    """(the shard's arrays, the manifest's record of the streams) of one video; MediaError
-    when it cannot give a window.
-
-    Both streams are read on the container's clock; windows cover only the span where both
-    have data, and those that overlap a hole of either stream are dropped (and counted).
-    """
-    audio = decode_audio(path, settings.audio_stream)
-    video = probe_video(path)
-    starts, dropped = paired_window_starts(
-        (audio.span, video.span), settings.skip_seconds, settings.overlap
-    )
-    streams = {
-        "clock_origin_s": round(audio.origin_s, 6),
-        "audio": {"stream": settings.audio_stream, **audio.record()},
-        "video": video.record(),
-        "windows_dropped": int(dropped.size),
-    }
-    if starts.size == 0:
-        begin = max(audio.span.start_s, video.span.start_s)
-        end = min(audio.span.end_s, video.span.end_s)
-        reason = (
-            f"too short: audio and frames together cover {begin:.2f}-{end:.2f} s, no "
-            f"{WINDOW_SECONDS:g} s window after the {settings.skip_seconds:g} s skip"
-        )
-        if dropped.size:
-            reason = f"every window ({dropped.size}) overlaps a hole in a stream"
-        raise MediaError(reason)
+def encode_rows(encoder, prepared: PreparedVideo, frames, episode: int, task, settings, calls):
+    """The shard's arrays of one prepared video, its ``frames`` decoded here or by a worker."""
+    starts = prepared.starts
     rows = {
-        "audio": encoder.audio_logits(audio.waveform, starts),
-        "video": encoder.video_embeddings(
-            path,
-            starts,
-            settings.frame_sampling,
-            calls,
-            resize=settings.resize,
-            origin_s=video.origin_s,
-        ),
+        "audio": encoder.audio_logits(prepared.waveform, starts),
+        "video": encoder.embed_frames(frames, starts, settings.frame_sampling, calls),
         "episode": np.full(starts.shape, episode, np.int32),
         "start_s": starts.astype(np.float32),
     }
     if task is not None:
         rows["task"] = np.array([task] * starts.size)
-    return rows, streams
+    return rows
+
+
+def video_rows(encoder, path: Path, episode: int, task: str | None, settings, calls):
+    """(the shard's arrays, the manifest's record of the streams) of one video, decoded and
+    encoded in this process; MediaError when it cannot give a window."""
+    prepared = prepare_video(path, settings)
+    frames = video_frames(path, prepared, settings)
+    return encode_rows(encoder, prepared, frames, episode, task, settings, calls), prepared.streams
 
 
 def _source_entry(path: Path, episode: int) -> dict:
@@ -194,10 +178,12 @@ def mark_duplicates(sources: list[dict]) -> None:
 
 
 def _check_resumable(manifest: dict, settings: dict, encoders: dict, sources: list, out) -> None:
-    if manifest.get("settings") != settings:
+    stored = manifest.get("settings")
+    if isinstance(stored, dict):
+        stored = {**SETTINGS_ADDED_SINCE, **stored}
+    if stored != settings:
         raise UserInputError(
-            f"{out}: was built with other settings ({manifest.get('settings')}); "
-            "use a new --out or the same settings"
+            f"{out}: was built with other settings ({stored}); use a new --out or the same settings"
         )
     if manifest.get("encoders") != encoders:
         raise UserInputError(
@@ -253,12 +239,43 @@ class BuildReport:
     checked: int = 0  # Finished shards verified intact.
 
 
-def build_dataset(videos, encoder, out, settings: BuildSettings, encoders: dict) -> BuildReport:
-    """Builds or continues ``out``. A build where no video gives a window leaves no ``out``."""
+@dataclasses.dataclass(frozen=True)
+class Shard:
+    """One of ``count`` processes of a build: it builds the videos whose episode number is
+    ``index`` mod ``count``, into its own manifest and lock, so that processes sharing a DS/
+    never write the same file."""
+
+    index: int
+    count: int
+
+    @property
+    def manifest_name(self) -> str:
+        return shard_manifest_name(self.index, self.count)
+
+    @property
+    def lock_file(self) -> str:
+        return f"{LOCK_FILE}.shard-{self.index}-of-{self.count}"
+
+    def episodes(self, videos: int) -> list[int]:
+        return list(range(self.index, videos, self.count))
+
+
+def build_dataset(
+    videos,
+    encoder,
+    out,
+    settings: BuildSettings,
+    encoders: dict,
+    decode_workers: int = 0,
+    shard: Shard | None = None,
+) -> BuildReport:
+    """Builds or continues ``out``. A build where no video gives a window leaves no ``out``
+    (a shard's build keeps its manifest: the merge decides)."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserInputError(f"{out}: exists and is not a directory; use a new --out")
-    sources = [_source_entry(path, episode) for episode, path in enumerate(videos)]
+    episodes = shard.episodes(len(videos)) if shard else list(range(len(videos)))
+    sources = [_source_entry(videos[episode], episode) for episode in episodes]
     settings_record = dataclasses.asdict(settings)
     manifest = {
         "tool": "steve-audio",
@@ -267,12 +284,19 @@ def build_dataset(videos, encoder, out, settings: BuildSettings, encoders: dict)
         "encoders": encoders,
         "sources": sources,
     }
-    resumed = (out / MANIFEST_FILE).is_file()
+    if shard:
+        manifest["shard"] = {"index": shard.index, "count": shard.count, "videos": len(videos)}
+    name = shard.manifest_name if shard else MANIFEST_FILE
+    resumed = (out / name).is_file()
     if resumed:
-        previous = read_manifest(out)
+        previous = read_manifest(out, name, episodes)
         _check_resumable(previous, settings_record, encoders, sources, out)
+        if previous.get("shard") != manifest.get("shard"):
+            raise UserInputError(
+                f"{out}/{name}: was built as {previous.get('shard')}, not {manifest['shard']}"
+            )
         manifest = previous
-    elif out.is_dir() and any(out.iterdir()):
+    elif out.is_dir() and not _may_start_in(out, shard):
         raise UserInputError(
             f"{out}: exists, is not empty and holds no build manifest; use a new --out"
         )
@@ -282,22 +306,38 @@ def build_dataset(videos, encoder, out, settings: BuildSettings, encoders: dict)
                 print(f"warning: {source['path']}: skipped: {source['reason']}", file=sys.stderr)
         mark_duplicates(sources)
     out.mkdir(parents=True, exist_ok=True)
-    lock = lock_run_dir(out)
+    lock = lock_run_dir(out, lock_file=shard.lock_file if shard else LOCK_FILE)
     try:
         report = BuildReport(manifest)
         if resumed:
             report.rebuilt = _verify_finished(manifest, out)
             finished = sum(s["status"] == DONE for s in manifest["sources"])
             report.checked = finished
-        report.built = _build_pending(manifest, videos, encoder, out, settings)
+        report.built = _build_pending(
+            manifest, videos, encoder, out, settings, decode_workers, name
+        )
     finally:
         lock.release()
-    if not any(s["status"] == DONE for s in manifest["sources"]):
+    if not shard and not any(s["status"] == DONE for s in manifest["sources"]):
         _remove_empty_build(out)
         raise UserInputError(
             f"{out}: no video gave a window (see the warnings above); nothing was kept"
         )
     return report
+
+
+def _may_start_in(out: Path, shard: Shard | None) -> bool:
+    """A new build starts in an empty directory; a shard also beside other shards' files."""
+    entries = list(out.iterdir())
+    if shard is None:
+        return not entries
+    return all(
+        entry.name == SHARDS_DIR
+        or entry.match(SHARD_MANIFEST_GLOB)
+        or entry.name.startswith(LOCK_FILE)
+        or entry.name.startswith(".")  # Atomic writes' temporary files.
+        for entry in entries
+    )
 
 
 def _remove_empty_build(out: Path) -> None:
@@ -310,7 +350,9 @@ def _remove_empty_build(out: Path) -> None:
             folder.rmdir()
 
 
-def _build_pending(manifest, videos, encoder, out: Path, settings: BuildSettings) -> int:
+def _build_pending(
+    manifest, videos, encoder, out: Path, settings: BuildSettings, decode_workers: int, name: str
+) -> int:
     """Encodes the pending sources; returns how many gave rows."""
     pending = [s for s in manifest["sources"] if s["status"] == PENDING]
     kept = len(manifest["sources"]) - len(pending)
@@ -318,27 +360,46 @@ def _build_pending(manifest, videos, encoder, out: Path, settings: BuildSettings
         print(f"build-dataset: {kept} videos already done, {len(pending)} to go", file=sys.stderr)
     if not pending:
         return 0  # A finished build: nothing is rewritten.
-    manifest["rows"] = sum(s.get("rows", 0) for s in manifest["sources"])
-    write_json_atomic(out / MANIFEST_FILE, manifest)
-    calls, windows, built, started = EncoderCalls(), 0, 0, time.perf_counter()
-    bar = progress(pending, desc="build-dataset", unit="video", file=sys.stderr, dynamic_ncols=True)
-    for source in bar:
-        path = videos[source["episode"]]
+    update_totals(manifest)
+    write_json_atomic(out / name, manifest)
+    windows, built, started = 0, 0, time.perf_counter()
+    by_episode = {source["episode"]: source for source in pending}
+    jobs = [(source["episode"], videos[source["episode"]]) for source in pending]
+    bar = progress(total=len(jobs), desc="build-dataset", unit="video", file=sys.stderr)
+    for episode, prepared, frames in decoded_videos(jobs, settings, decode_workers):
+        source, path = by_episode[episode], videos[episode]
         task = path.parent.name if settings.task_from_folder else None
+        calls = EncoderCalls()
         try:
-            rows, streams = video_rows(encoder, path, source["episode"], task, settings, calls)
+            if isinstance(prepared, MediaError):
+                raise prepared
+            rows = encode_rows(encoder, prepared, frames, episode, task, settings, calls)
         except MediaError as error:
             source.update(status=SKIPPED, reason=str(error))
             tqdm.write(f"warning: {path}: skipped: {error}", file=sys.stderr)
         else:
-            save_npz_atomic(shard_path(out, source["episode"]), rows)
+            save_npz_atomic(shard_path(out, episode), rows)
+            crash_point("shard-written", episode)
             windows += rows["audio"].shape[0]
             built += 1
-            source.update(status=DONE, rows=int(rows["audio"].shape[0]), **streams)
-        manifest["rows"] = sum(s.get("rows", 0) for s in manifest["sources"])
-        manifest["frames_encoded_per_window"] = round(calls.per_window(), 3)
-        write_json_atomic(out / MANIFEST_FILE, manifest)
+            source.update(
+                status=DONE,
+                rows=int(rows["audio"].shape[0]),
+                frames_encoded=calls.frames,
+                **prepared.streams,
+            )
+        update_totals(manifest)
+        write_json_atomic(out / name, manifest)
         rate = windows / max(time.perf_counter() - started, 1e-9)
-        bar.set_postfix({"windows": windows, "windows/s": f"{rate:.1f}"})
+        bar.set_postfix({"windows": windows, "windows/s": f"{rate:.1f}"}, refresh=False)
+        bar.update(1)
     bar.close()
     return built
+
+
+def update_totals(manifest: dict) -> None:
+    """The manifest's rows, and the image-encoder calls per window over its built videos."""
+    done = [s for s in manifest["sources"] if s["status"] == DONE]
+    manifest["rows"] = sum(s["rows"] for s in done)
+    frames = sum(s.get("frames_encoded", 0) for s in done)
+    manifest["frames_encoded_per_window"] = round(frames / max(manifest["rows"], 1), 3)

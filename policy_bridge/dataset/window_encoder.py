@@ -14,7 +14,12 @@ import functools
 import numpy as np
 
 from policy_bridge.media.video import timeline_frames
-from policy_bridge.media.windows import FRAMES_PER_WINDOW, WINDOW_SECONDS, window_ticks
+from policy_bridge.media.windows import (
+    FRAMES_PER_WINDOW,
+    WINDOW_SECONDS,
+    needed_ticks,
+    window_ticks,
+)
 from policy_bridge.models.ast_model import ast_logits
 from policy_bridge.models.fbank import SAMPLE_RATE, ast_features
 
@@ -30,13 +35,24 @@ class EncoderCalls:
         return self.frames / max(self.windows, 1)
 
 
+# What ``autocast`` runs the encoders' matmuls in, by device type: float16 on CUDA (tensor
+# cores), bfloat16 on CPU (AMX where the CPU has it; float16 has no fast CPU kernels).
+AUTOCAST_DTYPES = {"cuda": "float16", "cpu": "bfloat16"}
+
+
+def encoder_precision(device: str, autocast: bool) -> str:
+    """The name a manifest records for how the rows were computed."""
+    return AUTOCAST_DTYPES[str(device).split(":")[0]] if autocast else "float32"
+
+
 class WindowEncoder:
     """Batched, inference-mode AST and MineCLIP over a video's windows.
 
     Args:
         video_encoder: a ``MineClipVideoEncoder``.
         ast: an ``ASTForAudioClassification``.
-        device: a torch device; ``autocast`` (CUDA only) runs the encoders in float16.
+        device: a torch device; ``autocast`` runs the encoders under torch.autocast, in
+            float16 on CUDA and bfloat16 on CPU; their outputs are float32 either way.
         batch_size: frames per image-encoder call and windows per AST / pooling call.
     """
 
@@ -46,15 +62,18 @@ class WindowEncoder:
         self.device = device
         self.batch_size = batch_size
         self.autocast = autocast
+        self.precision = encoder_precision(device, autocast)
         self.num_frames = int(ast.config.max_length)
 
-    def _context(self):
+    def encoding_context(self):
         import torch
 
         stack = contextlib.ExitStack()
         stack.enter_context(torch.inference_mode())
         if self.autocast:
-            stack.enter_context(torch.autocast("cuda", dtype=torch.float16))
+            device_type = str(self.device).split(":")[0]
+            dtype = getattr(torch, AUTOCAST_DTYPES[device_type])
+            stack.enter_context(torch.autocast(device_type, dtype=dtype))
         return stack
 
     def audio_logits(self, waveform: np.ndarray, starts: np.ndarray) -> np.ndarray:
@@ -71,7 +90,7 @@ class WindowEncoder:
                     .tolist()
                 ]
             )
-            with self._context():
+            with self.encoding_context():
                 outputs.append(ast_logits(self.ast, features, self.device))
         return np.concatenate(outputs).astype(np.float32)
 
@@ -88,28 +107,35 @@ class WindowEncoder:
     ) -> np.ndarray:
         """(windows, 512) MineCLIP ``encode_video`` of each window's 16 frames; ``starts`` are
         seconds from ``origin_s`` (default: the container's start)."""
-        ticks = window_ticks(starts, sampling)
-        calls.windows += len(starts)
         read_frames = functools.partial(timeline_frames, path, origin_s=origin_s, resize=resize)
         if not cache:
-            return self._naive(read_frames, ticks, calls)
+            calls.windows += len(starts)
+            return self._naive(read_frames, window_ticks(starts, sampling), calls)
+        frames = read_frames(needed_ticks(starts, sampling).tolist())
+        return self.embed_frames(frames, starts, sampling, calls)
+
+    def embed_frames(self, frames, starts: np.ndarray, sampling: str, calls: EncoderCalls):
+        """``video_embeddings`` of frames decoded elsewhere: ``frames`` yields (tick, frame)
+        for ``needed_ticks(starts, sampling)``, in order, as ``timeline_frames`` does."""
+        ticks = window_ticks(starts, sampling)
+        calls.windows += len(starts)
         needed = np.unique(ticks)
-        embeddings = self._encode_ticks(read_frames, needed, calls)
+        embeddings = self._encode_ticks(frames, calls)
         return self._pool(embeddings[np.searchsorted(needed, ticks)])
 
-    def _encode_ticks(self, read_frames, needed: np.ndarray, calls: EncoderCalls) -> np.ndarray:
+    def _encode_ticks(self, frames, calls: EncoderCalls) -> np.ndarray:
         import torch
 
         batch, outputs = [], []
 
         def flush():
             frames = torch.from_numpy(np.stack(batch)).to(self.device)
-            with self._context():
+            with self.encoding_context():
                 outputs.append(self.video_encoder.encode_frames(frames).float().cpu().numpy())
             calls.frames += len(batch)
             batch.clear()
 
-        for _, frame in read_frames(needed.tolist()):
+        for _, frame in frames:
             batch.append(frame)
             if len(batch) == self.batch_size:
                 flush()
@@ -123,7 +149,7 @@ class WindowEncoder:
         outputs = []
         for begin in range(0, frame_embeddings.shape[0], self.batch_size):
             chunk = torch.from_numpy(frame_embeddings[begin : begin + self.batch_size])
-            with self._context():
+            with self.encoding_context():
                 outputs.append(self.video_encoder.pool(chunk.to(self.device)).float().cpu().numpy())
         return np.concatenate(outputs).astype(np.float32)
 
@@ -135,7 +161,7 @@ class WindowEncoder:
         outputs = []
         for window in ticks:
             clip = torch.from_numpy(np.stack([frames[t] for t in window.tolist()]))[None]
-            with self._context():
+            with self.encoding_context():
                 outputs.append(
                     self.video_encoder.encode_video(clip.to(self.device)).float().cpu().numpy()
                 )

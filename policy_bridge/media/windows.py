@@ -72,3 +72,8 @@ def start_ticks(starts: np.ndarray) -> np.ndarray:
 def window_ticks(starts: np.ndarray, sampling: str) -> np.ndarray:
     """(windows, 16) timeline ticks of every window's frames."""
     return start_ticks(starts)[:, None] + frame_offsets(sampling)[None, :]
+
+
+def needed_ticks(starts: np.ndarray, sampling: str) -> np.ndarray:
+    """The sorted 32 fps ticks whose frames the windows at ``starts`` use."""
+    return np.unique(window_ticks(starts, sampling))

@@ -1,0 +1,172 @@
+"""``build-dataset --merge``: the shards of a build split over processes, joined into one DS/.
+
+Each process of ``build-dataset --num-shards N --shard-index I`` wrote its own manifest
+(``manifest.shard-I-of-N.json``) and the shard files of its episodes. The merge checks that
+the N manifests are one build (the same settings, encoders and video count, every index once,
+every video finished), checks every shard file, and writes the joined ``manifest.json``, the
+only file it writes in a DS/ it reads. Its result is the manifest a single process writes:
+a video whose content an earlier episode (of any shard) has is listed as that episode's
+duplicate, and its rows are left out, as one process would not have built it.
+"""
+
+import os
+import shutil
+import sys
+from pathlib import Path
+
+from jaxclip import __version__
+from jaxclip.data.dataset_dir import (
+    DONE,
+    DUPLICATE,
+    MANIFEST_FILE,
+    PENDING,
+    SHARD_MANIFEST_GLOB,
+    read_manifest,
+    shard_path,
+    shard_problem,
+)
+from jaxclip.errors import UserInputError
+from jaxclip.fileio import atomic_path, read_json, write_json_atomic
+from jaxclip.runlock import lock_run_dir
+
+ENTRY_FIELDS = ("path", "episode", "status", "size", "hash")  # A source before it is built.
+
+
+def shard_manifests(inputs) -> dict[int, tuple[Path, dict]]:
+    """{shard index: (its DS/, its manifest)} over the inputs, each read and checked."""
+    found: dict[int, tuple[Path, dict]] = {}
+    for folder in map(Path, inputs):
+        if not folder.is_dir():
+            raise UserInputError(f"{folder}: no such directory")
+        names = sorted(path.name for path in folder.glob(SHARD_MANIFEST_GLOB))
+        if not names:
+            raise UserInputError(f"{folder}: holds no shard manifest ({SHARD_MANIFEST_GLOB})")
+        for name in names:
+            record = read_json(folder / name)
+            shard = record.get("shard") if isinstance(record, dict) else None
+            if not isinstance(shard, dict) or not {"index", "count", "videos"} <= set(shard):
+                raise UserInputError(f"{folder / name}: has no 'shard' record of its build")
+            episodes = list(range(shard["index"], shard["videos"], shard["count"]))
+            manifest = read_manifest(folder, name, episodes)
+            if shard["index"] in found:
+                raise UserInputError(
+                    f"{folder / name}: shard {shard['index']} is also in {found[shard['index']][0]}"
+                )
+            found[shard["index"]] = (folder, manifest)
+    return found
+
+
+def _check_one_build(found: dict[int, tuple[Path, dict]]) -> int:
+    """The shards' count, once every shard is there, finished and of the same build."""
+    (first_dir, first), *_ = found.values()
+    count = first["shard"]["count"]
+    for index, (folder, manifest) in sorted(found.items()):
+        where = folder / manifest_name(manifest)
+        for field in ("settings", "encoders"):
+            if manifest[field] != first[field]:
+                raise UserInputError(
+                    f"{where}: was built with other {field} than {first_dir / manifest_name(first)}"
+                )
+        for field in ("count", "videos"):
+            if manifest["shard"][field] != first["shard"][field]:
+                raise UserInputError(f"{where}: belongs to another build (its shard {field})")
+        pending = [s["path"] for s in manifest["sources"] if s["status"] == PENDING]
+        if pending:
+            raise UserInputError(
+                f"{where}: shard {index} is unfinished ({len(pending)} videos to go, first "
+                f"{pending[0]}); rerun its build-dataset command"
+            )
+    missing = sorted(set(range(count)) - set(found))
+    if missing:
+        raise UserInputError(
+            f"shards {', '.join(map(str, missing))} of {count} are missing; build them, or name "
+            "the DS/ that holds them"
+        )
+    return count
+
+
+def manifest_name(manifest: dict) -> str:
+    shard = manifest["shard"]
+    return f"manifest.shard-{shard['index']}-of-{shard['count']}.json"
+
+
+def joined_manifest(found: dict[int, tuple[Path, dict]]) -> tuple[dict, dict[int, Path]]:
+    """(the single-process manifest, {episode: the DS/ holding its shard file})."""
+    count = _check_one_build(found)
+    first = found[0][1]
+    videos = first["shard"]["videos"]
+    sources = [found[episode % count][1]["sources"][episode // count] for episode in range(videos)]
+    holder = {episode: found[episode % count][0] for episode in range(videos)}
+    original: dict[str, int] = {}
+    joined = []
+    for source in sources:
+        if source["hash"] is None:  # Unusable at collection: skipped, never hashed.
+            joined.append(source)
+            continue
+        first_episode = original.setdefault(source["hash"], source["episode"])
+        if first_episode == source["episode"]:
+            joined.append(source)
+            continue
+        # A copy of an earlier episode, perhaps of another shard: listed as one process
+        # lists it, as that episode's duplicate, without the rows its shard may have built.
+        if source["status"] != DUPLICATE:
+            print(
+                f"warning: {source['path']}: the same content as episode {first_episode}; "
+                "its rows are left out",
+                file=sys.stderr,
+            )
+        entry = {field: source[field] for field in ENTRY_FIELDS}
+        joined.append({**entry, "status": DUPLICATE, "duplicate_of": first_episode})
+    done = [s for s in joined if s["status"] == DONE]
+    rows = sum(s["rows"] for s in done)
+    frames = sum(s.get("frames_encoded", 0) for s in done)
+    manifest = {
+        "tool": "steve-audio",
+        "version": __version__,
+        "settings": first["settings"],
+        "encoders": first["encoders"],
+        "sources": joined,
+        "rows": rows,
+        "frames_encoded_per_window": round(frames / max(rows, 1), 3),
+    }
+    return manifest, holder
+
+
+def merge_datasets(inputs, out) -> dict:
+    """Joins the shard builds in ``inputs`` into ``out`` (one of them, or a new DS/, which
+    gets a copy of every shard file); returns the joined manifest."""
+    out = Path(out)
+    manifest, holder = joined_manifest(shard_manifests(inputs))
+    done = [s for s in manifest["sources"] if s["status"] == DONE]
+    if not done:
+        raise UserInputError("no video of any shard gave a window; nothing to merge")
+    for source in done:
+        problem = shard_problem(holder[source["episode"]], source)
+        if problem:
+            raise UserInputError(f"{source['path']}: {problem}; rerun the shard that built it")
+    if out.exists() and not out.is_dir():
+        raise UserInputError(f"{out}: exists and is not a directory; use a new --out")
+    if (out / MANIFEST_FILE).is_file() and read_json(out / MANIFEST_FILE) != manifest:
+        raise UserInputError(f"{out}: already holds another build's {MANIFEST_FILE}")
+    out.mkdir(parents=True, exist_ok=True)
+    lock = lock_run_dir(out)
+    try:
+        for source in done:
+            _place_shard(holder[source["episode"]], out, source["episode"])
+        write_json_atomic(out / MANIFEST_FILE, manifest)
+    finally:
+        lock.release()
+    return manifest
+
+
+def _place_shard(source_dir: Path, out: Path, episode: int) -> None:
+    """The episode's shard file in ``out``: already there, a hard link, or a copy."""
+    source, target = shard_path(source_dir, episode), shard_path(out, episode)
+    if target.exists() and os.path.samefile(source, target):
+        return
+    with atomic_path(target) as tmp:
+        os.unlink(tmp)  # The link needs the name free.
+        try:
+            os.link(source, tmp)
+        except OSError:  # Another filesystem, or one without hard links.
+            shutil.copyfile(source, tmp)
