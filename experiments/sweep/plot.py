@@ -26,12 +26,15 @@ def plot_sweep(path, rows: list[dict], axes: list[str], metrics: dict[str, list[
     for number, (name, records) in enumerate(metrics.items()):
         points = [(r["epoch"], r[curve_key]) for r in records if curve_key in r]
         if points:
-            # Colour, dash and marker all vary, so trials that overlap stay apart.
+            # Colour, dash and marker vary, and each later trial is drawn thinner and smaller
+            # than the one before, so a trial whose curve another covers still shows around it.
             curves.plot(
                 *zip(*points, strict=True),
                 linestyle=LINE_STYLES[number % len(LINE_STYLES)],
+                linewidth=max(1.0, 3.5 - 0.5 * number),
                 marker=MARKERS[number % len(MARKERS)],
-                markersize=4,
+                markersize=max(3.0, 10.0 - 1.5 * number),
+                fillstyle="none" if number % 2 else "full",
                 label=settings.get(name, name),
             )
     curves.set_title(f"{curve_key} per trial")
