@@ -223,3 +223,14 @@ def test_decode_workers_default_to_the_spare_cores_only_beside_a_gpu(monkeypatch
     assert default_decode_workers("cuda") == 15
     assert default_decode_workers("cuda:1") == 15
     assert default_decode_workers("cpu") == 0  # The CPU encoders use every core already.
+
+
+@pytest.mark.parametrize("shard", [None, {"index": 2, "count": 2, "videos": 6}, {"index": "0"}])
+def test_a_shard_manifest_without_a_valid_shard_record_is_one_line(cli, sharded, tmp_path, shard):
+    lone = tmp_path / "lone"
+    lone.mkdir()
+    manifest = json.loads((sharded / "manifest.shard-0-of-2.json").read_text())
+    manifest["shard"] = shard
+    (lone / "manifest.shard-0-of-2.json").write_text(json.dumps(manifest))
+    result = cli("build-dataset", "--merge", lone, "--out", tmp_path / "m")
+    assert_clean_failure(result, "has no valid 'shard' record")

@@ -44,8 +44,12 @@ def shard_manifests(inputs) -> dict[int, tuple[Path, dict]]:
         for name in names:
             record = read_json(folder / name)
             shard = record.get("shard") if isinstance(record, dict) else None
-            if not isinstance(shard, dict) or not {"index", "count", "videos"} <= set(shard):
-                raise UserInputError(f"{folder / name}: has no 'shard' record of its build")
+            fields = ("index", "count", "videos")
+            valid = isinstance(shard, dict) and all(
+                type(shard.get(field)) is int and shard[field] >= 0 for field in fields
+            )
+            if not valid or not shard["index"] < shard["count"]:
+                raise UserInputError(f"{folder / name}: has no valid 'shard' record of its build")
             episodes = list(range(shard["index"], shard["videos"], shard["count"]))
             manifest = read_manifest(folder, name, episodes)
             if shard["index"] in found:
