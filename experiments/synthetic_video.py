@@ -104,6 +104,8 @@ def write_video(
     audio_codec: str | None = "aac",
     size: tuple[int, int] = (180, 320),
     seed: int = 0,
+    shown: np.ndarray | None = None,
+    rotation: int = 0,
 ) -> Path:
     """A video of ``seconds`` with an audio track of ``audio_seconds`` (default: as long).
 
@@ -115,6 +117,9 @@ def write_video(
         layout: ``mono``, ``stereo`` or ``5.1``; ``channel_gains`` scales each channel.
         codec: ``mpeg4``, ``h264`` or ``ffv1`` (lossless RGB); ``audio_codec``: ``aac``,
             ``pcm_s16le`` or None (no audio).
+        shown: the index each written frame shows (default: its own), so that one video
+            can show another's frames on its own timeline.
+        rotation: a display matrix turning the picture this many degrees counterclockwise.
     """
     import av
 
@@ -131,13 +136,16 @@ def write_video(
         video.bit_rate = 4_000_000
         if frame_times is not None:
             video.time_base = video.codec_context.time_base = fractions.Fraction(1, 1000)
+        if rotation:
+            video.set_display_rotation(rotation)
         audio = None
         if audio_codec:
             audio = container.add_stream(audio_codec, rate=sample_rate)
             audio.layout = layout
         count = len(frame_times) if frame_times is not None else round(seconds * fps)
         for index in range(count):
-            frame = av.VideoFrame.from_ndarray(frame_image(index, size, texture), format="rgb24")
+            image = frame_image(index if shown is None else int(shown[index]), size, texture)
+            frame = av.VideoFrame.from_ndarray(image, format="rgb24")
             if frame_times is not None:
                 frame.pts = round(frame_times[index] * 1000)
                 frame.time_base = video.time_base

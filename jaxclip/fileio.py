@@ -1,8 +1,10 @@
 """Atomic writes (a temporary file, then a rename: nothing half-written) and JSON reads."""
 
 import contextlib
+import hashlib
 import json
 import os
+import re
 import tempfile
 import zipfile
 from pathlib import Path
@@ -83,6 +85,31 @@ def save_arrays(path, arrays: dict[str, np.ndarray]) -> None:
         tensors[name] = torch.from_numpy(np.ascontiguousarray(array))
     with atomic_path(path) as tmp:
         torch.save(tensors, tmp)
+
+
+def file_digest(path, chunk_size: int = 1 << 22) -> str:
+    """A file's BLAKE2b-128 content hash in hex, read in chunks (videos are gigabytes)."""
+    digest = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as handle:
+        while chunk := handle.read(chunk_size):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def torch_load_reason(error: Exception) -> str:
+    """One plain line for why ``torch.load(weights_only=True)`` refused a file: torch's own
+    message spans lines of advice (including how to run the pickle) and terminal escapes."""
+    text = re.sub(r"\x1b\[[0-9;]*m", "", str(error))
+    unsafe = re.search(r"Unsupported global: GLOBAL (\S+)", text)
+    if unsafe:
+        return (
+            f"it holds a pickled Python object ({unsafe.group(1)}), which is never run from a "
+            "file; only tensors and plain containers are read"
+        )
+    if "Weights only load failed" in text or "WeightsUnpickler" in text:
+        return "not a torch tensor file (its pickle is damaged or holds more than tensors)"
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    return lines[0] if lines else type(error).__name__
 
 
 def write_json_atomic(path, obj) -> None:

@@ -34,12 +34,13 @@ def _holder(fd: int) -> str:
     return "unknown"
 
 
-def lock_run_dir(run_dir, shown_as=None, lock_file: str = LOCK_FILE) -> RunLock:
+def lock_run_dir(run_dir, shown_as=None, lock_file: str = LOCK_FILE, wait: bool = False) -> RunLock:
     """Takes the run's lock without waiting; a held lock is a one-line error naming its pid.
-    ``lock_file``: another lock in the same directory, for writers of disjoint files."""
+    ``lock_file``: another lock in the same directory, for writers of disjoint files.
+    ``wait``: wait for a held lock instead, for a short step that writers take in turn."""
     fd = os.open(Path(run_dir) / lock_file, os.O_RDWR | os.O_CREAT, 0o644)
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        fcntl.flock(fd, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         holder = _holder(fd)
         os.close(fd)

@@ -16,6 +16,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PAIRING = ("tests/test_pairing.py", "tests/test_dataset.py")
 SCALE = ("tests/test_dataset_scale.py",)
+IDENTITY = ("tests/test_build_identity.py",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -144,6 +145,177 @@ MUTATIONS = (
         'if first_episode == source["episode"]:',
         'if first_episode == source["episode"] or source["status"] == DONE:',
         SCALE,
+    ),
+    *(
+        Mutation(f"build: {name}", path, pattern, replacement, tests)
+        for name, path, pattern, replacement, tests in (
+            (
+                "a shard beside another build's shards is not refused",
+                "policy_bridge/dataset/build.py",
+                "        _refuse_other_builds(out, manifest, name)\n",
+                "        pass\n",
+                (f"{SCALE[0]}::test_a_shard_of_another_build_is_refused_before_it_writes",),
+            ),
+            (
+                "the video lists not compared",
+                "policy_bridge/dataset/build_identity.py",
+                'return f"videos: {detail}" if detail else None',
+                "return None",
+                IDENTITY + (f"{SCALE[0]}::test_the_merge_compares_the_video_lists_themselves",),
+            ),
+            (
+                "the encoders not compared",
+                "policy_bridge/dataset/build_identity.py",
+                '("encoders", there["encoders"], now["encoders"]),',
+                '("encoders", now["encoders"], now["encoders"]),',
+                IDENTITY
+                + (f"{SCALE[0]}::test_a_shard_of_another_build_is_refused_before_it_writes",),
+            ),
+            (
+                "only the first shard file checked by the merge",
+                "policy_bridge/dataset/merge.py",
+                "    for source in done:\n        problem = shard_problem(",
+                "    for source in done[:1]:\n        problem = shard_problem(",
+                (
+                    f"{SCALE[0]}::test_the_merge_checks_every_shard_file_and_the_rerun_rebuilds_a_short_array",
+                ),
+            ),
+            (
+                "arrays of unequal length pass",
+                "jaxclip/data/dataset_dir.py",
+                "    if len(set(lengths.values())) > 1:",
+                "    if len(set(lengths.values())) > 2:",
+                IDENTITY,
+            ),
+            (
+                "an empty shard writes no manifest",
+                "policy_bridge/dataset/build.py",
+                "            write_json_atomic(out / shard.manifest_name, manifest)",
+                "            _pending(manifest) and write_json_atomic(out / shard.manifest_name,"
+                " manifest)",
+                (
+                    f"{SCALE[0]}::test_empty_shards_write_their_manifest_and_the_merge_equals_one_process",
+                ),
+            ),
+            (
+                "links to folders not followed",
+                "policy_bridge/dataset/sources.py",
+                "return entry.is_dir(follow_symlinks=True)",
+                "return entry.is_dir(follow_symlinks=False)",
+                IDENTITY,
+            ),
+            (
+                "a link loop not told from a repeat",
+                "policy_bridge/dataset/sources.py",
+                "        if real in ancestors:",
+                "        if False:",
+                IDENTITY,
+            ),
+            (
+                "decode workers outlive a killed build",
+                "policy_bridge/dataset/decode.py",
+                "    threading.Thread(target=_exit_with_parent, daemon=True).start()",
+                "    pass",
+                (f"{SCALE[0]}::test_decode_workers_exit_when_the_build_is_killed",),
+            ),
+            (
+                "a decode worker's queue unbounded",
+                "policy_bridge/dataset/decode.py",
+                "context.Queue(maxsize=QUEUE_MESSAGES)",
+                "context.Queue()",
+                (f"{SCALE[0]}::test_a_stalled_encoder_leaves_each_worker_queue_bounded",),
+            ),
+            (
+                "no held frames: every gap over a period is a hole",
+                "policy_bridge/media/timeline.py",
+                "    limit = max(period + HOLE_SECONDS, held_frame_seconds)",
+                "    limit = period + HOLE_SECONDS",
+                IDENTITY,
+            ),
+            (
+                "the held-frame limit exclusive",
+                "policy_bridge/media/timeline.py",
+                "        if after - before > limit",
+                "        if after - before >= limit",
+                IDENTITY,
+            ),
+            (
+                "skips and copies counted as done",
+                "policy_bridge/dataset/build.py",
+                '    done = sum(s["status"] == DONE for s in manifest["sources"])',
+                '    done = len(manifest["sources"]) - len(pending)',
+                (
+                    "tests/test_dataset_reliability.py::test_a_resumed_build_counts_only_videos_built_as_done",
+                ),
+            ),
+            (
+                "a typed --shard-index 0 taken as untyped by the merge",
+                "experiments/cli/dataset.py",
+                "    return value is not None and value is not False",
+                "    return value not in (None, False)",
+                (f"{SCALE[0]}::test_the_merge_refuses_options_only_a_build_reads",),
+            ),
+            (
+                "a merge --out with foreign files accepted",
+                "policy_bridge/dataset/merge.py",
+                "        if foreign:",
+                "        if False:",
+                (f"{SCALE[0]}::test_the_merge_refuses_an_out_holding_files_it_does_not_write",),
+            ),
+            (
+                "unordered channel layouts named by count",
+                "policy_bridge/media/audio_io.py",
+                '    if layout.name == f"{count} channels":',
+                "    if False:",
+                IDENTITY,
+            ),
+            (
+                "a rotated video not warned of",
+                "policy_bridge/dataset/build.py",
+                "            if rotation:",
+                "            if False:",
+                (
+                    "tests/test_pairing.py::test_a_rotated_video_is_recorded_warned_of_and_used_as_stored",
+                ),
+            ),
+            (
+                "a rotation read as 0",
+                "policy_bridge/media/video.py",
+                "            return round(frame.rotation) % 360",
+                "            return 0",
+                (
+                    "tests/test_pairing.py::test_a_rotated_video_is_recorded_warned_of_and_used_as_stored",
+                ),
+            ),
+            (
+                "no layer limit",
+                "experiments/cli/arguments.py",
+                "    if value > MAX_NUM_LAYERS:",
+                "    if value > MAX_NUM_LAYERS * 1000:",
+                ("tests/test_sizes.py",),
+            ),
+            (
+                "no layer limit in a sweep",
+                "experiments/sweep/spec.py",
+                'if name == "num_layers" and value > MAX_NUM_LAYERS:',
+                'if name == "num_layers" and value > MAX_NUM_LAYERS + 1:',
+                ("tests/test_sizes.py",),
+            ),
+            (
+                "torch's advice shown for a pickle",
+                "jaxclip/fileio.py",
+                "    if unsafe:",
+                "    if False:",
+                ("tests/test_cli_clip.py::test_object_arrays_and_pickles_are_refused",),
+            ),
+            (
+                "an old manifest read as built with held frames",
+                "policy_bridge/dataset/build_identity.py",
+                '"held_frame_seconds": 0.0}',
+                '"held_frame_seconds": 0.25}',
+                IDENTITY,
+            ),
+        )
     ),
 )
 

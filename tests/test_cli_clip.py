@@ -150,7 +150,16 @@ def test_object_arrays_and_pickles_are_refused(cli, tmp_path):
 
     unsafe = tmp_path / "unsafe.pt"
     torch.save({"audio": NotATensor(), "video": torch.zeros(3, 512)}, unsafe)
-    assert_clean_failure(cli(*train_args(unsafe, tmp_path / "run")), "weights_only")
+    result = cli(*train_args(unsafe, tmp_path / "run"))
+    assert_clean_failure(
+        result,
+        f"{unsafe}: not a safe torch tensor file: it holds a pickled Python object "
+        "(tests.test_cli_clip.NotATensor), which is never run from a file",
+    )
+    assert "\x1b" not in result.err and "weights_only" not in result.err  # torch's advice.
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"\x80\x02garbage" * 8)
+    assert_clean_failure(cli(*train_args(garbage, tmp_path / "run")), "not a safe torch tensor")
     assert not (tmp_path / "run").exists()
 
 

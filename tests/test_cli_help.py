@@ -6,6 +6,7 @@ import tomllib
 
 import pytest
 
+from experiments.cli.dataset import build_defaults
 from experiments.cli.parser import DefaultsHelpFormatter, build_parser
 from tests.conftest import assert_clean_failure, write_dataset_dir
 from tests.import_rules import ROOT
@@ -43,6 +44,11 @@ def test_every_default_is_shown_once():
             text = shown_help(action)
             assert text.count("(default") <= 1, (name, action.dest, text)
             default = action.default
+            if name == "build-dataset" and build_defaults().get(action.dest, False) is not False:
+                # No argparse default (the merge refuses any of them typed): the help shows
+                # the one run_build_dataset fills in, from BuildSettings.
+                default = build_defaults()[action.dest]
+                assert f"(default: {default}" in text, (name, action.dest, text)
             if action.required or default is None or default is False or default == []:
                 continue
             assert str(default) in text or "default" in text, (name, action.dest, text)

@@ -12,7 +12,7 @@ import pytest
 
 from experiments.synthetic_video import write_video
 from jaxclip.data.dataset_dir import shard_path
-from policy_bridge.dataset.build import file_digest
+from jaxclip.fileio import file_digest
 from tests import test_dataset
 from tests.conftest import SMALL_NET, assert_clean_failure
 from tests.test_dataset import build_args
@@ -210,3 +210,37 @@ def test_a_damaged_manifest_is_one_line_for_every_reader(
         ["train-clip", "--train", out, "--out", tmp_path / "run", "--batch-size", "8", *SMALL_NET],
     ):
         assert_clean_failure(cli(*command), "damaged manifest", fragment)
+
+
+def test_a_resumed_build_counts_only_videos_built_as_done(cli, media, videos, tmp_path):
+    """a.mkv done, b.mp4 pending (as a kill leaves it), c_copy.mkv a duplicate, and a
+    directory named like a video, skipped: one is done, not three."""
+    (videos / "d_folder.mp4").mkdir()
+    out = tmp_path / "DS"
+    assert cli(*build_args(media, out, videos=videos)).code == 0
+    manifest = manifest_of(out)
+    b = by_name(manifest)["b.mp4"]
+    b["status"] = "pending"
+    del b["rows"]
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    result = cli(*build_args(media, out, videos=videos))
+    assert result.code == 0, result.err
+    assert "build-dataset: 1 videos already done, 1 to go" in result.err
+
+
+def test_a_manifest_from_before_held_frames_continues_only_under_the_old_rule(
+    cli, media, videos, tmp_path
+):
+    out = tmp_path / "DS"
+    assert cli(*build_args(media, out, videos=videos)).code == 0
+    manifest = manifest_of(out)
+    assert manifest["settings"]["held_frame_seconds"] == 0.25
+    del manifest["settings"]["held_frame_seconds"]  # As written before the setting existed.
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    assert_clean_failure(
+        cli(*build_args(media, out, videos=videos)),
+        "was built with other settings (held_frame_seconds is 0.0 there, 0.25 now)",
+    )
+    result = cli(*build_args(media, out, "--held-frame-seconds", "0", videos=videos))
+    assert result.code == 0, result.err
+    assert "all 2 shards intact" in result.err

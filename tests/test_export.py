@@ -184,7 +184,12 @@ def test_pickle_as_base_checkpoint_and_wrong_run_kind(cli, pipeline, tmp_path):
     evil = tmp_path / "evil.pth"
     torch.save({"state_dict": Payload()}, evil)
     result = cli(*export_args(pipeline, tmp_path / "o", "--base-checkpoint", evil))
-    assert_clean_failure(result, "weights_only")
+    assert_clean_failure(
+        result,
+        f"{evil}: not a safe torch checkpoint: it holds a pickled Python object "
+        "(tests.test_export.Payload)",
+    )
+    assert "\x1b" not in result.err and "trust" not in result.err  # None of torch's advice.
     result = cli(
         "export", "--clip", pipeline["prior"], "--prior", pipeline["prior"], "--out", tmp_path / "o"
     )

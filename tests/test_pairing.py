@@ -239,8 +239,8 @@ def test_the_manifest_records_each_streams_clock(videos, stub_encoder, tmp_path)
     manifest = json.loads((out / "manifest.json").read_text())
     late, hole = manifest["sources"]
     assert late["audio"]["start_s"] == 0.5 and late["video"]["start_s"] == 0.0
-    assert late["audio"]["layout"] in ("stereo", "2 channels") and late["audio"]["channels"] == 2
-    assert late["video"]["fps"] == 30.0
+    assert late["audio"]["layout"] == "stereo" and late["audio"]["channels"] == 2
+    assert late["video"]["fps"] == 30.0 and late["video"]["rotation"] == 0
     assert (late["video"]["width"], late["video"]["height"]) == (320, 180)
     assert hole["audio"]["holes"] == [[2.0, 2.5]] and hole["windows_dropped"] == 5
     assert manifest["settings"]["frame_sampling"] == "floor"
@@ -252,3 +252,71 @@ def test_the_manifest_records_each_streams_clock(videos, stub_encoder, tmp_path)
 def test_floor_sampling_is_the_authors_truncating_linspace():
     assert frame_offsets("floor").tolist() == FLOOR_OFFSETS
     assert frame_offsets("stride").tolist() == list(range(0, 32, 2))
+
+
+# A screen recorder's variable frame rate: 8-100 ms between frames, on MKV's 1 ms clock.
+RECORDER_GAPS_MS = np.random.default_rng(11).integers(8, 101, 200)
+RECORDER_TIMES = (
+    np.cumsum(np.r_[0, RECORDER_GAPS_MS])[
+        : np.searchsorted(np.cumsum(np.r_[0, RECORDER_GAPS_MS]), 4000)
+    ]
+    / 1000
+)
+
+
+def test_a_variable_frame_rate_gives_the_rows_of_a_constant_rate_copy(tmp_path, media_encoders):
+    """Gaps up to the held-frame limit hold their frame: the rows equal those of a 32 fps copy
+    whose tick g shows, by hand, the latest recorder frame at or before g/32 s. Lossless video
+    and PCM audio, so the two files' content is bit-identical; real (small) encoders."""
+    assert RECORDER_GAPS_MS.max() > 80 and RECORDER_GAPS_MS.min() < 15
+    ticks = np.arange(4 * 32)
+    shown = np.searchsorted(RECORDER_TIMES, ticks / 32 + 1e-6, side="right") - 1
+    common = {"codec": "ffv1", "size": (72, 128), "audio_seconds": 3.5, "seed": 6, **PCM}
+    recorder = write_video(tmp_path / "vfr.mkv", 4.0, frame_times=RECORDER_TIMES, **common)
+    # AVI: its 1/32 s clock is exact (MKV would round g/32 s to milliseconds).
+    constant = write_video(tmp_path / "cfr.avi", 4.0, fps=32, shown=shown, **common)
+    ours, streams = stub_rows(media_encoders, recorder)
+    theirs, _ = stub_rows(media_encoders, constant)
+    assert streams["video"]["holes"] == [] and streams["windows_dropped"] == 0
+    assert ours["start_s"].tolist() == [1.0 + 0.25 * k for k in range(7)]  # Audio ends at 3.5.
+    for key in ("audio", "video", "start_s"):
+        np.testing.assert_array_equal(ours[key], theirs[key], err_msg=key)
+    # Under the rule before held frames (a gap over a frame period and 20 ms is a hole), the
+    # recorder's long gaps reach every window.
+    from policy_bridge.media.timeline import MediaError
+
+    with pytest.raises(MediaError, match="overlaps a hole"):
+        stub_rows(media_encoders, recorder, held_frame_seconds=0.0)
+
+
+def test_a_gap_past_the_held_frame_limit_is_a_hole(tmp_path, stub_encoder):
+    # 30 fps with no frame from 2.0 s to 2.3 s (a 333 ms gap): a hole at the default 0.25 s,
+    # held at 0.4 s.
+    times = np.r_[np.arange(61), np.arange(70, 120)] / 30
+    path = write_video(tmp_path / "gap.mkv", 4.0, frame_times=times, **PCM)
+    rows, streams = stub_rows(stub_encoder, path)
+    ((start, end),) = streams["video"]["holes"]
+    assert start == pytest.approx(2.0 + 1 / 30, abs=2e-3) and end == pytest.approx(
+        70 / 30, abs=1e-3
+    )
+    kept = rows["start_s"].tolist()
+    assert kept == [1.0] + [2.5, 2.75, 3.0]  # Windows over [2.033, 2.333) are dropped.
+    assert streams["windows_dropped"] == 5
+    rows, streams = stub_rows(stub_encoder, path, held_frame_seconds=0.4)
+    assert streams["video"]["holes"] == [] and rows["start_s"].size == 9
+    assert_rows_pair(rows, times)
+
+
+def test_a_rotated_video_is_recorded_warned_of_and_used_as_stored(tmp_path, stub_encoder, capsys):
+    plain = write_video(tmp_path / "plain.mkv", 3.0, seed=2, **PCM)
+    turned = write_video(tmp_path / "turned.mkv", 3.0, seed=2, rotation=90, **PCM)
+    out = tmp_path / "DS"
+    build_dataset([plain, turned], stub_encoder, out, BuildSettings(skip_seconds=SKIP), {"s": "1"})
+    err = capsys.readouterr().err
+    assert f"warning: {turned}: its display matrix turns the picture 90 degrees" in err
+    assert f"warning: {plain}" not in err
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert [s["video"]["rotation"] for s in manifest["sources"]] == [0, 90]
+    data = load_dataset_dir(out)
+    first, second = (data["episode"] == 0), (data["episode"] == 1)
+    np.testing.assert_array_equal(data["video"][first], data["video"][second])  # Unrotated.

@@ -68,7 +68,9 @@ def torch_original_epoch(model, optimizer, data, order, batch_size, steps_per_ba
             optimizer.step()
 
 
-def assert_same_params(state, model, *, rtol, atol):
+def assert_same_params(state, model, *, rtol, atol, outliers=0.0):
+    """Every parameter as torch's, within (rtol, atol); ``outliers`` is the share of each
+    parameter's elements that may miss it by up to 10 atol (see the caller)."""
     ours = clip_key_table(state["params"], state["model_state"])
     theirs = model.state_dict()
     assert set(ours) == set(theirs)
@@ -77,7 +79,9 @@ def assert_same_params(state, model, *, rtol, atol):
         if key.endswith("num_batches_tracked"):
             assert int(value) == int(expected), key
             continue
-        np.testing.assert_allclose(value, expected, rtol=rtol, atol=atol, err_msg=key)
+        missed = ~np.isclose(value, expected, rtol=rtol, atol=atol)
+        assert missed.mean() <= outliers, (key, int(missed.sum()), missed.size)
+        np.testing.assert_allclose(value, expected, rtol=rtol, atol=10 * atol, err_msg=key)
 
 
 @pytest.mark.parametrize(
@@ -104,9 +108,11 @@ def test_cli_step_matches_torch_adamw_on_every_parameter(recipe, rows, steps_per
 
     assert metrics["loss"].shape == (-(-rows // BATCH),)  # The partial batch trained last.
     # Adam's first steps divide by |g| + eps: where a gradient is near eps (1e-8), float32
-    # noise in it reaches the update almost undamped, up to ~1e-3 of the step (lr = 0.01). The
-    # decay this test is about moves each weight by lr * wd * |p| = 0.005 |p|: far above atol.
-    assert_same_params(state, model, rtol=1e-5, atol=1e-5)
+    # noise in it (which differs with the CPU's kernels: AVX2 or AVX-512) reaches the update
+    # almost undamped, up to a few 1e-3 of the step (lr = 0.01), on an element here and there.
+    # The decay this test is about moves every weight of a parameter by lr * wd * |p| =
+    # 0.005 |p|: a parameter it skipped would miss on far more than 1 % of its elements.
+    assert_same_params(state, model, rtol=1e-5, atol=1e-5, outliers=0.01)
 
 
 def test_default_recipe_drops_the_partial_batch():

@@ -51,7 +51,11 @@ def test_the_prior_estimate_counts_the_parameters_that_init_makes(hidden, latent
 
 @pytest.mark.parametrize(
     "flags",
-    [["--hidden-dim", "10000000"], ["--num-layers", "100000"], ["--batch-size", "100000000"]],
+    [
+        ["--hidden-dim", "10000000"],
+        ["--num-layers", "256", "--hidden-dim", "100000"],
+        ["--batch-size", "100000000"],
+    ],
 )
 def test_a_clip_run_too_large_for_memory_is_refused_at_once(cli, synthetic_files, tmp_path, flags):
     started = time.perf_counter()
@@ -97,6 +101,37 @@ def test_a_batch_below_two_rows_per_device_is_refused(synthetic_files, tmp_path)
     assert codes == [2, 0], err
     assert "at least 2 rows per device (4 devices) to train; use --batch-size 8 or more" in err
     assert not (tmp_path / "a").exists()
+
+
+LAYER_LIMIT = "at most 256: each layer is traced and compiled on its own"
+
+
+@pytest.mark.parametrize("layers", ["257", "100000"])
+def test_a_layer_count_that_would_compile_for_hours_is_refused_in_one_line(
+    cli, synthetic_files, tmp_path, layers
+):
+    """Small enough for memory at width 32, so only the layer limit can refuse it."""
+    result = cli(
+        "train-clip", "--train", synthetic_files["train"], "--out", tmp_path / "run",
+        "--hidden-dim", "32", "--num-layers", layers,
+    )  # fmt: skip
+    assert_clean_failure(result, "--num-layers", LAYER_LIMIT, f"got {layers}")
+    spec = tmp_path / "spec.toml"
+    spec.write_text(
+        f'kind = "clip"\ntrain = "{synthetic_files["train"]}"\nepochs = 1\nhidden_dim = 32\n'
+        f"[grid]\nnum_layers = [3, {layers}]\n"
+    )
+    result = cli("sweep", spec, "--out", tmp_path / "sweep")
+    assert_clean_failure(result, f"num_layers must be {LAYER_LIMIT}", f"got {layers}")
+    assert not (tmp_path / "run").exists() and not (tmp_path / "sweep").exists()
+
+
+def test_the_layer_limit_itself_is_allowed():
+    from experiments.cli.arguments import layer_count
+    from experiments.sweep.spec import _check_value
+
+    assert layer_count("256") == 256
+    assert _check_value("num_layers", 256, int, "spec") == 256
 
 
 @pytest.mark.parametrize(

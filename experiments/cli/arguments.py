@@ -4,6 +4,8 @@ import argparse
 import math
 import re
 
+from jaxclip.nn.mapping import LAYER_LIMIT_REASON, MAX_NUM_LAYERS
+
 MAX_INT = 2**31 - 1  # Counts and sizes: what an int32 on the device holds.
 MAX_SEED = 2**63 - 1  # What every seeded generator takes: JAX's keys, numpy's and torch's.
 
@@ -31,6 +33,13 @@ def bounded_int(text: str, low: int, high: int, what: str) -> int:
 
 def positive_int(text: str) -> int:
     return bounded_int(text, 1, MAX_INT, "a positive integer")
+
+
+def layer_count(text: str) -> int:
+    value = positive_int(text)
+    if value > MAX_NUM_LAYERS:
+        raise argparse.ArgumentTypeError(f"must be {LAYER_LIMIT_REASON}, got {text}")
+    return value
 
 
 def non_negative_int(text: str) -> int:

@@ -1,13 +1,12 @@
 """Subcommands of the torch side: export, goal, rollout (and the dataset commands)."""
 
-import hashlib
 import sys
 from pathlib import Path
 
 from experiments.cli.arguments import finite_float, positive_int, seed
 from jaxclip import __version__
 from jaxclip.errors import UserInputError
-from jaxclip.fileio import write_json_atomic
+from jaxclip.fileio import file_digest, write_json_atomic
 from jaxclip.train.rundir import checkpoint_path
 
 
@@ -88,10 +87,6 @@ def register(subparsers) -> None:
     rollout.set_defaults(handler=run_rollout)
 
 
-def _file_digest(path) -> str:
-    return hashlib.blake2b(Path(path).read_bytes(), digest_size=16).hexdigest()
-
-
 def run_export(args) -> int:
     from jaxclip.clip.run import load_clip_run
     from policy_bridge.export import (
@@ -129,14 +124,14 @@ def run_export(args) -> int:
         "avclip": {
             "config": clip_record["config"],
             "data_fingerprint": clip_record["data_fingerprint"],
-            "checkpoint_digest": _file_digest(checkpoint_path(args.clip)),
+            "checkpoint_digest": file_digest(checkpoint_path(args.clip)),
             "base_checkpoint": str(args.base_checkpoint) if args.base_checkpoint else None,
             "shapes": {k: list(v.shape) for k, v in full_avclip.items()},
         },
         "audio_prior": {
             "config": prior_record["config"],
             "data_fingerprint": prior_record["data_fingerprint"],
-            "checkpoint_digest": _file_digest(checkpoint_path(args.prior, "best")),
+            "checkpoint_digest": file_digest(checkpoint_path(args.prior, "best")),
             "bare_state_dict": args.bare_state_dict,
             "shapes": {k: list(v.shape) for k, v in prior.items()},
         },

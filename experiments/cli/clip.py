@@ -15,6 +15,7 @@ from experiments.cli.arguments import (
     add_schedule_arguments,
     add_tensorboard_argument,
     array_input_help,
+    layer_count,
     non_negative_float,
     positive_int,
     seed,
@@ -78,7 +79,7 @@ def register(subparsers) -> None:
     )
     train.add_argument(
         "--num-layers",
-        type=positive_int,
+        type=layer_count,
         default=10,
         help="equalized-LR layers per mapping net (the paper: 10)",
     )

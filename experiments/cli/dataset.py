@@ -1,5 +1,6 @@
 """Subcommands that build training data from gameplay video: build-dataset, encoders."""
 
+import dataclasses
 import sys
 
 from experiments.cli.arguments import non_negative_float, non_negative_int, positive_int, seed
@@ -8,8 +9,23 @@ from jaxclip.errors import UserInputError
 from policy_bridge.media.video import RESIZES
 from policy_bridge.media.windows import FRAME_SAMPLINGS
 
+# Build options whose default lives here, not on BuildSettings: how the build runs, not what
+# it builds.
+RUN_DEFAULTS = {"batch_size": 64, "device": "auto", "num_shards": 1, "shard_index": 0}
+
+
+def build_defaults() -> dict:
+    """The default of every build option with one: BuildSettings' own, and RUN_DEFAULTS."""
+    from policy_bridge.dataset.build import BuildSettings
+
+    fields = dataclasses.fields(BuildSettings)
+    return {field.name: field.default for field in fields} | RUN_DEFAULTS
+
 
 def register(subparsers) -> None:
+    # The build's options have no argparse default: --merge refuses any of them typed, even
+    # at its default, and run_build_dataset fills in build_defaults().
+    default = build_defaults()
     build = subparsers.add_parser(
         "build-dataset", help="gameplay videos -> paired AST / MineCLIP window embeddings"
     )
@@ -25,39 +41,50 @@ def register(subparsers) -> None:
     build.add_argument(
         "--skip-seconds",
         type=non_negative_float,
-        default=120.0,
-        help="seconds skipped at each video's start (the paper: 120, intros)",
+        help="seconds skipped at each video's start (the paper: 120, intros) "
+        f"(default: {default['skip_seconds']})",
     )
-    build.add_argument("--overlap", type=_overlap, default=0.75, help="window overlap in [0, 0.96]")
+    build.add_argument(
+        "--overlap",
+        type=_overlap,
+        help=f"window overlap in [0, 0.96] (default: {default['overlap']})",
+    )
     build.add_argument(
         "--frame-sampling",
         choices=FRAME_SAMPLINGS,
-        default="floor",
         help="which 16 of a window's 32 frames: floor, the authors' "
         "np.linspace(s, e - 1, 16, dtype=int) (0, 2, ..., 28, 31); stride, every second "
-        "(default: floor)",
+        f"(default: {default['frame_sampling']})",
     )
     build.add_argument(
         "--resize",
         choices=RESIZES,
-        default="linear",
         help="OpenCV filter to 160x256: linear (MineCLIP's and STEVE-1's INTER_LINEAR) or area "
-        "(INTER_AREA, for sources above about 320x512) (default: linear)",
+        f"(INTER_AREA, for sources above about 320x512) (default: {default['resize']})",
     )
     build.add_argument(
         "--audio-stream",
         type=non_negative_int,
-        default=0,
-        help="which audio stream to pair, counting from 0 (default: 0, the first)",
+        help="which audio stream to pair, counting from 0 "
+        f"(default: {default['audio_stream']}, the first)",
     )
     build.add_argument(
-        "--batch-size", type=positive_int, default=64, help="windows per encoder call"
+        "--held-frame-seconds",
+        type=non_negative_float,
+        help="a gap between video frames up to this long holds the frame before it, as a player "
+        "shows a variable frame rate; a longer gap is a hole, and the windows over it are "
+        f"dropped (default: {default['held_frame_seconds']}, a quarter of a window)",
+    )
+    build.add_argument(
+        "--batch-size",
+        type=positive_int,
+        help=f"windows per encoder call (default: {default['batch_size']})",
     )
     build.add_argument(
         "--device",
         choices=("auto", "cpu", "cuda"),
-        default="auto",
-        help="where the encoders run; auto: cuda when torch sees one",
+        help="where the encoders run; auto: cuda when torch sees one "
+        f"(default: {default['device']})",
     )
     build.add_argument(
         "--autocast",
@@ -78,15 +105,15 @@ def register(subparsers) -> None:
     build.add_argument(
         "--num-shards",
         type=positive_int,
-        default=1,
         help="split the build over N processes (machines, array tasks); each builds the videos "
-        "whose episode number is --shard-index mod N, with a manifest of its own",
+        "whose episode number is --shard-index mod N, with a manifest of its own "
+        f"(default: {default['num_shards']})",
     )
     build.add_argument(
         "--shard-index",
         type=non_negative_int,
-        default=0,
-        help="which of the --num-shards processes this is, from 0",
+        help="which of the --num-shards processes this is, from 0 "
+        f"(default: {default['shard_index']})",
     )
     build.add_argument(
         "--merge",
@@ -121,13 +148,17 @@ def _overlap(text: str) -> float:
 
 
 def run_build_dataset(args) -> int:
-    from policy_bridge.dataset.build import BuildSettings, Shard, build_dataset, collect_videos
+    from policy_bridge.dataset.build import BuildSettings, Shard, build_dataset
     from policy_bridge.dataset.decode import default_decode_workers
     from policy_bridge.dataset.encoders import load_dataset_encoders, pick_device
+    from policy_bridge.dataset.sources import collect_videos
     from policy_bridge.dataset.window_encoder import WindowEncoder, encoder_precision
 
     if args.merge:
         return _run_merge(args)
+    for name, value in build_defaults().items():
+        if getattr(args, name, None) is None:
+            setattr(args, name, value)
     if not args.videos:
         raise UserInputError("build-dataset needs --videos (or --merge DS ... to join shards)")
     if args.shard_index >= args.num_shards:
@@ -145,6 +176,7 @@ def run_build_dataset(args) -> int:
         frame_sampling=args.frame_sampling,
         resize=args.resize,
         audio_stream=args.audio_stream,
+        held_frame_seconds=args.held_frame_seconds,
         task_from_folder=args.task_from_folder,
     )
     encoder = WindowEncoder(
@@ -164,16 +196,44 @@ def run_build_dataset(args) -> int:
     return 0
 
 
-BUILD_ONLY = ("videos", "encoders", "mineclip", "ast", "autocast", "decode_workers")
+# What only a build reads: --merge refuses each of them, typed at any value.
+BUILD_ONLY = (
+    "videos",
+    "encoders",
+    "mineclip",
+    "ast",
+    "skip_seconds",
+    "overlap",
+    "frame_sampling",
+    "resize",
+    "audio_stream",
+    "held_frame_seconds",
+    "batch_size",
+    "device",
+    "autocast",
+    "decode_workers",
+    "task_from_folder",
+    "num_shards",
+    "shard_index",
+)
+
+
+def _typed(value) -> bool:
+    """Whether an option was typed: an untyped one holds None, or False for a flag (compared
+    by identity, since a typed --shard-index 0 equals False)."""
+    return value is not None and value is not False
 
 
 def _run_merge(args) -> int:
     from policy_bridge.dataset.merge import merge_datasets
 
-    given = [name for name in BUILD_ONLY if getattr(args, name) not in (None, False)]
-    if given or args.num_shards != 1:
-        flags = [f"--{name.replace('_', '-')}" for name in given or ["num_shards"]]
-        raise UserInputError(f"--merge joins finished shards; it takes no {', '.join(flags)}")
+    given = [name for name in BUILD_ONLY if _typed(getattr(args, name))]
+    if given:
+        flags = ", ".join(f"--{name.replace('_', '-')}" for name in given)
+        raise UserInputError(
+            f"--merge joins finished shards with the settings they were built with; it takes "
+            f"no {flags}"
+        )
     manifest = merge_datasets(args.merge, args.out)
     sources = manifest["sources"]
     built = sum(s["status"] == DONE for s in sources)

@@ -23,6 +23,7 @@ from pathlib import Path
 
 from experiments.cli.arguments import MAX_INT, MAX_SEED
 from jaxclip.errors import UserInputError
+from jaxclip.nn.mapping import LAYER_LIMIT_REASON, MAX_NUM_LAYERS
 
 # Name -> (type, default); the types TOML values must have (an int is a fine float).
 CLIP_SETTINGS = {
@@ -105,6 +106,8 @@ def _check_value(name: str, value, kind_type, where: str):
         raise UserInputError(f"{where}: seed must be >= 0, got {value!r}")
     if name in POSITIVE and not value > 0:
         raise UserInputError(f"{where}: {name} must be positive, got {value!r}")
+    if name == "num_layers" and value > MAX_NUM_LAYERS:
+        raise UserInputError(f"{where}: num_layers must be {LAYER_LIMIT_REASON}, got {value}")
     if name in ("weight_decay", "beta") and value < 0:
         raise UserInputError(f"{where}: {name} must be >= 0, got {value!r}")
     if name in ("b1", "b2") and not 0 <= value < 1:

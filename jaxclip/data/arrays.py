@@ -11,7 +11,7 @@ import numpy as np
 
 from jaxclip.data.row_shards import RowShards
 from jaxclip.errors import UserInputError
-from jaxclip.fileio import open_error
+from jaxclip.fileio import open_error, torch_load_reason
 
 ZIP_MAGIC = b"PK\x03\x04"
 
@@ -99,9 +99,8 @@ def load_torch_tensors(path) -> dict[str, np.ndarray]:
     except PermissionError as error:
         raise open_error(path, error) from None
     except Exception as error:  # torch raises many types for corrupt or unsafe pickles.
-        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
         raise UserInputError(
-            f"{path}: not a safe torch tensor file (loaded with weights_only=True): {reason}"
+            f"{path}: not a safe torch tensor file: {torch_load_reason(error)}"
         ) from None
     if not isinstance(obj, dict):
         raise UserInputError(f"{path}: expected a dict of tensors, found {type(obj).__name__}")

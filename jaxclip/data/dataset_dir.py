@@ -20,6 +20,7 @@ MANIFEST_FILE = "manifest.json"
 # manifest; ``build-dataset --merge`` joins them into MANIFEST_FILE, its only writer.
 SHARD_MANIFEST_GLOB = "manifest.shard-*-of-*.json"
 SHARDS_DIR = "shards"
+SHARD_ARRAYS = ("audio", "video", "episode", "start_s")  # Every shard's; ``task`` is optional.
 DONE = "done"
 SKIPPED = "skipped"
 DUPLICATE = "duplicate"  # The same content as an earlier source (``duplicate_of``): not built.
@@ -88,11 +89,24 @@ def shard_problem(dataset_dir, source: dict) -> str | None:
     if not path.is_file():
         return "its shard is missing"
     try:
-        rows = {len(array) for array in memmap_npz(path).values()}  # CRC-checked first.
+        arrays = memmap_npz(path)  # CRC-checked first.
     except UserInputError as error:
         return str(error).removeprefix(f"{path}: ")
-    if rows != {source["rows"]}:
-        return f"its shard holds {sorted(rows)} rows, the manifest says {source['rows']}"
+    return array_length_problem({name: len(array) for name, array in arrays.items()}, source)
+
+
+def array_length_problem(lengths: dict[str, int], source: dict) -> str | None:
+    """Why a shard whose arrays have these {name: length} is not the finished ``source``'s:
+    an array missing, arrays of unequal length, or another row count than the manifest's."""
+    missing = [name for name in SHARD_ARRAYS if name not in lengths]
+    if missing:
+        return f"its shard has no {missing[0]!r} array"
+    if len(set(lengths.values())) > 1:
+        listed = ", ".join(f"{name} {length}" for name, length in sorted(lengths.items()))
+        return f"its arrays disagree in length ({listed})"
+    (rows,) = set(lengths.values())
+    if rows != source["rows"]:
+        return f"its shard holds {rows} rows, the manifest says {source['rows']}"
     return None
 
 

@@ -13,6 +13,15 @@ from jaxclip.nn.layers import (
     leaky_relu,
 )
 
+# Every layer is its own traced and compiled operation (the net is unrolled, not scanned), so
+# tracing and compiling grow with the count: far past the paper's 10, a size that fits in
+# memory can still compile for hours. Commands refuse more.
+MAX_NUM_LAYERS = 256
+LAYER_LIMIT_REASON = (
+    f"at most {MAX_NUM_LAYERS}: each layer is traced and compiled on its own, so a deeper net "
+    "compiles for minutes to hours (the paper uses 10)"
+)
+
 
 @dataclasses.dataclass(frozen=True)
 class MappingConfig:

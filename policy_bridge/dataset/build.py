@@ -12,10 +12,6 @@ refused, saying how to proceed.
 
 import contextlib
 import dataclasses
-import errno
-import hashlib
-import os
-import stat
 import sys
 import time
 from pathlib import Path
@@ -26,7 +22,6 @@ from tqdm import tqdm
 from jaxclip import __version__
 from jaxclip.data.dataset_dir import (
     DONE,
-    DUPLICATE,
     MANIFEST_FILE,
     PENDING,
     SHARD_MANIFEST_GLOB,
@@ -38,15 +33,29 @@ from jaxclip.data.dataset_dir import (
     shard_problem,
 )
 from jaxclip.errors import UserInputError
-from jaxclip.fileio import save_npz_atomic, write_json_atomic
+from jaxclip.fileio import read_json, save_npz_atomic, write_json_atomic
 from jaxclip.progress import progress
 from jaxclip.runlock import LOCK_FILE, lock_run_dir
 from jaxclip.train.crash_hook import crash_point
+from policy_bridge.dataset.build_identity import (
+    build_difference,
+    difference_detail,
+    stored_settings,
+    video_list_difference,
+)
 from policy_bridge.dataset.decode import PreparedVideo, decoded_videos, prepare_video, video_frames
+from policy_bridge.dataset.sources import (
+    VideoList,
+    mark_duplicates,
+    source_entry,
+    video_identity,
+)
 from policy_bridge.dataset.window_encoder import EncoderCalls
-from policy_bridge.media.timeline import MediaError
+from policy_bridge.media.timeline import HELD_FRAME_SECONDS, MediaError
 
-VIDEO_SUFFIXES = (".mp4", ".mkv", ".webm", ".mov", ".avi", ".m4v")
+# Held while a shard compares itself with the other shards of its DS/ and writes its first
+# manifest, so that two shards of different builds starting at once cannot both begin.
+BUILD_CHECK_LOCK = f"{LOCK_FILE}.build-check"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,72 +67,12 @@ class BuildSettings:
     frame_sampling: str = "floor"  # Which 16 of a window's 32 timeline frames.
     resize: str = "linear"  # cv2's filter to 160x256: linear (MineCLIP's, STEVE-1's) or area.
     audio_stream: int = 0  # Which audio stream: recordings with a microphone track have two.
+    # Gaps between video frames up to this long hold the frame before them; longer are holes.
+    held_frame_seconds: float = HELD_FRAME_SECONDS
     task_from_folder: bool = False  # Label rows with the video's parent folder name.
     # What the encoders computed in: float32, or under --autocast bfloat16 (CPU) or float16
     # (CUDA). Rows of different precisions never share a DS/.
     encoder_precision: str = "float32"
-
-
-# Manifests written before a setting existed were built with its default.
-SETTINGS_ADDED_SINCE = {"encoder_precision": "float32"}
-
-
-def file_digest(path, chunk_size: int = 1 << 22) -> str:
-    digest = hashlib.blake2b(digest_size=16)
-    with open(path, "rb") as handle:
-        while chunk := handle.read(chunk_size):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
-def collect_videos(source) -> list[Path]:
-    """A directory (searched recursively for names with a video extension) or a text file of
-    paths, one per line; every listed path must exist before any work starts. Entries that
-    are not readable video files (directories, dangling links) are kept here and skipped,
-    with their reason, by the build."""
-    source = Path(source)
-    if source.is_dir():
-        videos = sorted(p for p in source.rglob("*") if p.suffix.lower() in VIDEO_SUFFIXES)
-        if not videos:
-            raise UserInputError(f"{source}: no video files ({', '.join(VIDEO_SUFFIXES)})")
-        return videos
-    if not source.is_file():
-        raise UserInputError(f"{source}: no such directory or list file")
-    try:
-        lines = source.read_text().splitlines()
-    except UnicodeDecodeError:
-        raise UserInputError(f"{source}: not a text list of video paths") from None
-    videos = []
-    for number, line in enumerate(lines, start=1):
-        if not line.strip() or line.lstrip().startswith("#"):
-            continue
-        path = Path(line.strip())
-        path = path if path.is_absolute() else source.parent / path
-        if not os.path.lexists(path):
-            raise UserInputError(f"{source}: line {number} names a missing file: {line.strip()}")
-        videos.append(path)
-    if not videos:
-        raise UserInputError(f"{source}: lists no videos")
-    return videos
-
-
-def unusable_entry(path: Path) -> str | None:
-    """Why ``path`` cannot be read as a video file at all, or None."""
-    try:
-        mode = os.stat(path).st_mode
-    except OSError as error:
-        if error.errno == errno.ELOOP:
-            return "a symbolic link loop"
-        if error.errno == errno.ENOENT and os.path.islink(path):
-            return f"a dangling symbolic link (to {os.readlink(path)})"
-        return f"cannot be read ({error.strerror})"
-    if stat.S_ISDIR(mode):
-        return "a directory, not a video file"
-    if not stat.S_ISREG(mode):
-        return "not a regular file"
-    if not os.access(path, os.R_OK):
-        return "cannot be read (permission denied)"
-    return None
 
 
 def encode_rows(encoder, prepared: PreparedVideo, frames, episode: int, task, settings, calls):
@@ -148,48 +97,16 @@ def video_rows(encoder, path: Path, episode: int, task: str | None, settings, ca
     return encode_rows(encoder, prepared, frames, episode, task, settings, calls), prepared.streams
 
 
-def _source_entry(path: Path, episode: int) -> dict:
-    entry = {"path": os.path.abspath(path), "episode": episode, "status": PENDING}
-    problem = unusable_entry(path)
-    if problem:
-        return {**entry, "size": None, "hash": None, "status": SKIPPED, "reason": problem}
-    return {
-        **entry,
-        "path": str(path.resolve()),
-        "size": path.stat().st_size,
-        "hash": file_digest(path),
-    }
-
-
-def mark_duplicates(sources: list[dict]) -> None:
-    """Sources whose content hash an earlier source has are one source: the first is built,
-    the others are listed with ``duplicate_of`` and never give rows."""
-    first: dict[str, dict] = {}
-    for source in sources:
-        if source["status"] != PENDING:
-            continue
-        original = first.setdefault(source["hash"], source)
-        if original is not source:
-            source.update(status=DUPLICATE, duplicate_of=original["episode"])
-            print(
-                f"warning: {source['path']}: the same content as {original['path']}; built once",
-                file=sys.stderr,
-            )
-
-
 def _check_resumable(manifest: dict, settings: dict, encoders: dict, sources: list, out) -> None:
-    stored = manifest.get("settings")
-    if isinstance(stored, dict):
-        stored = {**SETTINGS_ADDED_SINCE, **stored}
-    if stored != settings:
-        raise UserInputError(
-            f"{out}: was built with other settings ({stored}); use a new --out or the same settings"
-        )
-    if manifest.get("encoders") != encoders:
-        raise UserInputError(
-            f"{out}: was built with other encoders (their file hashes differ); use a new --out "
-            "or the same encoder files"
-        )
+    for what, stored, now in (
+        ("settings", stored_settings(manifest), settings),
+        ("encoders", manifest.get("encoders"), encoders),
+    ):
+        detail = difference_detail(stored, now)
+        if detail:
+            raise UserInputError(
+                f"{out}: was built with other {what} ({detail}); use a new --out or the same {what}"
+            )
     previous = {s["path"]: s["hash"] for s in manifest["sources"]}
     now = {s["path"]: s["hash"] for s in sources}
     added, removed = sorted(now.keys() - previous.keys()), sorted(previous.keys() - now.keys())
@@ -269,53 +186,56 @@ def build_dataset(
     decode_workers: int = 0,
     shard: Shard | None = None,
 ) -> BuildReport:
-    """Builds or continues ``out``. A build where no video gives a window leaves no ``out``
-    (a shard's build keeps its manifest: the merge decides)."""
+    """Builds or continues ``out`` from ``videos`` (a VideoList, or paths in episode order).
+    A build where no video gives a window leaves no ``out`` (a shard's build keeps its
+    manifest: the merge decides). A shard refuses a DS/ that holds another build's shards
+    before it writes anything."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserInputError(f"{out}: exists and is not a directory; use a new --out")
-    episodes = shard.episodes(len(videos)) if shard else list(range(len(videos)))
-    sources = [_source_entry(videos[episode], episode) for episode in episodes]
-    settings_record = dataclasses.asdict(settings)
+    found = videos if isinstance(videos, VideoList) else VideoList(list(videos))
+    paths = found.videos
+    episodes = shard.episodes(len(paths)) if shard else list(range(len(paths)))
+    sources = [source_entry(paths[episode], episode) for episode in episodes]
     manifest = {
         "tool": "steve-audio",
         "version": __version__,
-        "settings": settings_record,
+        "settings": dataclasses.asdict(settings),
         "encoders": encoders,
         "sources": sources,
     }
+    if found.skipped_folders:
+        manifest["skipped_folders"] = found.skipped_folders
     if shard:
-        manifest["shard"] = {"index": shard.index, "count": shard.count, "videos": len(videos)}
-    name = shard.manifest_name if shard else MANIFEST_FILE
-    resumed = (out / name).is_file()
-    if resumed:
-        previous = read_manifest(out, name, episodes)
-        _check_resumable(previous, settings_record, encoders, sources, out)
-        if previous.get("shard") != manifest.get("shard"):
-            raise UserInputError(
-                f"{out}/{name}: was built as {previous.get('shard')}, not {manifest['shard']}"
-            )
-        manifest = previous
-    elif out.is_dir() and not _may_start_in(out, shard):
-        raise UserInputError(
-            f"{out}: exists, is not empty and holds no build manifest; use a new --out"
-        )
+        video_list = [video_identity(path) for path in paths]
+        manifest["shard"] = {
+            "index": shard.index,
+            "count": shard.count,
+            "videos": len(paths),
+            "video_list": video_list,
+        }
+        out.mkdir(parents=True, exist_ok=True)
+        check = lock_run_dir(out, lock_file=BUILD_CHECK_LOCK, wait=True)
+        try:
+            manifest, resumed = _start(out, manifest, episodes, shard)
+            lock = lock_run_dir(out, lock_file=shard.lock_file)
+            update_totals(manifest)
+            write_json_atomic(out / shard.manifest_name, manifest)  # Seen by later shards.
+        finally:
+            check.release()
     else:
-        for source in sources:
-            if source["status"] == SKIPPED:
-                print(f"warning: {source['path']}: skipped: {source['reason']}", file=sys.stderr)
-        mark_duplicates(sources)
-    out.mkdir(parents=True, exist_ok=True)
-    lock = lock_run_dir(out, lock_file=shard.lock_file if shard else LOCK_FILE)
+        manifest, resumed = _start(out, manifest, episodes, None)
+        out.mkdir(parents=True, exist_ok=True)
+        lock = lock_run_dir(out)
     try:
         report = BuildReport(manifest)
         if resumed:
             report.rebuilt = _verify_finished(manifest, out)
-            finished = sum(s["status"] == DONE for s in manifest["sources"])
-            report.checked = finished
-        report.built = _build_pending(
-            manifest, videos, encoder, out, settings, decode_workers, name
-        )
+            report.checked = sum(s["status"] == DONE for s in manifest["sources"])
+        name = shard.manifest_name if shard else MANIFEST_FILE
+        if shard and not resumed and not _pending(manifest):
+            print(f"build-dataset: {_nothing_to_build(shard, manifest)}", file=sys.stderr)
+        report.built = _build_pending(manifest, paths, encoder, out, settings, decode_workers, name)
     finally:
         lock.release()
     if not shard and not any(s["status"] == DONE for s in manifest["sources"]):
@@ -326,13 +246,94 @@ def build_dataset(
     return report
 
 
+def _pending(manifest: dict) -> list[dict]:
+    return [s for s in manifest["sources"] if s["status"] == PENDING]
+
+
+def _nothing_to_build(shard: Shard, manifest: dict) -> str:
+    sources, videos = manifest["sources"], manifest["shard"]["videos"]
+    where = f"shard {shard.index} of {shard.count}: no videos to build"
+    if not sources:
+        return f"{where} ({shard.count} shards for {videos} videos)"
+    return f"{where} (its {len(sources)} were skipped or are copies of others)"
+
+
+def _start(out: Path, manifest: dict, episodes: list[int], shard: Shard | None):
+    """(the manifest to continue, whether it was resumed): the one on disk when its build is
+    this one, else the new one, once ``out`` may hold it."""
+    name = shard.manifest_name if shard else MANIFEST_FILE
+    if shard:  # Before all else: what the DS/ holds of another build is the news.
+        _refuse_other_builds(out, manifest, name)
+    if (out / name).is_file():
+        previous = read_manifest(out, name, episodes)
+        _check_resumable(
+            previous, manifest["settings"], manifest["encoders"], manifest["sources"], out
+        )
+        if shard:
+            _check_same_shard(out / name, previous, manifest["shard"])
+        return previous, True
+    if out.is_dir() and not _may_start_in(out, shard):
+        raise UserInputError(
+            f"{out}: exists, is not empty and holds no build manifest; use a new --out"
+        )
+    for source in manifest["sources"]:
+        if source["status"] == SKIPPED:
+            print(f"warning: {source['path']}: skipped: {source['reason']}", file=sys.stderr)
+    mark_duplicates(manifest["sources"])
+    return manifest, False
+
+
+def _check_same_shard(path: Path, previous: dict, record: dict) -> None:
+    """A rerun of a shard is the same shard of the same video list. A manifest written before
+    shards recorded their list takes this run's (its own videos were compared already)."""
+    stored = previous.get("shard")
+    fields = ("index", "count", "videos")
+    if not isinstance(stored, dict) or any(stored.get(f) != record[f] for f in fields):
+        shown = {f: stored.get(f) for f in fields} if isinstance(stored, dict) else stored
+        raise UserInputError(
+            f"{path}: was built as {shown}, not {dict((f, record[f]) for f in fields)}"
+        )
+    if "video_list" not in stored:
+        stored["video_list"] = record["video_list"]
+    detail = video_list_difference(stored["video_list"], record["video_list"])
+    if detail:
+        raise UserInputError(
+            f"{path}: was built from another video list ({detail}); use a new --out, or the "
+            "videos it was built from"
+        )
+
+
+def _refuse_other_builds(out: Path, manifest: dict, own_name: str) -> None:
+    """Refuses ``out`` when it holds a shard manifest of another build, naming the first
+    difference."""
+    for path in sorted(out.glob(SHARD_MANIFEST_GLOB)):
+        if path.name == own_name:
+            continue
+        other = read_json(path)
+        shard = other.get("shard") if isinstance(other, dict) else None
+        if not isinstance(shard, dict) or not all(
+            isinstance(other.get(field), dict) for field in ("settings", "encoders")
+        ):
+            raise UserInputError(f"{path}: not a shard manifest of a build; use a new --out")
+        detail = build_difference(other, manifest)
+        if detail:
+            raise UserInputError(
+                f"{out}: holds {path.name}, a shard of another build ({detail}); nothing was "
+                "written; use a new --out, or the same settings, encoders, videos and shard "
+                "count"
+            )
+
+
 def _may_start_in(out: Path, shard: Shard | None) -> bool:
-    """A new build starts in an empty directory; a shard also beside other shards' files."""
+    """A new build starts in an empty directory; a shard also beside other shards' files
+    (of its own build: checked already), the joined manifest of an in-place merge among them."""
     entries = list(out.iterdir())
     if shard is None:
         return not entries
+    merged = any(entry.match(SHARD_MANIFEST_GLOB) for entry in entries)
     return all(
         entry.name == SHARDS_DIR
+        or (entry.name == MANIFEST_FILE and merged)
         or entry.match(SHARD_MANIFEST_GLOB)
         or entry.name.startswith(LOCK_FILE)
         or entry.name.startswith(".")  # Atomic writes' temporary files.
@@ -354,10 +355,10 @@ def _build_pending(
     manifest, videos, encoder, out: Path, settings: BuildSettings, decode_workers: int, name: str
 ) -> int:
     """Encodes the pending sources; returns how many gave rows."""
-    pending = [s for s in manifest["sources"] if s["status"] == PENDING]
-    kept = len(manifest["sources"]) - len(pending)
-    if kept and pending:
-        print(f"build-dataset: {kept} videos already done, {len(pending)} to go", file=sys.stderr)
+    pending = _pending(manifest)
+    done = sum(s["status"] == DONE for s in manifest["sources"])
+    if done and pending:
+        print(f"build-dataset: {done} videos already done, {len(pending)} to go", file=sys.stderr)
     if not pending:
         return 0  # A finished build: nothing is rewritten.
     update_totals(manifest)
@@ -388,6 +389,14 @@ def _build_pending(
                 frames_encoded=calls.frames,
                 **prepared.streams,
             )
+            rotation = prepared.streams["video"]["rotation"]
+            if rotation:
+                tqdm.write(
+                    f"warning: {path}: its display matrix turns the picture {rotation} degrees; "
+                    "its frames are used as stored, unrotated (re-encode it with ffmpeg, which "
+                    "applies the rotation, to train on what a player shows)",
+                    file=sys.stderr,
+                )
         update_totals(manifest)
         write_json_atomic(out / name, manifest)
         rate = windows / max(time.perf_counter() - started, 1e-9)

@@ -12,7 +12,10 @@ encoder in the same order.
 
 import dataclasses
 import multiprocessing
+import multiprocessing.connection
+import os
 import queue as queue_module
+import threading
 import traceback
 from pathlib import Path
 
@@ -46,7 +49,7 @@ def prepare_video(path: Path, settings) -> PreparedVideo:
     where both have data, dropping (and counting) any that overlaps a hole of either stream.
     MediaError when no window is left."""
     audio = decode_audio(path, settings.audio_stream)
-    video = probe_video(path)
+    video = probe_video(path, settings.held_frame_seconds)
     starts, dropped = paired_window_starts(
         (audio.span, video.span), settings.skip_seconds, settings.overlap
     )
@@ -105,9 +108,10 @@ def decoded_videos(jobs, settings, workers: int):
     yield from _from_workers(jobs, settings, workers)
 
 
-def _from_workers(jobs, settings, workers: int):
+def start_workers(jobs, settings, count: int):
+    """(queues, processes) of ``count`` started decode workers, worker k taking every k-th of
+    ``jobs`` (episode, path) and sending its messages through the k-th queue."""
     context = multiprocessing.get_context("spawn")  # No fork of a process holding torch.
-    count = min(workers, len(jobs))
     queues = [context.Queue(maxsize=QUEUE_MESSAGES) for _ in range(count)]
     processes = [
         context.Process(
@@ -119,6 +123,12 @@ def _from_workers(jobs, settings, workers: int):
     ]
     for process in processes:
         process.start()
+    return queues, processes
+
+
+def _from_workers(jobs, settings, workers: int):
+    count = min(workers, len(jobs))
+    queues, processes = start_workers(jobs, settings, count)
     try:
         for index, (episode, _) in enumerate(jobs):
             messages = _Messages(queues[index % count], processes[index % count], episode)
@@ -171,8 +181,18 @@ class _Messages:
             yield from zip(ticks.tolist(), frames, strict=True)
 
 
+def _exit_with_parent() -> None:
+    """Ends this worker once the process that started it is gone, however it died (a kill -9,
+    the OOM killer): a worker blocked on its full queue would otherwise wait forever."""
+    parent = multiprocessing.parent_process()
+    if parent is not None:
+        multiprocessing.connection.wait([parent.sentinel])
+        os._exit(1)  # Not sys.exit: the queue's feeder thread may be blocked on a full pipe.
+
+
 def _work(jobs, settings, queue) -> None:
     """A worker: decodes its videos one after another and sends each in order."""
+    threading.Thread(target=_exit_with_parent, daemon=True).start()
     for episode, path in jobs:
         path = Path(path)
         try:

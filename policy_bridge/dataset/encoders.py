@@ -4,7 +4,7 @@ them, the device they run on, and random-init stand-ins in the official layouts.
 from pathlib import Path
 
 from jaxclip.errors import UserInputError
-from jaxclip.fileio import write_text_atomic
+from jaxclip.fileio import file_digest, write_text_atomic
 from policy_bridge.models.ast_model import hf_without_bars, load_ast
 from policy_bridge.models.mineclip_checkpoint import load_mineclip, official_attn_state_dict
 from policy_bridge.models.torch_files import save_torch_atomic
@@ -49,8 +49,6 @@ def pick_device(name: str) -> str:
 def load_dataset_encoders(encoders=None, mineclip=None, ast=None):
     """(MineCLIP video encoder, AST, the files' identity) from an original full avclip.pth
     (both in one file) or from MineCLIP's attn.pth plus an AST (HF directory or .pth)."""
-    from policy_bridge.dataset.build import file_digest
-
     if encoders:
         if mineclip or ast:
             raise UserInputError("give --encoders, or --mineclip with --ast, not both")

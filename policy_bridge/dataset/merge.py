@@ -2,14 +2,18 @@
 
 Each process of ``build-dataset --num-shards N --shard-index I`` wrote its own manifest
 (``manifest.shard-I-of-N.json``) and the shard files of its episodes. The merge checks that
-the N manifests are one build (the same settings, encoders and video count, every index once,
-every video finished), checks every shard file, and writes the joined ``manifest.json``, the
-only file it writes in a DS/ it reads. Its result is the manifest a single process writes:
+the N manifests are one build (the same shard count, settings, encoders and video list: every
+video's path, size and modification time; every index once; each shard's own entries those of
+the list; every video finished), checks every shard file of every finished video (present,
+its CRCs, every array of the manifest's row count), and writes the joined ``manifest.json``,
+the only file it writes in a DS/ it reads; a new ``--out`` gets the shard files too, and may
+hold nothing else. Its result is the manifest a single process writes:
 a video whose content an earlier episode (of any shard) has is listed as that episode's
 duplicate, and its rows are left out, as one process would not have built it.
 """
 
 import os
+import re
 import shutil
 import sys
 from pathlib import Path
@@ -21,6 +25,7 @@ from jaxclip.data.dataset_dir import (
     MANIFEST_FILE,
     PENDING,
     SHARD_MANIFEST_GLOB,
+    SHARDS_DIR,
     read_manifest,
     shard_path,
     shard_problem,
@@ -28,8 +33,10 @@ from jaxclip.data.dataset_dir import (
 from jaxclip.errors import UserInputError
 from jaxclip.fileio import atomic_path, read_json, write_json_atomic
 from jaxclip.runlock import lock_run_dir
+from policy_bridge.dataset.build_identity import build_difference
 
 ENTRY_FIELDS = ("path", "episode", "status", "size", "hash")  # A source before it is built.
+SHARD_NAME = re.compile(r"\d{5,}\.npz|\..*")  # A shard file, or an atomic write's temporary.
 
 
 def shard_manifests(inputs) -> dict[int, tuple[Path, dict]]:
@@ -52,6 +59,7 @@ def shard_manifests(inputs) -> dict[int, tuple[Path, dict]]:
                 raise UserInputError(f"{folder / name}: has no valid 'shard' record of its build")
             episodes = list(range(shard["index"], shard["videos"], shard["count"]))
             manifest = read_manifest(folder, name, episodes)
+            _check_video_list(folder / name, manifest)
             if shard["index"] in found:
                 raise UserInputError(
                     f"{folder / name}: shard {shard['index']} is also in {found[shard['index']][0]}"
@@ -66,14 +74,13 @@ def _check_one_build(found: dict[int, tuple[Path, dict]]) -> int:
     count = first["shard"]["count"]
     for index, (folder, manifest) in sorted(found.items()):
         where = folder / manifest_name(manifest)
-        for field in ("settings", "encoders"):
-            if manifest[field] != first[field]:
-                raise UserInputError(
-                    f"{where}: was built with other {field} than {first_dir / manifest_name(first)}"
-                )
-        for field in ("count", "videos"):
-            if manifest["shard"][field] != first["shard"][field]:
-                raise UserInputError(f"{where}: belongs to another build (its shard {field})")
+        first_index = first["shard"]["index"]
+        detail = build_difference(manifest, first, ("here", f"in shard {first_index}"))
+        if detail:
+            raise UserInputError(
+                f"{where}: belongs to another build than {first_dir / manifest_name(first)} "
+                f"({detail})"
+            )
         pending = [s["path"] for s in manifest["sources"] if s["status"] == PENDING]
         if pending:
             raise UserInputError(
@@ -87,6 +94,27 @@ def _check_one_build(found: dict[int, tuple[Path, dict]]) -> int:
             "the DS/ that holds them"
         )
     return count
+
+
+def _check_video_list(where: Path, manifest: dict) -> None:
+    """A shard manifest records the build's whole video list, and its own entries are the
+    list's: the merge compares the lists, and a shard's rows are those of its list's videos."""
+    shard = manifest["shard"]
+    video_list = shard.get("video_list")
+    if video_list is None:
+        raise UserInputError(
+            f"{where}: records no video list (an earlier version wrote it); rerun its "
+            "build-dataset command, which records it"
+        )
+    if not isinstance(video_list, list) or len(video_list) != shard["videos"]:
+        raise UserInputError(f"{where}: damaged manifest: its video list is not of its videos")
+    for source in manifest["sources"]:
+        listed = video_list[source["episode"]]
+        if not isinstance(listed, list) or listed[:2] != [source["path"], source.get("size")]:
+            raise UserInputError(
+                f"{where}: damaged manifest: episode {source['episode']} is {source['path']}, "
+                f"its video list says {listed}"
+            )
 
 
 def manifest_name(manifest: dict) -> str:
@@ -133,6 +161,8 @@ def joined_manifest(found: dict[int, tuple[Path, dict]]) -> tuple[dict, dict[int
         "rows": rows,
         "frames_encoded_per_window": round(frames / max(rows, 1), 3),
     }
+    if "skipped_folders" in first:
+        manifest["skipped_folders"] = first["skipped_folders"]
     return manifest, holder
 
 
@@ -150,6 +180,13 @@ def merge_datasets(inputs, out) -> dict:
             raise UserInputError(f"{source['path']}: {problem}; rerun the shard that built it")
     if out.exists() and not out.is_dir():
         raise UserInputError(f"{out}: exists and is not a directory; use a new --out")
+    if out.is_dir():
+        foreign = foreign_entry(out, is_input=any(out.samefile(p) for p in map(Path, inputs)))
+        if foreign:
+            raise UserInputError(
+                f"{out}: is not empty and holds files the merge does not write (such as "
+                f"{foreign}); use a new --out"
+            )
     if (out / MANIFEST_FILE).is_file() and read_json(out / MANIFEST_FILE) != manifest:
         raise UserInputError(f"{out}: already holds another build's {MANIFEST_FILE}")
     out.mkdir(parents=True, exist_ok=True)
@@ -161,6 +198,24 @@ def merge_datasets(inputs, out) -> dict:
     finally:
         lock.release()
     return manifest
+
+
+def foreign_entry(out: Path, is_input: bool) -> str | None:
+    """The first entry of ``out`` that no merge writes, or None: a merge writes the joined
+    manifest, shard files under shards/, its lock and atomic writes' temporary files; an
+    input DS/ also holds the shard manifests and shard locks of its build."""
+    for entry in sorted(out.iterdir()):
+        name = entry.name
+        shard_manifest = is_input and entry.match(SHARD_MANIFEST_GLOB)
+        if name == MANIFEST_FILE or name.startswith(".") or shard_manifest:
+            continue
+        if name == SHARDS_DIR and entry.is_dir() and not entry.is_symlink():
+            stray = [p.name for p in sorted(entry.iterdir()) if not SHARD_NAME.fullmatch(p.name)]
+            if stray:
+                return f"{SHARDS_DIR}/{stray[0]}"
+            continue
+        return name
+    return None
 
 
 def _place_shard(source_dir: Path, out: Path, episode: int) -> None:

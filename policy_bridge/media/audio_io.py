@@ -2,12 +2,18 @@
 
 One path for both, so training audio and prompt audio match: PyAV decodes the stream
 (ffmpeg's demuxers trim encoder priming and apply edit lists), each frame is placed at its own
-presentation time on the container's clock, the channels are averaged (0.5·(L+R) for stereo,
-as ``ffmpeg -ac 1`` and the prompts' reader), and PyAV's resampler (ffmpeg's swresample, as
-the original's ``ffmpeg -ar 16000``) converts the rate. Gaps between frames are filled with
+presentation time on the container's clock, the channels are averaged, and PyAV's resampler
+(ffmpeg's swresample, as the original's ``ffmpeg -ar 16000``) converts the rate.
+
+Mono is the plain mean of every channel, LFE included: 0.5·(L+R) for stereo, as ``ffmpeg -ac
+1`` gives, and (FL+FR+FC+LFE+BL+BR)/6 for 5.1, which is not ``ffmpeg -ac 1``'s downmix (that
+weights the centre and surrounds by 1/√2 and drops LFE). Gameplay audio is stereo, and the
+prompts take the same path, so training and prompt audio are reduced alike whatever the
+layout. Gaps between frames are filled with
 silence; those longer than ``HOLE_SECONDS`` are reported as holes.
 """
 
+import contextlib
 import dataclasses
 import math
 from pathlib import Path
@@ -47,6 +53,19 @@ class AudioTrack:
             "channels": self.channels,
             "sample_rate": self.source_rate,
         }
+
+
+def layout_name(layout) -> str:
+    """A PyAV channel layout's name. A stream that stores no channel order (PCM in MKV,
+    named "6 channels") is named by ffmpeg's default layout for its channel count ("5.1"),
+    which is how ffmpeg plays it."""
+    import av
+
+    count = len(layout.channels)
+    if layout.name == f"{count} channels":
+        with contextlib.suppress(ValueError, av.FFmpegError):
+            return av.AudioLayout(f"{count}c").name
+    return layout.name
 
 
 def frame_channel_mean(frame) -> np.ndarray:
@@ -147,7 +166,7 @@ def _decode_stream(container, stream, origin, max_seconds) -> AudioTrack:
         samples = frame_channel_mean(frame)
         bad += int(np.sum(~np.isfinite(samples)))
         if layout is None:
-            layout, channels = frame.layout.name, len(frame.layout.channels)
+            layout, channels = layout_name(frame.layout), len(frame.layout.channels)
             if origin is None:
                 origin = float(frame.time) if frame.time is not None else 0.0
         stamp = position

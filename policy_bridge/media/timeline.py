@@ -10,6 +10,11 @@ import dataclasses
 # A gap in a stream longer than this is a hole: the windows that overlap it are dropped.
 # Shorter gaps are timestamp jitter (MKV stores milliseconds) or a codec's frame rounding.
 HOLE_SECONDS = 0.020
+# A gap between video frames up to this long is a held frame, as every player shows it: a
+# screen recorder's variable frame rate leaves 8-100 ms between frames wherever the picture
+# is still. A quarter of a window: a window never loses more than a quarter of its second to
+# one held frame, and a gap longer than that is missing or frozen capture, a hole.
+HELD_FRAME_SECONDS = 0.25
 
 
 class MediaError(Exception):
@@ -37,3 +42,16 @@ def container_origin(container) -> float:
     """The container's start time in seconds (0 when the demuxer reports none)."""
     start = container.start_time  # In AV_TIME_BASE units (microseconds), or None.
     return 0.0 if start is None else start / 1_000_000
+
+
+def video_holes(times, period: float, held_frame_seconds: float) -> tuple[tuple[float, float], ...]:
+    """The holes of a video stream whose frames are shown at ``times`` (sorted seconds), with
+    a median frame period ``period``: each gap longer than both a frame period (plus the
+    jitter ``HOLE_SECONDS``) and ``held_frame_seconds``, from one period after the frame
+    before it to the frame after it. Shorter gaps hold the frame before them."""
+    limit = max(period + HOLE_SECONDS, held_frame_seconds)
+    return tuple(
+        (float(before + period), float(after))
+        for before, after in zip(times[:-1], times[1:], strict=True)
+        if after - before > limit
+    )

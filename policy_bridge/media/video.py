@@ -7,12 +7,19 @@ to RGB and resized to 160x256 (HxW) with ``cv2.INTER_LINEAR`` (STEVE-1's and Min
 resize) or ``cv2.INTER_AREA``.
 """
 
+import contextlib
 import dataclasses
 from collections.abc import Iterable, Iterator
 
 import numpy as np
 
-from policy_bridge.media.timeline import HOLE_SECONDS, MediaError, StreamSpan, container_origin
+from policy_bridge.media.timeline import (
+    HELD_FRAME_SECONDS,
+    MediaError,
+    StreamSpan,
+    container_origin,
+    video_holes,
+)
 from policy_bridge.media.windows import TIMELINE_FPS
 from policy_bridge.models.mineclip_model import FRAME_HEIGHT, FRAME_WIDTH
 
@@ -30,6 +37,9 @@ class VideoTrack:
     frame_rate: float  # The stream's average frame rate (its timestamps' median if unknown).
     width: int
     height: int
+    # Degrees counterclockwise that the stream's display matrix asks a player to turn the
+    # picture. The frames are used as stored, unrotated (see ``probe_video``).
+    rotation: int = 0
 
     def record(self) -> dict:
         return {
@@ -38,6 +48,7 @@ class VideoTrack:
             "fps": round(self.frame_rate, 3),
             "width": self.width,
             "height": self.height,
+            "rotation": self.rotation,
         }
 
 
@@ -54,10 +65,15 @@ def _open_video(path):
     return container
 
 
-def probe_video(path) -> VideoTrack:
-    """The first video stream's frame times from its packets (no decoding), its span and
-    its holes: a gap between frames longer than the median frame period plus
-    ``HOLE_SECONDS`` (missing frames, a frozen capture)."""
+def probe_video(path, held_frame_seconds: float = HELD_FRAME_SECONDS) -> VideoTrack:
+    """The first video stream's frame times from its packets, its span, its holes (gaps
+    longer than a frame period and ``held_frame_seconds``: missing frames, a frozen capture;
+    shorter gaps hold their frame) and its display rotation, from its first frame.
+
+    A rotated video's frames are used as stored, not turned as a player turns them: gameplay
+    is captured from a landscape screen, so a rotation flag on a recording is a phone's or a
+    tool's, and turning it would squeeze a portrait picture into MineCLIP's landscape 160x256.
+    The rotation is recorded, and the build warns."""
     import av
 
     container = _open_video(path)
@@ -79,11 +95,21 @@ def probe_video(path) -> VideoTrack:
         raise MediaError("no decodable video frames")
     times = np.unique(np.asarray(stamps, np.int64)) * float(time_base) - origin
     period = float(np.median(np.diff(times))) if times.size > 1 else 1 / TIMELINE_FPS
-    gaps = np.flatnonzero(np.diff(times) > period + HOLE_SECONDS)
-    holes = tuple((float(times[i] + period), float(times[i + 1])) for i in gaps)
+    holes = video_holes(times, period, held_frame_seconds)
     span = StreamSpan(float(times[0]), float(times[-1] + period), holes)
     rate = float(nominal_rate) if nominal_rate else 1 / period
-    return VideoTrack(origin, times, span, rate, width, height)
+    return VideoTrack(origin, times, span, rate, width, height, display_rotation(path))
+
+
+def display_rotation(path) -> int:
+    """The first decodable frame's display-matrix rotation, whole degrees in [0, 360); 0
+    without one. A file whose frames do not decode says so where they are read."""
+    import av
+
+    with contextlib.suppress(av.FFmpegError, MediaError), _open_video(path) as container:
+        for frame in container.decode(container.streams.video[0]):
+            return round(frame.rotation) % 360
+    return 0
 
 
 def resize_frame(rgb: np.ndarray, resize: str = "linear") -> np.ndarray:

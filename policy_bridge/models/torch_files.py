@@ -1,7 +1,7 @@
 """Reading and writing torch checkpoint files safely and atomically."""
 
 from jaxclip.errors import UserInputError
-from jaxclip.fileio import atomic_path
+from jaxclip.fileio import atomic_path, torch_load_reason
 
 
 def load_state_dict_file(path) -> dict:
@@ -13,9 +13,8 @@ def load_state_dict_file(path) -> dict:
     except FileNotFoundError:
         raise UserInputError(f"{path}: file not found") from None
     except Exception as error:  # Unsafe pickles and corrupt files raise many types.
-        first_line = (str(error).strip().splitlines() or [type(error).__name__])[0]
         raise UserInputError(
-            f"{path}: not a safe torch checkpoint (weights_only=True): {first_line}"
+            f"{path}: not a safe torch checkpoint: {torch_load_reason(error)}"
         ) from None
     state_dict = obj.get("state_dict", obj) if isinstance(obj, dict) else None
     if not isinstance(state_dict, dict) or not all(
