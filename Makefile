@@ -29,6 +29,7 @@ lint: $(STAMP)
 
 mutate: $(STAMP)
 	$(PY) tests/mutation_check.py
+	$(PY) tests/mutmut_modules.py
 
 bench: $(STAMP)
 	$(VENV)/bin/steve-audio bench clip

@@ -8,10 +8,10 @@ import jax
 from jaxclip.errors import UserInputError
 
 
-def available_memory_bytes() -> int | None:
-    """MemAvailable from /proc/meminfo (None where there is no such file)."""
+def available_memory_bytes(meminfo_path: str = "/proc/meminfo") -> int | None:
+    """MemAvailable from /proc/meminfo (where there is no such file, the free pages)."""
     try:
-        with open("/proc/meminfo") as meminfo:
+        with open(meminfo_path) as meminfo:
             for line in meminfo:
                 if line.startswith("MemAvailable:"):
                     return int(line.split()[1]) * 1024
@@ -61,11 +61,8 @@ def check_fits(estimate: dict[str, int], devices, *, copies: int = 1, advice: st
     its share of the batch; CPU devices share the host's memory."""
     devices = list(devices)
     local = [d for d in devices if d.process_index == jax.process_index()] or devices
-    per_device = copies * (
-        estimate["state"] + estimate["gradients"] + estimate["activations"] // len(devices)
-    )
     on_cpu = local[0].platform == "cpu"
-    needed = per_device * (len(local) if on_cpu else 1)
+    needed = needed_bytes(estimate, len(devices), len(local) if on_cpu else 1, copies)
     available = device_memory_bytes(local[0])
     if available is None or needed <= available:
         return
@@ -76,6 +73,15 @@ def check_fits(estimate: dict[str, int], devices, *, copies: int = 1, advice: st
         f"training needs about {format_size(needed)}{trials} ({parts}), more than {where} "
         f"({format_size(available)}); {advice}"
     )
+
+
+def needed_bytes(estimate: dict[str, int], devices: int, sharing: int, copies: int = 1) -> int:
+    """Bytes that ``copies`` runs of ``estimate``, data parallel over ``devices``, take from
+    one memory that ``sharing`` of those devices share (the host's, for CPU devices; 1 for an
+    accelerator's own): each device holds the whole state and gradients and its share of the
+    batch's activations."""
+    per_device = estimate["state"] + estimate["gradients"] + estimate["activations"] // devices
+    return copies * per_device * sharing
 
 
 def format_size(num_bytes: int) -> str:

@@ -25,6 +25,14 @@ jax.config.update("jax_compilation_cache_dir", str(_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
+from hypothesis import settings  # noqa: E402
+
+# Property tests draw a bounded number of examples from a fixed seed: a CI run is the same
+# run each time; HYPOTHESIS_PROFILE=explore draws many more, from fresh seeds.
+settings.register_profile("ci", max_examples=60, derandomize=True, deadline=None)
+settings.register_profile("explore", max_examples=2000, deadline=None)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
 import jaxclip  # noqa: E402
 from experiments.main import main  # noqa: E402
 from jaxclip.data.synth import synthesize  # noqa: E402

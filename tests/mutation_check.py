@@ -17,6 +17,8 @@ ROOT = Path(__file__).resolve().parents[1]
 PAIRING = ("tests/test_pairing.py", "tests/test_dataset.py")
 SCALE = ("tests/test_dataset_scale.py",)
 IDENTITY = ("tests/test_build_identity.py",)
+TIMELINE = ("tests/test_timeline.py",)
+PINS = ("tests/test_mutation_pins.py",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -26,6 +28,11 @@ class Mutation:
     pattern: str
     replacement: str
     tests: tuple[str, ...] = PAIRING
+
+
+def family(prefix: str, rows) -> tuple[Mutation, ...]:
+    """Mutations named ``prefix: NAME`` from rows of (name, path, pattern, replacement, tests)."""
+    return tuple(Mutation(f"{prefix}: {name}", *rest) for name, *rest in rows)
 
 
 AUDIO_OFFSET = "for offset in np.round(starts[begin : begin + self.batch_size] * SAMPLE_RATE)"
@@ -110,8 +117,8 @@ MUTATIONS = (
     Mutation(
         "holes in the audio collapse",
         "policy_bridge/media/audio_io.py",
-        "        elif stamp - position > tolerance:",
-        "        elif False:",
+        "    if stamp - position > tolerance:",
+        "    if False:",
     ),
     Mutation(
         "windows over a hole kept",
@@ -146,9 +153,9 @@ MUTATIONS = (
         'if first_episode == source["episode"] or source["status"] == DONE:',
         SCALE,
     ),
-    *(
-        Mutation(f"build: {name}", path, pattern, replacement, tests)
-        for name, path, pattern, replacement, tests in (
+    *family(
+        "build",
+        (
             (
                 "a shard beside another build's shards is not refused",
                 "policy_bridge/dataset/build.py",
@@ -315,7 +322,119 @@ MUTATIONS = (
                 '"held_frame_seconds": 0.25}',
                 IDENTITY,
             ),
-        )
+        ),
+    ),
+    *family(
+        "kinds",
+        (
+            (
+                "the container's start_time read in milliseconds",
+                "policy_bridge/media/timeline.py",
+                "start / 1_000_000",
+                "start / 1_000",
+                TIMELINE
+                + (
+                    "tests/test_pairing.py::test_a_container_that_starts_at_ten_seconds_is_timed_from_its_start",
+                ),
+            ),
+            (
+                "the audio hole threshold at 100 ms",
+                "policy_bridge/media/timeline.py",
+                "HOLE_SECONDS = 0.020",
+                "HOLE_SECONDS = 0.100",
+                ("tests/test_pairing.py::test_audio_gaps_past_20_ms_are_holes",),
+            ),
+            (
+                "packets flagged discard shown",
+                "policy_bridge/media/video.py",
+                "if p.pts is not None and p.size and not p.is_discard]",
+                "if p.pts is not None and p.size]",
+                TIMELINE,
+            ),
+            (
+                "overlapping audio packets appended",
+                "policy_bridge/media/audio_io.py",
+                "    if position - stamp > tolerance:\n        return Placement(",
+                "    if False:\n        return Placement(",
+                (
+                    "tests/test_pairing.py::test_overlapping_audio_packets_keep_the_samples_already_placed",
+                ),
+            ),
+            (
+                "audio before the origin kept",
+                "policy_bridge/media/audio_io.py",
+                "return Placement(trim=max(-stamp, 0), silence=max(stamp, 0))",
+                "return Placement(trim=0, silence=max(stamp, 0))",
+                TIMELINE,
+            ),
+            (
+                "the earliest stream's start binds the first window",
+                "policy_bridge/media/windows.py",
+                "    begin = max(span.start_s for span in spans)",
+                "    begin = min(span.start_s for span in spans)",
+                (
+                    "tests/test_pairing.py::test_a_stream_that_starts_after_the_skip_binds_the_first_window",
+                ),
+            ),
+            (
+                "no jitter tolerance",
+                "policy_bridge/media/audio_io.py",
+                "    return math.ceil(tick) + 1",
+                "    return 0",
+                TIMELINE,
+            ),
+            (
+                "a failure mid-video taken as the video's end",
+                "policy_bridge/dataset/decode.py",
+                '            if kind == "skipped":\n                raise MediaError(payload)',
+                '            if kind == "skipped":\n                return',
+                (
+                    "tests/test_mutation_pins.py::test_a_worker_that_fails_mid_video_skips_the_video_not_ends_it",
+                ),
+            ),
+            (
+                "split episode counts floored",
+                "jaxclip/data/split.py",
+                "count = max(1, round(share * len(unique)))",
+                "count = max(1, int(share * len(unique)))",
+                PINS + ("tests/test_properties.py",),
+            ),
+            (
+                "the TensorBoard purge only from epoch 3 on",
+                "jaxclip/train/scalars.py",
+                "return first_epoch if first_epoch > 1 else None",
+                "return first_epoch if first_epoch > 2 else None",
+                PINS,
+            ),
+            (
+                "CPU devices' shares of host memory not summed",
+                "jaxclip/memory.py",
+                "len(local) if on_cpu else 1, copies)",
+                "1, copies)",
+                PINS,
+            ),
+            (
+                "activations not split over the devices",
+                "jaxclip/memory.py",
+                'estimate["activations"] // devices',
+                'estimate["activations"]',
+                PINS,
+            ),
+            (
+                "ties counted in the query's favour",
+                "jaxclip/nn/retrieval.py",
+                "return jnp.sum(similarities >= true_scores[:, None], axis=1)",
+                "return 1 + jnp.sum(similarities > true_scores[:, None], axis=1)",
+                ("tests/test_properties.py",),
+            ),
+            (
+                "the last partial chunk dropped",
+                "jaxclip/train/chunked.py",
+                "for start in range(0, num_rows, chunk_size):",
+                "for start in range(0, num_rows - num_rows % chunk_size or 1, chunk_size):",
+                ("tests/test_properties.py",),
+            ),
+        ),
     ),
 )
 

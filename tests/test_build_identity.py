@@ -29,6 +29,10 @@ def test_first_difference_walks_keys_in_order_and_lists_by_index():
     # JSON's 1 and 1.0 are one number to Python, not to a manifest: True is not 1 either.
     assert first_difference({"a": 1}, {"a": 1.0}) == ("a", 1, 1.0)
     assert first_difference({"a": True}, {"a": 1}) == ("a", True, 1)
+    # Values of different kinds differ as wholes.
+    assert first_difference({"a": [1]}, {"a": 5}) == ("a", [1], 5)
+    assert first_difference({"a": {"b": 1}}, {"a": None}) == ("a", {"b": 1}, None)
+    assert first_difference({"XY": {"Xb": 1}}, {"XY": {"Xb": 2}}) == ("XY.Xb", 1, 2)
 
 
 def test_difference_detail_names_the_key_and_both_values():
@@ -49,6 +53,7 @@ def test_settings_added_since_read_as_what_built_them():
         "held_frame_seconds": 0.0,  # Before held frames: every long gap was a hole.
     }
     assert stored_settings({"settings": {"held_frame_seconds": 0.25}})["held_frame_seconds"] == 0.25
+    assert stored_settings({"settings": None}) is None  # Not a manifest's: left to its reader.
 
 
 LIST = [["/v/a.mp4", 10, 100], ["/v/b.mp4", 20, 200], ["/v/c.mp4", 30, 300]]
@@ -94,6 +99,15 @@ def test_build_difference_checks_count_settings_encoders_then_videos():
     assert build_difference(base, shard_manifest(count=4, settings={"overlap": 0.1})) == (
         "2 shards there, 4 now"
     )
+    # The merge names the two sides its own way.
+    labels = ("here", "in shard 0")
+    assert build_difference(base, other_settings, labels) == (
+        "settings: overlap is 0.75 here, 0.5 in shard 0"
+    )
+    assert build_difference(base, renamed, labels) == (
+        "videos: episode 1 is /v/b.mp4 here, /v/b2.mp4 in shard 0"
+    )
+    assert build_difference(base, shard_manifest(count=3), labels) == "2 shards here, 3 in shard 0"
     # A manifest from before video lists is compared on the rest.
     assert build_difference(base, shard_manifest(video_list=None)) is None
 

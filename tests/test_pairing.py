@@ -320,3 +320,114 @@ def test_a_rotated_video_is_recorded_warned_of_and_used_as_stored(tmp_path, stub
     data = load_dataset_dir(out)
     first, second = (data["episode"] == 0), (data["episode"] == 1)
     np.testing.assert_array_equal(data["video"][first], data["video"][second])  # Unrotated.
+
+
+def test_a_container_that_starts_at_ten_seconds_is_timed_from_its_start(tmp_path, stub_encoder):
+    """Both streams from 10 s on the container's clock (as a cut from a long recording keeps
+    them): windows count from the container's start, 10 s. By hand: row s shows frame
+    floor(30 s) and the tone of slot (10 + s) / 0.25."""
+    times = np.round(10_000 + np.arange(120) * 1000 / 30) / 1000  # MKV's 1 ms clock.
+    path = write_video(
+        tmp_path / "from_ten.mkv", 4.0, frame_times=times, audio_start_s=10.0,
+        audio_seconds=14.0, **PCM,
+    )  # fmt: skip
+    rows, streams = stub_rows(stub_encoder, path)
+    assert streams["clock_origin_s"] == 10.0
+    assert streams["audio"]["start_s"] == 0.0 and streams["video"]["start_s"] == 0.0
+    starts = rows["start_s"]
+    assert starts.tolist() == [1.0 + 0.25 * k for k in range(9)]
+    slots = 40 + np.round(starts / 0.25).astype(int)
+    np.testing.assert_array_equal(rows["audio"][:, 0], [slot_mel_bin(k) for k in slots])
+    np.testing.assert_array_equal(reported_frames(rows), expected_frames(starts, times - 10))
+
+
+@pytest.mark.parametrize(
+    ("arguments", "first"),
+    [
+        ({"audio_start_s": 1.6}, 1.75),  # The audio starts after the 1 s skip: it binds.
+        ({"frame_times": np.arange(39, 120) / 30}, 1.5),  # The video, from 1.3 s.
+    ],
+)
+def test_a_stream_that_starts_after_the_skip_binds_the_first_window(
+    tmp_path, stub_encoder, arguments, first
+):
+    path = write_video(tmp_path / "late.mkv", 4.0, seed=3, **PCM, **arguments)
+    rows, _ = stub_rows(stub_encoder, path)
+    assert rows["start_s"].tolist() == [first + 0.25 * k for k in range(int((3 - first) * 4) + 1)]
+    assert_rows_pair(rows, arguments.get("frame_times", 30))
+
+
+@pytest.mark.parametrize("hole_ms", [10, 30, 50, 100])
+def test_audio_gaps_past_20_ms_are_holes(tmp_path, stub_encoder, hole_ms):
+    """PCM in 10 ms packets, with the packets from 2.0 s to 2.0 s + the gap left out: a gap
+    over 20 ms drops the windows over it, 1.25-2.0 s; a 10 ms one is silence in a window."""
+    gap = (2.0, 2.0 + hole_ms / 1000)
+    path = write_video(tmp_path / "gap.mkv", 4.0, audio_holes=(gap,), seed=2, **PCM)
+    rows, streams = stub_rows(stub_encoder, path)
+    all_starts = [1.0 + 0.25 * k for k in range(9)]
+    if hole_ms > 20:
+        ((start, end),) = streams["audio"]["holes"]
+        assert start == pytest.approx(2.0, abs=1e-3) and end == pytest.approx(gap[1], abs=1e-3)
+        dropped = [1.25, 1.5, 1.75, 2.0]
+        assert streams["windows_dropped"] == 4
+        assert rows["start_s"].tolist() == [s for s in all_starts if s not in dropped]
+    else:
+        assert streams["audio"]["holes"] == [] and streams["windows_dropped"] == 0
+        assert rows["start_s"].tolist() == all_starts
+    kept = ~np.isin(rows["start_s"], [1.25, 1.5, 1.75, 2.0])
+    slots = np.round(rows["start_s"][kept] / 0.25).astype(int)
+    np.testing.assert_array_equal(rows["audio"][kept, 0], [slot_mel_bin(k) for k in slots])
+
+
+def write_overlapping_pcm(path, overlap_at: float, overlap_s: float) -> None:
+    """3 s of 16 kHz mono PCM in 10 ms packets, and 30 fps frames, into MKV. The packet before
+    ``overlap_at`` runs ``overlap_s`` past it, and the packet at ``overlap_at`` starts with
+    ``overlap_s`` of silence over that tail: the samples placed first must stand."""
+    import fractions
+
+    import av
+
+    from experiments.synthetic_video import gameplay_audio
+
+    rate, chunk = 16000, 160
+    at, early = round(overlap_at * rate), round(overlap_s * rate)
+    signal = gameplay_audio(np.arange(3 * rate + chunk) / rate)
+    packets, start = [], 0
+    while start < 3 * rate:
+        if early and start == at - chunk:
+            packets.append((start, signal[start : at + early]))
+            packets.append((at, np.r_[np.zeros(early), signal[at + early : at + early + chunk]]))
+            start = at + early + chunk
+            continue
+        packets.append((start, signal[start : start + chunk]))
+        start += chunk
+    texture = texture_for(1, (48, 80))
+    with av.open(str(path), "w") as container:
+        video = container.add_stream("mpeg4", rate=30)
+        video.width, video.height, video.pix_fmt = 80, 48, "yuv420p"
+        audio = container.add_stream("pcm_s16le", rate=rate, layout="mono")
+        for index in range(90):
+            frame = av.VideoFrame.from_ndarray(frame_image(index, (48, 80), texture), "rgb24")
+            for packet in video.encode(frame):
+                container.mux(packet)
+        for packet in video.encode():
+            container.mux(packet)
+        for first, samples in packets:
+            pcm = np.round(samples[None] * 32767).astype(np.int16)
+            frame = av.AudioFrame.from_ndarray(pcm, format="s16", layout="mono")
+            frame.sample_rate, frame.pts = rate, first
+            frame.time_base = fractions.Fraction(1, rate)
+            for packet in audio.encode(frame):
+                container.mux(packet)
+        for packet in audio.encode():
+            container.mux(packet)
+
+
+def test_overlapping_audio_packets_keep_the_samples_already_placed(tmp_path):
+    clean, overlapping = tmp_path / "clean.mkv", tmp_path / "overlap.mkv"
+    write_overlapping_pcm(clean, 1.5, 0.0)
+    write_overlapping_pcm(overlapping, 1.5, 0.03)  # 30 ms over the packets before it.
+    ours, theirs = decode_audio(overlapping), decode_audio(clean)
+    assert ours.span == theirs.span and ours.span.holes == ()
+    np.testing.assert_array_equal(ours.waveform, theirs.waveform)
+    assert ours.waveform.shape == (48000,)

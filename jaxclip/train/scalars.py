@@ -26,6 +26,12 @@ def check_scalar_dir(log_dir) -> None:
         raise UserInputError(f"--tensorboard {log_dir}: exists and is not a directory")
 
 
+def purge_step(first_epoch: int) -> int | None:
+    """The first step whose events a run starting at ``first_epoch`` purges: a resume (past
+    epoch 1) rewrites every epoch from its first on; a fresh run purges nothing."""
+    return first_epoch if first_epoch > 1 else None
+
+
 class ScalarLog:
     """One run's event file. ``first_epoch`` > 1 is a resume: the events of that epoch and
     later, written before the run was stopped, are purged so TensorBoard shows each epoch
@@ -34,8 +40,7 @@ class ScalarLog:
     def __init__(self, log_dir, first_epoch: int):
         from tensorboardX import SummaryWriter
 
-        purge = first_epoch if first_epoch > 1 else None
-        self.writer = SummaryWriter(str(log_dir), purge_step=purge)
+        self.writer = SummaryWriter(str(log_dir), purge_step=purge_step(first_epoch))
 
     def write(self, record: dict) -> None:
         for key, value in record.items():

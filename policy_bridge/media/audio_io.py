@@ -148,12 +148,41 @@ def decode_audio(
         raise MediaError(f"unreadable or corrupt audio ({error})") from None
 
 
+@dataclasses.dataclass(frozen=True)
+class Placement:
+    """Where one decoded frame goes on its stream's line of samples, counted from the origin."""
+
+    trim: int  # Samples cut from the frame's front: before the origin, or over earlier ones.
+    silence: int  # Samples of silence before it: the stream's late start, or a gap.
+    hole: tuple[int, int] | None = None  # A gap longer than HOLE_SECONDS, (from, to).
+
+
+def place_frame(position: int | None, stamp: int, rate: int, tolerance: int) -> Placement:
+    """Places a frame whose first sample belongs at sample ``stamp`` after ``position``
+    samples are placed (None before the first frame). A frame within ``tolerance`` of where
+    the previous ended continues it; one that starts later leaves a gap of silence; one that
+    starts earlier overlaps, and the earlier samples stand."""
+    if position is None:
+        return Placement(trim=max(-stamp, 0), silence=max(stamp, 0))
+    if stamp - position > tolerance:
+        long = (stamp - position) / rate > HOLE_SECONDS
+        return Placement(0, stamp - position, (position, stamp) if long else None)
+    if position - stamp > tolerance:
+        return Placement(position - stamp, 0)
+    return Placement(0, 0)
+
+
+def jitter_tolerance(time_base, rate: int) -> int:
+    """Samples by which a frame may start off where the previous one ended and still continue
+    it: timestamps are only as fine as the stream's time base (MKV: 1 ms), so one tick of it,
+    and a sample for the rounding."""
+    tick = float(time_base) * rate if time_base else 0.0
+    return math.ceil(tick) + 1
+
+
 def _decode_stream(container, stream, origin, max_seconds) -> AudioTrack:
     rate = int(stream.codec_context.sample_rate or stream.rate)
-    # Timestamps are only as fine as the stream's time base (MKV: 1 ms), so a frame within one
-    # tick of where the previous one ended continues it.
-    tick = float(stream.time_base) * rate if stream.time_base else 0.0
-    tolerance = math.ceil(tick) + 1
+    tolerance = jitter_tolerance(stream.time_base, rate)
     resampler = _Resampler(rate)
     position = None  # Source samples placed so far, from the origin.
     first, holes, layout, channels = None, [], None, 0
@@ -169,21 +198,18 @@ def _decode_stream(container, stream, origin, max_seconds) -> AudioTrack:
             layout, channels = layout_name(frame.layout), len(frame.layout.channels)
             if origin is None:
                 origin = float(frame.time) if frame.time is not None else 0.0
-        stamp = position
+        stamp = position or 0
         if frame.time is not None:
             stamp = round((float(frame.time) - origin) * rate)
-        if position is None:
-            position = first = max(stamp, 0)
-            samples = samples[max(-stamp, 0) :]
-            if position:
-                resampler.push(np.zeros(position, np.float32))  # Silence before the stream.
-        elif stamp - position > tolerance:  # A gap: silence, and a hole if it is long.
-            if (stamp - position) / rate > HOLE_SECONDS:
-                holes.append((position / rate, stamp / rate))
-            resampler.push(np.zeros(stamp - position, np.float32))
-            position = stamp
-        elif position - stamp > tolerance:  # An overlap: the earlier samples stand.
-            samples = samples[position - stamp :]
+        placement = place_frame(position, stamp, rate, tolerance)
+        if placement.hole:
+            holes.append((placement.hole[0] / rate, placement.hole[1] / rate))
+        if placement.silence:
+            resampler.push(np.zeros(placement.silence, np.float32))
+        position = (position or 0) + placement.silence
+        if first is None:
+            first = position
+        samples = samples[placement.trim :]
         resampler.push(samples)
         position += samples.shape[0]
     if position is None or position == first:

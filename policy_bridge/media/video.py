@@ -80,25 +80,34 @@ def probe_video(path, held_frame_seconds: float = HELD_FRAME_SECONDS) -> VideoTr
     try:
         stream = container.streams.video[0]
         origin = container_origin(container)
-        stamps = [
-            packet.pts
-            for packet in container.demux(stream)
-            if packet.pts is not None and packet.size and not packet.is_discard
-        ]
+        times = shown_frame_times(container.demux(stream), stream.time_base, origin)
         width, height = stream.codec_context.width, stream.codec_context.height
-        time_base, nominal_rate = stream.time_base, stream.average_rate
+        nominal_rate = stream.average_rate
     except av.FFmpegError as error:
         raise MediaError(f"unreadable or corrupt video ({error})") from None
     finally:
         container.close()
-    if not stamps:
+    if not times.size:
         raise MediaError("no decodable video frames")
-    times = np.unique(np.asarray(stamps, np.int64)) * float(time_base) - origin
-    period = float(np.median(np.diff(times))) if times.size > 1 else 1 / TIMELINE_FPS
-    holes = video_holes(times, period, held_frame_seconds)
-    span = StreamSpan(float(times[0]), float(times[-1] + period), holes)
+    span, period = video_span(times, held_frame_seconds)
     rate = float(nominal_rate) if nominal_rate else 1 / period
     return VideoTrack(origin, times, span, rate, width, height, display_rotation(path))
+
+
+def shown_frame_times(packets, time_base, origin_s: float) -> np.ndarray:
+    """Sorted seconds from ``origin_s`` of the frames that ``packets`` show, each once.
+    Packets without a time, empty ones and those flagged discard (cut by an edit list, as
+    ffmpeg cuts them) show no frame."""
+    stamps = [p.pts for p in packets if p.pts is not None and p.size and not p.is_discard]
+    return np.unique(np.asarray(stamps, np.int64)) * float(time_base) - origin_s
+
+
+def video_span(times: np.ndarray, held_frame_seconds: float) -> tuple[StreamSpan, float]:
+    """(the span, the median frame period) of frames shown at ``times``: from the first frame
+    to one period past the last, less its holes. A lone frame lasts one timeline tick."""
+    period = float(np.median(np.diff(times))) if times.size > 1 else 1 / TIMELINE_FPS
+    holes = video_holes(times, period, held_frame_seconds)
+    return StreamSpan(float(times[0]), float(times[-1] + period), holes), period
 
 
 def display_rotation(path) -> int:
