@@ -43,6 +43,7 @@ def test_a_long_clip_is_cut_to_the_encoders_input_and_says_so(tmp_path):
 @pytest.mark.parametrize(
     ("samples", "expected"),
     [
+        (200, "only 12 ms, shorter than one 25 ms frame; the goal comes from silence"),
         (399, "only 25 ms, shorter than one 25 ms frame; the goal comes from silence"),
         (400, "only 0.03 s long; AST pads it with silence"),  # One whole 25 ms frame.
         (7999, "only 0.50 s long; AST pads it with silence"),  # 0.4999 s.
@@ -96,3 +97,38 @@ def test_collect_wavs_finds_prompts_by_task_folder(tmp_path):
         collect_wavs([tmp_path / "empty"])
     with pytest.raises(UserInputError, match="nowhere.wav: file not found"):
         collect_wavs([tmp_path / "nowhere.wav"])
+
+
+def test_a_prompt_is_read_from_its_own_first_sample_and_only_as_far_as_needed(
+    tmp_path, monkeypatch
+):
+    """A prompt cut from a recording whose audio starts 0.5 s into the container: no 0.5 s
+    of silence before it (the dataset's windows keep the container's clock; a prompt is a
+    clip of its own). MKV keeps no per-stream duration: the length is the container's."""
+    from experiments.synthetic_video import write_video
+    from policy_bridge.media import audio_io
+
+    path = write_video(
+        tmp_path / "clip.mkv", 3.0, audio_start_s=0.5, tone_hz=440.0, audio_codec="pcm_s16le"
+    )
+    samples, warnings = read_wav_16k_mono(path)
+    assert samples.shape == (40000,)  # 2.5 s: from 0.5 s to 3 s, none of the lead.
+    assert np.sqrt(np.mean(np.square(samples[:1600]))) > 0.1  # Its first 0.1 s is the tone.
+    samples, warnings = read_wav_16k_mono(path, max_samples=16000)
+    assert warnings == [
+        f"{path}: 3.0 s long; only its first 1.00 s are used, the length of the AST's input"
+    ]
+    asked = []
+    real_decode = audio_io.decode_audio
+
+    def recording_decode(*args, **kwargs):
+        asked.append(kwargs)
+        return real_decode(*args, **kwargs)
+
+    monkeypatch.setattr(audio_io, "decode_audio", recording_decode)
+    read_wav_16k_mono(path, max_samples=16000)
+    read_wav_16k_mono(path)
+    assert asked == [
+        {"from_container_start": False, "max_seconds": 1.0},  # Decoding stops near 1 s.
+        {"from_container_start": False, "max_seconds": None},
+    ]
