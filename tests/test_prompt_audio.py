@@ -132,3 +132,38 @@ def test_a_prompt_is_read_from_its_own_first_sample_and_only_as_far_as_needed(
         {"from_container_start": False, "max_seconds": 1.0},  # Decoding stops near 1 s.
         {"from_container_start": False, "max_seconds": None},
     ]
+
+
+def frame(values, fmt, layout="stereo"):
+    import av
+
+    return av.AudioFrame.from_ndarray(np.asarray(values), format=fmt, layout=layout)
+
+
+@pytest.mark.parametrize(
+    ("values", "fmt", "expected"),
+    [
+        # Planar: one row a channel. (16384 + 0) / 2 / 32768 = 0.25; (-16384 + 8192) / 2 ...
+        (np.array([[16384, -16384], [0, 8192]], np.int16), "s16p", [0.25, -0.125]),
+        # Packed: L R L R in one row.
+        (np.array([[16384, 0, -16384, 8192]], np.int16), "s16", [0.25, -0.125]),
+        (np.array([[2**30, 0], [2**30, -(2**31)]], np.int32), "s32p", [0.5, -0.5]),
+        (np.array([[192, 64], [128, 128]], np.uint8), "u8p", [0.25, -0.25]),  # 128 is zero.
+        (np.array([[0.5, -1.0], [0.25, 0.5]], np.float32), "fltp", [0.375, -0.25]),
+    ],
+)
+def test_the_channel_mean_of_each_sample_format(values, fmt, expected):
+    from policy_bridge.media.audio_io import frame_channel_mean
+
+    mean = frame_channel_mean(frame(values, fmt))
+    assert mean.dtype == np.float32
+    np.testing.assert_allclose(mean, expected, rtol=0, atol=1e-7)
+
+
+def test_a_channel_count_without_a_default_layout_keeps_its_count_name():
+    import av
+
+    from policy_bridge.media.audio_io import layout_name
+
+    assert layout_name(av.AudioLayout("24C")) == "22.2"  # ffmpeg's default for 24.
+    assert layout_name(av.AudioLayout("17C")) == "17 channels"  # ffmpeg has none for 17.
