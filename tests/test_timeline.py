@@ -140,3 +140,32 @@ def test_a_span_is_recorded_to_the_microsecond():
     span = StreamSpan(1.23456789, 2.5000004, ((1.2500004, 1.7234567891),))
     assert span.record() == {"start_s": 1.234568, "end_s": 2.5, "holes": [[1.25, 1.723457]]}
     assert StreamSpan(0.0, 1.0).record() == {"start_s": 0.0, "end_s": 1.0, "holes": []}
+
+
+def fake_frame(samples, time):
+    layout = types.SimpleNamespace(name="mono", channels=[object()])
+    sample_format = types.SimpleNamespace(name="flt", is_planar=False)
+    return types.SimpleNamespace(
+        to_ndarray=lambda: samples[None].astype(np.float32),
+        layout=layout,
+        format=sample_format,
+        time=time,
+    )
+
+
+def test_a_stream_on_a_millisecond_clock_decodes_without_jitter_gaps():
+    """16 kHz frames of 161 samples (10.0625 ms) stamped to the millisecond, as MKV stores
+    them: each stamp is up to 0.5 ms (8 samples) off where the frame before ended. One tick
+    of the time base (16 samples) and a sample absorb that: the samples run on unbroken."""
+    from policy_bridge.media.audio_io import _decode_stream
+
+    frames = [fake_frame(np.full(161, k + 1.0), round(k * 161 / 16000, 3)) for k in range(50)]
+    container = types.SimpleNamespace(decode=lambda stream: iter(frames))
+    stream = types.SimpleNamespace(
+        codec_context=types.SimpleNamespace(sample_rate=16000),
+        rate=16000,
+        time_base=Fraction(1, 1000),
+    )
+    track = _decode_stream(container, stream, origin=0.0, max_seconds=None)
+    np.testing.assert_array_equal(track.waveform, np.repeat(np.arange(1.0, 51.0), 161))
+    assert track.span == StreamSpan(0.0, 50 * 161 / 16000)
