@@ -556,3 +556,23 @@ def test_the_merge_refuses_an_out_holding_files_it_does_not_write(cli, sharded, 
     (out / "shards").mkdir()
     (out / "shards" / "notes.txt").write_text("mine")
     assert_clean_failure(cli("build-dataset", "--merge", sharded, "--out", out), "shards/notes.txt")
+
+
+def test_a_shard_manifest_from_before_video_lists_records_its_list_on_a_rerun(
+    cli, media, videos, sharded, single, tmp_path
+):
+    out = tmp_path / "DS"
+    shutil.copytree(sharded, out)
+    (out / "manifest.json").unlink(missing_ok=True)
+    name = out / "manifest.shard-0-of-2.json"
+    manifest = json.loads(name.read_text())
+    expected = manifest["shard"].pop("video_list")
+    name.write_text(json.dumps(manifest))  # As the previous release wrote it.
+    assert_clean_failure(
+        cli("build-dataset", "--merge", out, "--out", out), "records no video list"
+    )
+    rerun = cli(*shard_args(media, out, 0, 2, "--decode-workers", "0", videos=videos))
+    assert rerun.code == 0, rerun.err
+    assert json.loads(name.read_text())["shard"]["video_list"] == expected
+    assert cli("build-dataset", "--merge", out, "--out", out).code == 0
+    assert_same_build(out, single)
