@@ -30,7 +30,7 @@ def shown_help(action) -> str:
 
 def test_every_command_and_option_says_what_it_does():
     commands = subcommands()
-    assert len(commands) == 17
+    assert len(commands) == 18
     for name, parser in commands.items():
         assert parser.description, name
         for action in options(parser):
@@ -132,7 +132,8 @@ def test_a_dataset_option_names_every_form_the_loader_reads(tmp_path, command, o
 
 
 BENCH_MODULES = {"clip": "clip", "clip --device": "device", "prior": "prior", "sweep": "sweep",
-                 "stream": "stream", "checksum": "checksum", "dataset": "dataset"}  # fmt: skip
+                 "stream": "stream", "checksum": "checksum", "dataset": "dataset",
+                 "gpu": "gpu"}  # fmt: skip
 
 
 def test_each_bench_option_applies_to_exactly_the_benches_that_read_it():
@@ -141,7 +142,7 @@ def test_each_bench_option_applies_to_exactly_the_benches_that_read_it():
 
     for bench, module in BENCH_MODULES.items():
         source = (ROOT / "experiments" / "bench" / f"{module}.py").read_text()
-        read = set(re.findall(r"args\.([a-z_]+)", source))
+        read = set(re.findall(r"args\.([a-z_0-9]+)", source))
         assert read <= set(APPLIES), (bench, read - set(APPLIES))
         for dest, benches in APPLIES.items():
             if dest == "device":  # Not read by a bench: it picks which one runs.

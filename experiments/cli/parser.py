@@ -21,7 +21,7 @@ class DefaultsHelpFormatter(argparse.HelpFormatter):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from experiments.cli import bench, bridge, clip, dataset, demo, prior, sweep
+    from experiments.cli import bench, bridge, clip, dataset, demo, inspect, prior, sweep
 
     parser = OneLineErrorParser(
         prog="steve-audio",
@@ -30,7 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"steve-audio {__version__}")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for group in (clip, prior, bridge, dataset, demo, sweep, bench):
+    for group in (clip, prior, bridge, inspect, dataset, demo, sweep, bench):
         group.register(subparsers)
     # Each subcommand's --help opens with the line ``steve-audio --help`` lists for it.
     for listed in subparsers._choices_actions:

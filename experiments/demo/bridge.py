@@ -1,4 +1,5 @@
-"""The demo's torch side: export the demo runs and turn audio prompts into STEVE-1 goals.
+"""The demo's torch side: export the demo runs, turn audio prompts into STEVE-1 goals, and
+report what they ask for against the demo's dataset windows.
 
 The AST here is a small random-init model saved in HF format; its logits mean nothing, so
 the goals only show the plumbing. Real prompts need the real AST weights (``--ast``).
@@ -12,6 +13,8 @@ import numpy as np
 from experiments.cli.arguments import parse_command
 from experiments.cli.bridge import register as register_bridge
 from experiments.cli.bridge import run_export, run_goal
+from experiments.cli.inspect import register as register_inspect
+from experiments.cli.inspect import run_inspect
 from policy_bridge.models.ast_model import save_random_ast
 from policy_bridge.models.fbank import SAMPLE_RATE
 
@@ -63,4 +66,11 @@ def run_bridge_demo(out: Path, clip_dir: Path, prior_dir: Path) -> None:
         f"wrote {bridge} (avclip.pth, audio_prior.pth, safetensors, manifest.json) and "
         f"{goals_path}",
         file=sys.stderr,
+    )
+    report = out / "inspect"
+    inspect = ["inspect", "--goals", goals_path, "--data", out / "dataset", "--out", report]
+    run_inspect(parse_command(register_inspect, inspect))
+    print(
+        f"\nwhat the goals ask for, before any rollout: {report / 'index.html'} (the random "
+        "encoders' goals collapse to one, and the report shows it)"
     )
