@@ -15,6 +15,36 @@ def torch_description() -> str:
     return f"torch {torch.__version__} ({torch.get_num_threads()} threads)"
 
 
+def torch_threads() -> int:
+    import torch
+
+    return torch.get_num_threads()
+
+
+def torch_gpu_name() -> str:
+    """The CUDA GPU torch sees, or "none"."""
+    import torch
+
+    return torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none"
+
+
+def torch_product(dtype: str, size: int, device: str = "cpu"):
+    """A function that runs one ``torch.mm`` of ``size``² operands of ``dtype`` ("bf16" or
+    "float32") on ``device`` and returns once it is done: what the benches time as torch's
+    product rate."""
+    import torch
+
+    kind = torch.bfloat16 if dtype == "bf16" else torch.float32
+    x = torch.randn(size, size, generator=torch.Generator().manual_seed(0)).to(device, kind)
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+
+    def run() -> None:
+        torch.mm(x, x)
+        sync()
+
+    return run
+
+
 def torch_sees_cuda() -> bool:
     import torch
 
@@ -63,10 +93,11 @@ def torch_clip_trainer(data_np, batch_size, steps, seed, autocast: bool, device:
     return one_round
 
 
-def torch_prior_epoch(data, batch_size, num_workers):
+def torch_prior_epoch(data, batch_size, num_workers, device: str = "cpu"):
     """One epoch of the original train_audio_prior.py's loop: a shuffling DataLoader with
     ``num_workers`` workers, the CVAE, KL (summed) plus MSE, AdamW at 1e-4; returns a function
-    that trains one epoch and returns its seconds."""
+    that trains one epoch and returns its seconds. On ``device`` "cuda" each batch is moved
+    to the GPU as the original's ``.to(device)`` does."""
     import torch
     import torch.nn.functional as F
     from torch.utils.data import DataLoader, TensorDataset
@@ -74,20 +105,23 @@ def torch_prior_epoch(data, batch_size, num_workers):
     from policy_bridge.models.torch_prior import CVAE
 
     torch.manual_seed(0)
-    model = CVAE()
+    model = CVAE().to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
     dataset = TensorDataset(torch.from_numpy(data["audio"]), torch.from_numpy(data["video"]))
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=True, num_workers=num_workers)
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
 
     def one_epoch() -> float:
         started = time.perf_counter()
         for audio, video in loader:
+            audio, video = audio.to(device), video.to(device)
             reconstruction, mu, logvar = model(video, audio)
             kl = -0.5 * torch.sum(1 + logvar - mu.pow(2) - logvar.exp())
             loss = kl + F.mse_loss(reconstruction, video)
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
+        sync()
         return time.perf_counter() - started
 
     return one_epoch

@@ -3,34 +3,36 @@
 The contenders run in one process, alternating round by round, so a slow phase of the machine
 hits them all alike. The JAX trainer is timed as a user runs it: ``train-clip``'s run loop in
 steady-state epochs, bookkeeping included, at ``--precision``. Printed: samples/s of each
-trainer, their ratios, the FLOP rates of the step, jnp.dot and torch.mm, and the GEMM rate of
-each product form of a layer. With ``--precision bf16`` it then trains both precisions for the
-same epochs on ``synth`` data and prints their validation R@10 and loss side by side.
+trainer, their ratios, each one's floating-point work a step, the rate it reached and its share
+of the host's peak at its precision (``experiments.bench.work``), and the GEMM rate of each
+product form of a layer. With ``--precision bf16`` it then trains both precisions for the same
+epochs on ``synth`` data and prints their validation R@10 and loss side by side.
+
+Where torch's bf16 products are not native (a CPU without AVX-512 BF16 or AMX runs them at a
+fraction of float32's rate), the bf16-autocast peer would take hours; a short product decides,
+and ``--torch-bf16`` runs it anyway.
 """
 
 import functools
 import platform
 import statistics
-import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from experiments.bench.profile import print_epoch_profile
-from experiments.bench.timing import product_rates, timed_run_epochs
+from experiments.bench.timing import product_rates, spread, timed_run_epochs
+from experiments.bench.work import (
+    clip_step_flops,
+    host_peak,
+    peak_line,
+    torch_bf16_probe,
+    work_line,
+)
 from jaxclip.clip.config import ClipConfig
 from jaxclip.clip.training import init_clip_train_state, make_clip_epoch_fn
-from jaxclip.nn.mapping import mapping_flops_per_sample
 from jaxclip.train.config import TrainConfig
-from policy_bridge.peers import torch_clip_trainer, torch_description, torch_matmul
-
-
-def clip_step_flops(config: ClipConfig, batch_size: int) -> float:
-    """Matmul FLOPs of one training step: forward plus two backward matmuls per layer."""
-    towers = mapping_flops_per_sample(config.audio) + mapping_flops_per_sample(config.video)
-    similarity = 2 * batch_size * config.audio.out_dim
-    return 3.0 * batch_size * (towers + similarity)
+from policy_bridge.peers import torch_clip_trainer, torch_description
 
 
 def _jax_trainer(config, train_config, data_np, steps):
@@ -42,23 +44,6 @@ def _jax_trainer(config, train_config, data_np, steps):
     )
     one_round = timed_run_epochs(train)
     return lambda: steps * train_config.batch_size / one_round()
-
-
-def _matmul_rate(framework: str, repeats: int = 10):
-    """FLOP/s of a 1024^3 fp32 matmul: ``jnp.dot`` (the target's yardstick) or ``torch.mm``
-    (to show how much of the trainers' gap is the GEMM library rather than the trainer)."""
-    x = np.random.default_rng(0).standard_normal((1024, 1024), np.float32)
-    x, dot = (jnp.asarray(x), jax.jit(jnp.dot)) if framework == "jax" else torch_matmul(x)
-    jax.block_until_ready(dot(x, x))
-
-    def one_round() -> float:
-        started = time.perf_counter()
-        for _ in range(repeats):
-            out = dot(x, x)
-        jax.block_until_ready(out)
-        return repeats * 2 * 1024**3 / (time.perf_counter() - started)
-
-    return one_round
 
 
 TARGETS = {
@@ -92,34 +77,52 @@ def run_bench_clip(args) -> int:
     contenders = {
         jax_name: _jax_trainer(config, train_config, data_np, steps),
         "torch float32 eager": torch_clip_trainer(data_np, batch_size, steps, 0, autocast=False),
-        "torch bf16 autocast": torch_clip_trainer(data_np, batch_size, steps, 0, autocast=True),
-        "dot": _matmul_rate("jax"),
-        "torch_mm": _matmul_rate("torch"),
     }
-    for name in ("torch float32 eager", "torch bf16 autocast"):
+    native, bf16_rate, float32_rate = torch_bf16_probe()
+    if native or args.torch_bf16:
+        contenders["torch bf16 autocast"] = torch_clip_trainer(
+            data_np, batch_size, steps, 0, autocast=True
+        )
+    else:
+        print(
+            f"torch bf16 autocast: skipped: torch's bf16 products run at {bf16_rate / 1e9:.1f} "
+            f"GFLOP/s here against {float32_rate / 1e9:.0f} in float32 (no native bf16 on this "
+            "CPU), so its rounds would take hours; --torch-bf16 runs it anyway"
+        )
+    peers = [name for name in contenders if name != jax_name]
+    for name in peers:
         contenders[name]()  # Warm-up round: allocator and thread pool start-up.
     rates = {name: [] for name in contenders}
     for _ in range(args.rounds):
         for name, one_round in contenders.items():
             rates[name].append(one_round())
     medians = {name: statistics.median(values) for name, values in rates.items()}
-    for name in (jax_name, "torch float32 eager", "torch bf16 autocast"):
-        rounds = ", ".join(f"{r:.0f}" for r in rates[name])
-        print(f"{name:26s} {medians[name]:9.1f} samples/s  (rounds: {rounds})")
-    for torch_name in ("torch float32 eager", "torch bf16 autocast"):
+    for name in contenders:
+        print(f"{name:26s} {spread(rates[name])} samples/s")
+    for torch_name in peers:
         target = TARGETS.get((torch_name, precision))
         wanted = f"  (target >= {target:.1f}x)" if target else ""
-        print(f"jax / {torch_name}: {medians[jax_name] / medians[torch_name]:.2f}x{wanted}")
-    step_flops = clip_step_flops(config, batch_size)
-    dot_flops, torch_mm_flops = medians["dot"], medians["torch_mm"]
-    jax_flops = medians[jax_name] / batch_size * step_flops
-    torch_flops = medians["torch float32 eager"] / batch_size * step_flops
-    print(f"jnp.dot 1024^3 fp32: {dot_flops / 1e9:.1f} GFLOP/s")
-    print(f"jax step: {jax_flops / 1e9:.1f} GFLOP/s = {jax_flops / dot_flops:.1%} of jnp.dot")
+        ratios = [j / t for j, t in zip(rates[jax_name], rates[torch_name], strict=True)]
+        print(f"jax / {torch_name}: {spread(ratios, '.2f')}x{wanted}")
+    step_flops = clip_step_flops(config.audio, config.video, batch_size)
     print(
-        f"torch.mm 1024^3 fp32: {torch_mm_flops / 1e9:.1f} GFLOP/s; torch step: "
-        f"{torch_flops / 1e9:.1f} GFLOP/s = {torch_flops / torch_mm_flops:.1%} of torch.mm"
+        f"work of a step, from the layer shapes (products: forward, both gradients, the "
+        f"{batch_size}x{batch_size} logits): {step_flops / 1e9:.2f} GFLOP"
     )
+    precisions = {
+        jax_name: precision,
+        "torch float32 eager": "float32",
+        "torch bf16 autocast": "bf16",
+    }
+    peaks = {
+        p: host_peak(p, torch_too=p != "bf16" or native)
+        for p in dict.fromkeys(precisions[name] for name in contenders)
+    }
+    for name, peak in peaks.items():
+        print(peak_line(name, peak))
+    for name in contenders:
+        steps_per_second = medians[name] / batch_size
+        print(work_line(name, step_flops, steps_per_second, peaks[precisions[name]]))
     print("the products of a layer, 1024^3, jax GFLOP/s:")
     for form, rate in product_rates().items():
         print(f"  {form:14s} {rate:7.0f}")

@@ -17,7 +17,8 @@ import jax
 import numpy as np
 
 from experiments.bench.profile import print_epoch_profile
-from experiments.bench.timing import timed_run_epochs
+from experiments.bench.timing import spread, timed_run_epochs
+from experiments.bench.work import host_peak, peak_line, prior_step_flops, work_line
 from policy_bridge.peers import torch_description, torch_prior_epoch
 from prior.config import PriorConfig, PriorObjective, default_prior_train_config
 from prior.training import init_prior_train_state, make_prior_epoch_fn, train_prior_run
@@ -38,7 +39,26 @@ def _jax_epoch(data, train_config):
     return timed_run_epochs(train)
 
 
+def torch_device(device: str | None) -> str:
+    """The torch peer's device: ``--device``'s, which must be JAX's platform too (the JAX
+    trainer runs on JAX's default device), or JAX's platform by default."""
+    from jaxclip.errors import UserInputError
+    from policy_bridge.peers import torch_sees_cuda
+
+    platform = jax.default_backend()
+    wanted = {"gpu": "gpu", "cuda": "gpu", "cpu": "cpu", None: platform}[device]
+    if wanted != platform:
+        raise UserInputError(
+            f"--device {device}: JAX runs on {platform} here; the two trainers must share a "
+            "device (JAX_PLATFORMS picks JAX's)"
+        )
+    if platform == "gpu" and not torch_sees_cuda():
+        raise UserInputError("bench prior on a GPU: torch sees no CUDA device here")
+    return "cuda" if platform == "gpu" else "cpu"
+
+
 def run_bench_prior(args) -> int:
+    device = torch_device(args.device)
     train_config = dataclasses.replace(
         default_prior_train_config(),
         precision=args.precision,
@@ -55,12 +75,12 @@ def run_bench_prior(args) -> int:
         f"prior 512/256/256, batch {batch_size}, {rows} rows ({args.steps} steps) an epoch, "
         f"{args.rounds} rounds, jax --precision {args.precision} --matmul-precision "
         f"{args.matmul_precision}; jax {jax.__version__}, "
-        f"{torch_description()}"
+        f"{torch_description()}, on {device}"
     )
     contenders = {
         f"jax {args.precision} (train-prior)": _jax_epoch(data, train_config),
-        "torch DataLoader num_workers=2": torch_prior_epoch(data, batch_size, 2),
-        "torch DataLoader num_workers=0": torch_prior_epoch(data, batch_size, 0),
+        "torch DataLoader num_workers=2": torch_prior_epoch(data, batch_size, 2, device),
+        "torch DataLoader num_workers=0": torch_prior_epoch(data, batch_size, 0, device),
     }
     # The original's DataLoader forks its workers; they only touch torch tensors, never JAX,
     # so JAX's warning about forking a multithreaded process does not apply here.
@@ -73,14 +93,25 @@ def run_bench_prior(args) -> int:
             seconds[name].append(one_epoch())
     rates = {name: rows / statistics.median(times) for name, times in seconds.items()}
     jax_rate = next(iter(rates.values()))
-    for name, rate in rates.items():
-        print(f"{name:34s} {rate:10.0f} samples/s")
+    for name, times in seconds.items():
+        print(f"{name:34s} {spread([rows / t for t in times])} samples/s")
     names = list(rates)
     targets = {"float32": ("2x", "1.2x"), "bf16": ("3x", None)}[args.precision]
     for name, target in zip(names[1:], targets, strict=True):
         wanted = f"  (target >= {target})" if target else ""
         workers = name.removeprefix("torch DataLoader ")
         print(f"jax / {workers}: {jax_rate / rates[name]:.2f}x{wanted}")
+    step_flops = prior_step_flops(PriorConfig(), batch_size)
+    print(
+        f"work of a step, from the layer shapes (products: forward and backward): "
+        f"{step_flops / 1e9:.3f} GFLOP"
+    )
+    peaks = {p: host_peak(p, device) for p in dict.fromkeys(("float32", args.precision))}
+    for name, peak in peaks.items():
+        print(peak_line(name, peak))
+    for name, rate in rates.items():
+        peak = peaks[args.precision if name.startswith("jax") else "float32"]
+        print(work_line(name, step_flops, rate / batch_size, peak))
     if args.profile:
         config, objective = PriorConfig(), PriorObjective()
         print_epoch_profile(

@@ -18,6 +18,7 @@ import time
 import jax
 import jax.numpy as jnp
 
+from experiments.bench.work import clip_step_flops, host_peak, peak_line
 from experiments.sweep.kinds import clip_configs, clip_group_body, clip_group_inputs
 from experiments.sweep.spec import CLIP_SETTINGS
 from jaxclip.clip.training import init_clip_train_state, make_clip_epoch_fn
@@ -109,8 +110,9 @@ def run_bench_sweep(args) -> int:
     )
     columns = ("sequential", *layouts)
     print(f"  {'trials/h':<18}" + "".join(f"{name:>14}" for name in columns) + "   ratios")
-    whole = []
-    for label, (hidden, layers) in SIZES.items():
+    whole, work, reached = [], {}, {}
+    sizes = {k: v for k, v in SIZES.items() if args.size == "full" or k.startswith("small")}
+    for label, (hidden, layers) in sizes.items():
         trials = [
             _settings(lr, hidden, layers, batch_size, args.precision) for lr in LEARNING_RATES
         ]
@@ -124,6 +126,19 @@ def run_bench_sweep(args) -> int:
         rates = {name: 3600 * len(trials) / seconds for name, seconds in epoch.items()}
         print(f"  {label:<18}" + "".join(f"{rates[n]:>14.0f}" for n in columns) + _ratios(rates))
         whole.append((label, {name: (built[name][1], epoch[name]) for name in built}))
+        config, _ = clip_configs(trials[0])
+        work[label] = len(trials) * steps * clip_step_flops(config.audio, config.video, batch_size)
+        reached[label] = {name: work[label] / seconds for name, seconds in epoch.items()}
+    peak = host_peak(args.precision)
+    print(peak_line(args.precision, peak))
+    print(
+        f"  {'GFLOP/s (share)':<18}"
+        + "".join(f"{name:>14}" for name in columns)
+        + "   work of the 4 trials' epoch (products, from the layer shapes)"
+    )
+    for label, rates in reached.items():
+        cells = "".join(f"{r / 1e9:>7.0f} ({r / peak['peak']:>4.0%})" for r in rates.values())
+        print(f"  {label:<18}{cells}   {work[label] / 1e9:.1f} GFLOP")
     print(
         f"whole trials of {TRIAL_EPOCHS} epochs, projected as compile + {TRIAL_EPOCHS} x the "
         "median epoch (compile seconds in brackets):"

@@ -12,6 +12,12 @@ import jax.numpy as jnp
 import numpy as np
 
 
+def spread(values, form: str = ".0f") -> str:
+    """min–median–max of the rounds' figures."""
+    low, mid, high = min(values), statistics.median(values), max(values)
+    return f"{low:{form}}–{mid:{form}}–{high:{form}}"
+
+
 def timed_run_epochs(train_run, epochs_per_round: int = 4):
     """Times epochs the way a user gets them: through the command's own run loop.
 

@@ -8,7 +8,7 @@ from experiments.cli.arguments import (
 )
 from jaxclip.errors import UserInputError
 
-TARGETS = ("clip", "prior", "dataset", "sweep", "stream", "checksum")
+TARGETS = ("clip", "prior", "dataset", "sweep", "stream", "checksum", "gpu")
 DEVICE_REPORT = "clip --device"  # bench clip --device is a report of its own, with other options.
 # Option -> the benches that read it. Options default to None in the parser, so one typed for a
 # bench that would ignore it is refused, even when typed with its default value.
@@ -17,12 +17,15 @@ APPLIES = {
     "rounds": {"clip", DEVICE_REPORT, "prior", "sweep", "checksum", "dataset"},
     "steps": {"clip", DEVICE_REPORT, "prior", "sweep"},
     "seconds": {"dataset"},
-    "size": {"dataset"},
+    "size": {"dataset", "sweep"},
     "precision": {"clip", "prior", "sweep"},
     "matmul_precision": {"clip", DEVICE_REPORT, "prior"},
     "profile": {"clip", "prior"},
     "gigabytes": {"stream", "checksum"},
-    "device": {"clip", DEVICE_REPORT, "dataset"},
+    "device": {"clip", DEVICE_REPORT, "dataset", "prior"},
+    "torch_bf16": {"clip"},
+    "out": {"gpu"},
+    "dry_run": {"gpu"},
     "devices": {DEVICE_REPORT},
     "decode_workers": {"dataset"},
 }
@@ -35,6 +38,7 @@ DEFAULTS = {
     "matmul_precision": "highest",
     "gigabytes": 4.0,
 }
+BENCH_DEFAULTS = {"sweep": {"size": "full"}}  # Where a bench's default is not DEFAULTS'.
 DEFAULT_STEPS = {"clip": 5, DEVICE_REPORT: 5, "prior": 20, "sweep": 3}
 
 
@@ -70,7 +74,10 @@ def register(subparsers) -> None:
         help=f"video length in seconds (dataset; default: {DEFAULTS['seconds']:g})",
     )
     bench.add_argument(
-        "--size", choices=("small", "full"), help="encoder sizes (dataset; default: small)"
+        "--size",
+        choices=("small", "full"),
+        help="dataset: the encoders' sizes, small unless given; sweep: small runs only the "
+        "small configs, full (what it runs unless given) the paper's too",
     )
     add_precision_argument(bench, default=None)
     add_matmul_precision_argument(bench, default=None)
@@ -91,8 +98,25 @@ def register(subparsers) -> None:
         choices=("cpu", "gpu", "cuda"),
         default=None,
         help="clip: report samples/s, torch on the same device and the paper recipe's "
-        "projected wall time on this platform; dataset: where the encoders run (gpu and cuda "
-        "both mean a CUDA GPU)",
+        "projected wall time on this platform; prior: where the torch peer runs, which must "
+        "be JAX's platform too; dataset: where the encoders run (gpu and cuda both mean a "
+        "CUDA GPU)",
+    )
+    bench.add_argument(
+        "--torch-bf16",
+        action="store_true",
+        help="clip: run the torch bf16-autocast peer even where a short product finds torch's "
+        "bf16 products not native (on such a CPU its rounds take hours)",
+    )
+    bench.add_argument(
+        "--out",
+        help="gpu: the folder for bench-gpu.txt (every figure) and bench-gpu.json (each "
+        "command's exit status and seconds)",
+    )
+    bench.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="gpu: the same benches with tiny sizes on the CPU, to check the script",
     )
     bench.add_argument(
         "--devices",
@@ -119,7 +143,7 @@ def check_bench_options(args) -> None:
                 f"bench {bench} does not use --{dest.replace('_', '-')} "
                 f"(it applies to: {_benches(dest)})"
             )
-    for dest, value in DEFAULTS.items():
+    for dest, value in {**DEFAULTS, **BENCH_DEFAULTS.get(bench, {})}.items():
         if getattr(args, dest) is None:
             setattr(args, dest, value)
     args.steps = args.steps or DEFAULT_STEPS.get(bench)
@@ -133,6 +157,12 @@ def _run_bench(args) -> int:
 
         split_cpu_into_devices()  # As the sweep command does; its single runs use one.
         return run_bench_sweep(args)
+    if args.target == "gpu":
+        from experiments.bench.gpu import run_gpu_bench
+
+        if not args.out:
+            raise UserInputError("bench gpu needs --out, the folder for its figures")
+        return run_gpu_bench(args)
     if args.target == "checksum":
         from experiments.bench.checksum import run_bench_checksum
 

@@ -1,5 +1,7 @@
 """What train-clip and train-prior do alike between loading their data and training."""
 
+import sys
+
 from jaxclip.data.pairs import fingerprint
 from jaxclip.parallel.distributed import run_agreement, start_distributed
 from jaxclip.train.recipe import require_min_rows
@@ -14,7 +16,32 @@ def start_training(args, train: dict, batch_size: int, min_partial_rows: int = 1
     check_scalar_dir(args.tensorboard)
     train_fingerprint = fingerprint(train)
     start_distributed(args, run_agreement(args, train_fingerprint))
+    warning = bf16_warning(args.precision)
+    if warning:
+        print(warning, file=sys.stderr)
     return train_fingerprint
+
+
+def bf16_warning(precision: str, probe=None) -> str | None:
+    """The line that warns, at the start of a run, of ``--precision bf16`` training slower
+    than float32 on this host, or None. A CPU without native bf16 products (AVX2, no AMX)
+    multiplies bf16 no faster than float32, so a bf16 run only adds the conversions of every
+    layer; a short product of each (``probe``: ``xla_bf16_probe``) tells."""
+    import jax
+
+    if precision != "bf16" or jax.default_backend() != "cpu":
+        return None
+    from experiments.bench.work import xla_bf16_probe
+
+    faster, bf16, float32 = (probe or xla_bf16_probe)()
+    if faster:
+        return None
+    return (
+        f"warning: --precision bf16 will train slower than float32 here: XLA's bf16 products "
+        f"run at {bf16 / 1e9:.0f} GFLOP/s on this CPU against {float32 / 1e9:.0f} in float32 "
+        "(measured just now), so the conversions of every layer are not repaid; --precision "
+        "float32 is the faster choice on this host"
+    )
 
 
 def run_options(args, data_fingerprint: str) -> dict:

@@ -88,12 +88,6 @@ def apply_mapping(
     return h, {"bn": bn_state}
 
 
-def mapping_flops_per_sample(config: MappingConfig) -> int:
-    """Multiply-add FLOPs (x2) of one forward pass, for the benchmark's FLOP rate."""
-    widths = config.widths()
-    return sum(2 * widths[i] * widths[i + 1] for i in range(config.num_layers))
-
-
 def l2_normalize(x: jax.Array, eps: float = 1e-12) -> jax.Array:
     """Row-wise L2 normalisation, guarded against all-zero rows (LeakyReLU outputs can be 0).
 

@@ -1,0 +1,198 @@
+"""The benches' FLOP counts against hand counts for small networks, the bf16 decisions with
+the measured products replaced, and the prepared GPU bench: its commands, its time budget
+and its dry run on the CPU."""
+
+import json
+import sys
+
+import pytest
+
+from experiments.bench import gpu
+from experiments.bench.work import (
+    NATIVE_BF16_SHARE,
+    XLA_BF16_GAIN,
+    clip_step_flops,
+    peak_line,
+    prior_step_flops,
+    tower_products,
+    work_line,
+)
+from experiments.cli.training import bf16_warning
+from jaxclip.nn.mapping import MappingConfig
+from prior.config import PriorConfig
+
+
+def test_a_tower_by_hand():
+    # 3 -> 4 -> 2: forward 2*3*4 + 2*4*2 = 40; weight gradients 40; the input gradient of
+    # the second layer only (16): the first layer's input is data.
+    assert tower_products([3, 4, 2]) == 96
+    assert tower_products([3, 4, 2], input_needs_gradient=True) == 120
+    assert tower_products([7, 5]) == 2 * 70  # One layer of data: no input gradient at all.
+
+
+def test_a_small_clip_step_by_hand():
+    audio = MappingConfig(in_dim=3, out_dim=2, hidden_dim=4, num_layers=2)  # 3 -> 4 -> 2
+    video = MappingConfig(in_dim=5, out_dim=2, hidden_dim=4, num_layers=2)  # 5 -> 4 -> 2
+    # Per sample: audio 96; video forward 2*5*4 + 2*4*2 = 56, so 2*56 + 16 = 128. The 5x5
+    # logits of 2-d embeddings: forward 2*5*5*2 = 100, both gradients 200.
+    assert clip_step_flops(audio, video, 5) == 5 * (96 + 128) + 300
+
+
+def test_the_paper_clip_step_by_hand():
+    audio, video = MappingConfig(in_dim=527), MappingConfig(in_dim=512)
+    hidden = 8 * 2 * 1024 * 1024  # The 8 hidden-to-hidden layers, forward.
+    forward_a = 2 * 527 * 1024 + hidden + 2 * 1024 * 512
+    forward_v = 2 * 512 * 1024 + hidden + 2 * 1024 * 512
+    per_sample = 3 * (forward_a + forward_v) - 2 * 527 * 1024 - 2 * 512 * 1024
+    assert clip_step_flops(audio, video, 1024) == 1024 * per_sample + 6 * 1024 * 1024 * 512
+
+
+def test_a_small_prior_step_by_hand():
+    config = PriorConfig(input_dim=3, condition_dim=2, hidden_dim=4, latent_dim=1)
+    # Encoder [3 + 2] -> 4 -> 4 -> 2: forward 2*(20 + 16 + 8) = 88; 2*88 + (32 + 16) = 224.
+    # Decoder [1 + 2] -> 4 -> 4 -> 3: forward 2*(12 + 16 + 12) = 80; 160 + (32 + 24) = 216;
+    # the gradient reaches z (1 of its 3 inputs) through the first layer: 2*1*4 = 8.
+    assert prior_step_flops(config, 2) == 2 * (224 + 216 + 8)
+
+
+def test_the_lines_show_work_rate_and_share():
+    peak = {"rates": {"jnp.dot": 200e9, "torch.mm": 150e9}, "best": "jnp.dot", "peak": 200e9,
+            "threads": 2}  # fmt: skip
+    assert peak_line("float32", peak) == (
+        "host peak, float32 2048^3 products: 200 GFLOP/s (jnp.dot 200, torch.mm 150; torch on "
+        "2 threads)"
+    )
+    line = work_line("jax", 4_000_000_000, 10.0, peak)
+    assert "4.00 GFLOP a step" in line and "40.0 GFLOP/s" in line and "20.0% of the host" in line
+
+
+@pytest.mark.parametrize(
+    ("probe", "warned"),
+    [
+        ((False, 40e9, 70e9), True),
+        ((True, 900e9, 200e9), False),
+    ],
+)
+def test_bf16_runs_are_warned_of_where_bf16_products_are_not_faster(probe, warned):
+    line = bf16_warning("bf16", probe=lambda: probe)
+    if not warned:
+        assert line is None
+        return
+    assert line.startswith("warning: --precision bf16 will train slower than float32 here")
+    assert "40 GFLOP/s on this CPU against 70 in float32" in line
+    assert "--precision float32" in line
+
+
+def test_float32_runs_never_probe():
+    def never():
+        raise AssertionError("probed")
+
+    assert bf16_warning("float32", probe=never) is None
+
+
+def test_the_thresholds():
+    assert NATIVE_BF16_SHARE == 0.5 and XLA_BF16_GAIN == 1.2
+
+
+def test_the_torch_bf16_peer_is_skipped_with_a_reason(monkeypatch, capsys):
+    """bench clip on a host without native bf16 products: one line, and no bf16 peer."""
+    from experiments.bench import clip
+    from experiments.cli.parser import build_parser
+
+    monkeypatch.setattr(clip, "torch_bf16_probe", lambda: (False, 1.2e9, 70e9))
+    built = []
+
+    def trainer(data, batch_size, steps, seed, autocast, device="cpu"):
+        built.append(autocast)
+        return lambda: 100.0
+
+    monkeypatch.setattr(clip, "torch_clip_trainer", trainer)
+    monkeypatch.setattr(clip, "_jax_trainer", lambda *a: lambda: 200.0)
+    monkeypatch.setattr(clip, "product_rates", lambda: {})
+    monkeypatch.setattr(
+        clip,
+        "host_peak",
+        lambda p, torch_too=True: {
+            "rates": {"jnp.dot": 1e11},
+            "best": "jnp.dot",
+            "peak": 1e11,
+            "threads": 2,
+        },
+    )
+    args = build_parser().parse_args(["bench", "clip", "--batch-size", "8", "--steps", "1",
+                                      "--rounds", "2"])  # fmt: skip
+    from experiments.cli.bench import check_bench_options
+
+    check_bench_options(args)
+    assert clip.run_bench_clip(args) == 0
+    out = capsys.readouterr().out
+    assert built == [False]
+    assert (
+        "torch bf16 autocast: skipped: torch's bf16 products run at 1.2 GFLOP/s here against 70 "
+        "in float32 (no native bf16 on this CPU)" in out
+    )
+    assert "--torch-bf16 runs it anyway" in out
+    assert "jax / torch float32 eager: 2.00–2.00–2.00x" in out
+    args.torch_bf16 = True
+    clip.run_bench_clip(args)
+    assert built == [False, False, True]
+
+
+def test_the_gpu_commands_are_valid_and_fit_the_budget():
+    from experiments.cli.bench import check_bench_options
+    from experiments.cli.parser import build_parser
+
+    assert sum(limit for _, limit, _, _ in gpu.BENCHES) + gpu.SETUP_SECONDS <= gpu.TOTAL_SECONDS
+    assert gpu.TOTAL_SECONDS <= 8 * 60
+    names = [name for name, *_ in gpu.BENCHES]
+    assert names == ["clip", "prior", "sweep", "dataset"]
+    for _, _, on_gpu, dry in gpu.BENCHES:
+        for argv in (on_gpu, dry):
+            check_bench_options(build_parser().parse_args(["bench", *argv]))
+    clip, prior, sweep, dataset = (on_gpu for _, _, on_gpu, _ in gpu.BENCHES)
+    assert clip[:3] == ["clip", "--device", "cuda"] and prior[:3] == ["prior", "--device", "cuda"]
+    assert dataset[:5] == ["dataset", "--device", "cuda", "--size", "full"]
+    assert "--size" not in sweep  # Both sizes, the paper's too.
+
+
+def test_a_failing_or_slow_bench_is_recorded_and_the_next_runs(tmp_path, monkeypatch):
+    # Stand-in benches: the script's own loop, limits and records, on commands that fail,
+    # hang and succeed. (The real benches run in the dry run below.)
+    benches = (("fails", 30, [], ["--no-such-bench"]), ("slow", 1, [], ["slow"]),
+               ("works", 30, [], ["--version"]))  # fmt: skip
+    real_run = gpu.subprocess.run
+
+    def run(command, **options):
+        if command[-1] == "slow":
+            command = [sys.executable, "-c", "import time; time.sleep(5)"]
+        else:
+            command = [c for c in command if c != "bench"]
+        return real_run(command, **options)
+
+    monkeypatch.setattr(gpu.subprocess, "run", run)
+    records = gpu.run_benches(tmp_path, dry_run=True, benches=benches)
+    assert [(r["bench"], r["status"]) for r in records] == [
+        ("fails", 2),
+        ("slow", "timeout"),
+        ("works", 0),
+    ]
+    text = (tmp_path / "bench-gpu.txt").read_text()
+    assert "== bench slow: exit timeout" in text and "steve-audio 0." in text
+    assert json.loads((tmp_path / "bench-gpu.json").read_text()) == records
+
+
+def test_the_dry_run_runs_every_bench_on_the_cpu(cli, tmp_path):
+    """The prepared script itself, tiny sizes on the CPU: every bench exits 0 and prints its
+    figures into the one file."""
+    result = cli("bench", "gpu", "--dry-run", "--out", tmp_path)
+    assert result.code == 0, result.err
+    text = (tmp_path / "bench-gpu.txt").read_text()
+    for expected in (
+        "== bench clip: exit 0",
+        "== bench prior: exit 0",
+        "== bench sweep: exit 0",
+        "== bench dataset: exit 0",
+        "of the host's peak",
+        "dry run",
+    ):
+        assert expected in text, expected
