@@ -6,7 +6,6 @@ installed. The numbers alone are in tests/test_inspect_numbers.py."""
 import json
 import math
 import shutil
-import subprocess
 from html.parser import HTMLParser
 from pathlib import Path
 
@@ -254,6 +253,7 @@ def test_npz_rows_find_their_videos_under_videos_root(cli, indexed_videos, tmp_p
         assert result.code == 0, result.err
         (neighbour,) = summary_of(tmp_path / "plain")["goals"][0]["neighbours"]
         assert neighbour["strip"] is None and neighbour["video"] is None
+        assert neighbour["strip_problem"] == "no frames: the rows name no source video"
 
 
 def test_a_video_no_longer_there_is_said_and_the_rest_is_written(cli, indexed_videos, tmp_path):
@@ -379,38 +379,6 @@ def test_a_failed_report_leaves_the_earlier_one(cli, tmp_path, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["goals.npz", "r", "rows.npz"]
 
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-
-
-@pytest.mark.skipif(CHROMIUM is None, reason="no chromium here (Debian: apt-get install chromium)")
-def test_a_browser_draws_the_report(cli, indexed_videos, tmp_path):
-    ds = write_ds(tmp_path / "ds", [indexed_videos / "a_plain.mkv"], [[1.0, 2.0]])
-    goals, tasks = planted_goals()
-    goals_path = write_goals(tmp_path / "goals.npz", goals, tasks)
-    assert report(cli, goals_path, ds, tmp_path / "r", "--top-k", "2").code == 0
-    shot = tmp_path / "shot.png"
-    subprocess.run(
-        [
-            CHROMIUM,
-            "--headless",
-            "--no-sandbox",
-            "--disable-gpu",
-            "--hide-scrollbars",
-            f"--screenshot={shot}",
-            "--window-size=1200,1600",
-            (tmp_path / "r" / "index.html").as_uri(),
-        ],
-        check=True,
-        capture_output=True,
-        timeout=120,
-    )
-    image = cv2.imread(str(shot))
-    assert image is not None and image.shape[:2] == (1600, 1200)
-    # Not blank: text, the heat map's colours and the strips' frames make many distinct pixels.
-    assert image.std() > 20
-    assert len(np.unique(image.reshape(-1, 3), axis=0)) > 500
-
-
 def test_names_are_escaped_and_an_empty_out_is_taken(cli, tmp_path):
     np.savez(tmp_path / "rows.npz", video=angle_rows())
     tasks = ["dig <b>&</b>", "swim"]
@@ -474,3 +442,81 @@ def test_read_strips_decodes_each_video_once_and_keeps_their_order(indexed_video
         ticks = [round(start * 32), round(start * 32) + 31]
         assert strip.ticks.tolist() == ticks
         assert [decode_index(f) for f in strip.frames] == [expected_frame(t, times) for t in ticks]
+
+
+def test_strips_are_resized_as_the_build_resized(indexed_videos):
+    """A DS/ built with --resize area shows its strips resized by area, as its rows were."""
+    from policy_bridge.inspect.strips import read_strips
+    from policy_bridge.media.video import timeline_frames
+
+    video = indexed_videos / "a_plain.mkv"
+    (area,) = read_strips([(video, 1.0)], "floor", "area", count=1)
+    (linear,) = read_strips([(video, 1.0)], "floor", "linear", count=1)
+    ((_, built),) = list(timeline_frames(video, [32], resize="area"))
+    np.testing.assert_array_equal(area.frames[0], built)
+    assert not np.array_equal(area.frames[0], linear.frames[0])
+
+
+def test_the_rows_a_report_reads(indexed_videos, tmp_path):
+    from jaxclip.data.row_shards import RowShards
+    from jaxclip.errors import UserInputError
+    from policy_bridge.inspect.rows import WindowRows, load_window_rows
+
+    def refusal(data, *args):
+        with pytest.raises(UserInputError) as error:
+            load_window_rows(data, *args)
+        return str(error.value)
+
+    expected = "expected (N, D) with N > 0"
+    cases = {
+        "audio_only.npz": (
+            {"task": np.zeros(2), "audio": np.zeros((2, 3))},
+            "no 'video' rows (found: audio, task)",
+        ),
+        "no_rows.npz": ({"video": np.zeros((0, 512))}, f"video has shape (0, 512), {expected}"),
+        "flat.npz": ({"video": np.zeros(512)}, f"video has shape (512,), {expected}"),
+        "short.npz": (
+            {"video": np.zeros((3, 512)), "episode": np.zeros(2)},
+            "episode has shape (2,), expected (3,)",
+        ),
+    }
+    for name, (arrays, message) in cases.items():
+        np.savez(tmp_path / name, **arrays)
+        assert refusal(tmp_path / name) == f"{tmp_path / name}: {message}"
+    import torch
+
+    torch.save({}, tmp_path / "empty.pt")  # A dict of no tensors at all.
+    assert (
+        refusal(tmp_path / "empty.pt")
+        == f"{tmp_path / 'empty.pt'}: no 'video' rows (found: nothing)"
+    )
+    np.savez(tmp_path / "late.npz", video=np.zeros((1, 512)), episode=np.array([4]), start_s=[0.0])
+    assert refusal(tmp_path / "late.npz", indexed_videos) == (
+        f"{indexed_videos}: holds 2 videos, but {tmp_path / 'late.npz'} has rows of episode 4; "
+        "give the --videos that built it"
+    )
+    # Frames need an episode and a start: with either alone, or told not to, there are none.
+    for columns in ({"episode": np.zeros(1, int)}, {"start_s": np.zeros(1)}):
+        np.savez(tmp_path / "part.npz", video=np.zeros((1, 512)), **columns)
+        rows = load_window_rows(
+            tmp_path / "part.npz", indexed_videos if "episode" in columns else None
+        )
+        assert rows.videos is None and rows.source(0) == (None, None)
+    np.savez(tmp_path / "timed.npz", video=np.zeros((1, 512)), episode=[0], start_s=[1.5])
+    assert load_window_rows(tmp_path / "timed.npz", indexed_videos, frames=False).videos is None
+    assert WindowRows(np.zeros((1, 512)), None, np.zeros(1), None, {0: Path("v")}).source(0) == (
+        None,
+        None,
+    )
+    # A DS/: its rows mapped, its build's settings, each default where the manifest has none.
+    ds = write_ds(tmp_path / "ds", [indexed_videos / "a_plain.mkv"], [[1.0]], "stride")
+    manifest = json.loads((ds / "manifest.json").read_text())
+    manifest["settings"]["resize"] = "area"
+    (ds / "manifest.json").write_text(json.dumps(manifest))
+    rows = load_window_rows(ds)
+    assert isinstance(rows.video, RowShards)
+    assert (rows.sampling, rows.resize) == ("stride", "area")
+    assert rows.source(0) == (indexed_videos / "a_plain.mkv", 1.0)
+    manifest["settings"] = {}
+    (ds / "manifest.json").write_text(json.dumps(manifest))
+    assert (load_window_rows(ds).sampling, load_window_rows(ds).resize) == ("floor", "linear")

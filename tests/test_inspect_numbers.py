@@ -156,8 +156,9 @@ def test_strip_offsets_and_ticks_by_hand():
     assert strip_offsets(16).tolist() == list(range(16))
     assert strip_offsets(3).tolist() == [0, 8, 15]  # 7.5 rounds to even.
     for bad in (0, 17):
-        with pytest.raises(ValueError):
+        with pytest.raises(ValueError) as error:
             strip_offsets(bad)
+        assert str(error.value) == f"a strip shows 1 to 16 frames, not {bad}"
     # The window at 1.0 s starts on tick 32; floor's frames 0, 10, 20 and 31 of it.
     assert strip_ticks(1.0, "floor").tolist() == [32, 42, 52, 63]
     assert strip_ticks(1.0, "stride").tolist() == [32, 42, 52, 62]

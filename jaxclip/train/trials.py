@@ -148,6 +148,14 @@ def _lane(tree, index: int):
     return jax.tree.map(lambda leaf: leaf[index], tree)
 
 
+def lane_splitter(count: int):
+    """One compiled program that cuts a stacked tree into its first ``count`` lanes. The host
+    needs every trial's state each epoch (its record, its best, its checkpoint); indexing the
+    stacked arrays leaf by leaf costs a dispatch per leaf and trial, a tenth of a second a
+    trial on a CPU, where this is one call for the group."""
+    return jax.jit(lambda tree: [_lane(tree, index) for index in range(count)])
+
+
 def stack_trials(trees):
     """Trees of equal structure stacked on a new leading trial axis."""
     return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
@@ -232,6 +240,7 @@ def train_trials(
         step = jax.jit(body, donate_argnums=0)
         started = time.perf_counter()
         compiled = step.lower(stacked, hyper, limits, jnp.int32(1), data).compile()
+        split = lane_splitter(len(todo))
         print(
             f"{label}: compiled one epoch of {_count(todo, 'trial')} "
             f"({'side by side' if side_by_side else 'vmapped'} on "
@@ -247,6 +256,7 @@ def train_trials(
                 stacked, metrics = compiled(stacked, hyper, limits, jnp.int32(epoch), data)
                 host = jax.device_get(metrics)
                 seconds = time.perf_counter() - started
+                lane_states = split(stacked)
                 for lane, trial in enumerate(todo):
                     if trial.diverged or done[lane] != epoch - 1 or epoch > trial.epochs:
                         continue
@@ -260,7 +270,7 @@ def train_trials(
                             file=sys.stderr,
                         )
                         continue
-                    state = _lane(stacked, lane)
+                    state = lane_states[lane]
                     record = epoch_record(trial.spec, epoch, train, state, seconds)
                     record_epoch(trial.spec, epoch, record, state, bests[lane])
                     scores[lane] = min(scores[lane], record.get("val_loss", record["train_loss"]))
