@@ -34,7 +34,7 @@ def atomic_path(path: str | os.PathLike, suffix: str = ".tmp", before_rename=Non
     os.close(fd)
     try:
         yield Path(tmp)
-        os.chmod(tmp, 0o666 & ~_current_umask())  # mkstemp's 0600 would surprise readers.
+        os.chmod(tmp, 0o666 & ~current_umask())  # mkstemp's 0600 would surprise readers.
         if before_rename:
             before_rename()
         os.replace(tmp, path)
@@ -46,7 +46,7 @@ def atomic_path(path: str | os.PathLike, suffix: str = ".tmp", before_rename=Non
         raise
 
 
-def _current_umask() -> int:
+def current_umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask

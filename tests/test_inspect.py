@@ -5,6 +5,7 @@ installed. The numbers alone are in tests/test_inspect_numbers.py."""
 
 import json
 import math
+import os
 import shutil
 from html.parser import HTMLParser
 from pathlib import Path
@@ -349,6 +350,9 @@ def test_an_earlier_report_is_replaced_whole(cli, tmp_path):
     one = write_goals(tmp_path / "one.npz", [basis(1)])
     assert report(cli, three, tmp_path / "rows.npz", tmp_path / "r").code == 0
     assert (tmp_path / "r" / "histograms" / "goal2.png").is_file()
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (tmp_path / "r").stat().st_mode & 0o777 == 0o777 & ~umask  # As mkdir makes it.
     assert report(cli, one, tmp_path / "rows.npz", tmp_path / "r").code == 0
     assert len(summary_of(tmp_path / "r")["goals"]) == 1
     assert sorted(p.name for p in (tmp_path / "r" / "histograms").iterdir()) == ["goal0.png"]

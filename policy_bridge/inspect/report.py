@@ -18,7 +18,7 @@ import numpy as np
 
 from jaxclip import __version__
 from jaxclip.errors import UserInputError
-from jaxclip.fileio import read_json, write_json_atomic, write_text_atomic
+from jaxclip.fileio import current_umask, read_json, write_json_atomic, write_text_atomic
 from jaxclip.progress import progress
 from policy_bridge.inspect import figures
 from policy_bridge.inspect.neighbours import (
@@ -59,8 +59,9 @@ def check_inputs(goals: dict, rows: WindowRows, k: int, goals_path, data_path) -
 
 
 def build_summary(goals: dict, rows: WindowRows, k: int, sources: dict):
-    """Everything the report shows, as JSON: per goal its neighbours (with where each row
-    comes from) and its cosine histogram; the goals' cosines; the task confusion; the map."""
+    """(everything the report shows, as JSON: per goal its neighbours, with where each row
+    comes from, and its cosine histogram; the goals' cosines; the task confusion; the map's
+    figures) and the map itself, whose points the picture draws."""
     labels = goal_labels(goals)
     bar = progress(total=len(rows), desc="inspect: cosines", unit="row", file=sys.stderr)
     with bar:
@@ -134,7 +135,7 @@ def write_report(
         _write_pictures(work, summary, rows, mapped, strip_frames)
         write_json_atomic(work / "summary.json", summary)
         write_text_atomic(work / "index.html", render_page(summary))
-        os.chmod(work, 0o777 & ~_umask())
+        os.chmod(work, 0o777 & ~current_umask())  # mkdtemp's 0700 would surprise readers.
         _replace(work, out)
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -168,12 +169,6 @@ def _replace(work: Path, out: Path) -> None:
     os.rename(out, old / out.name)
     os.rename(work, out)
     shutil.rmtree(old, ignore_errors=True)
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 def _write_pictures(work: Path, summary: dict, rows: WindowRows, mapped, strip_frames) -> None:
