@@ -6,8 +6,6 @@ against them says what switching to this project gains."""
 import contextlib
 import time
 
-import numpy as np
-
 
 def torch_description() -> str:
     import torch
@@ -49,13 +47,6 @@ def torch_sees_cuda() -> bool:
     import torch
 
     return torch.cuda.is_available()
-
-
-def torch_matmul(x: np.ndarray):
-    """``(x as a tensor, torch.mm)``: the GEMM the torch trainers' layers run."""
-    import torch
-
-    return torch.from_numpy(x), torch.mm
 
 
 def torch_clip_trainer(data_np, batch_size, steps, seed, autocast: bool, device: str = "cpu"):

@@ -196,3 +196,9 @@ def test_the_dry_run_runs_every_bench_on_the_cpu(cli, tmp_path):
         "dry run",
     ):
         assert expected in text, expected
+
+
+def test_bench_gpu_needs_an_out_folder(cli):
+    result = cli("bench", "gpu", "--dry-run")
+    assert result.code == 2
+    assert result.err.strip() == "error: bench gpu needs --out, the folder for its figures"

@@ -19,13 +19,13 @@ On a synthetic 30 fps video (``--seconds``) with random-init encoders in the off
 import contextlib
 import io
 import shutil
-import statistics
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from experiments.bench.timing import spread as timing_spread
 from experiments.synthetic_video import write_video
 
 PAPER_HOURS = 600
@@ -41,7 +41,8 @@ RETRIEVAL_BATCH, RETRIEVAL_EPOCHS = 64, 30
 
 
 def spread(values) -> str:
-    return f"{min(values):.2f}-{statistics.median(values):.2f}-{max(values):.2f}"
+    """min–median–max to two places: the dataset's rates are a few windows a second."""
+    return timing_spread(values, ".2f")
 
 
 def paper_hours(windows_per_s: float) -> float:

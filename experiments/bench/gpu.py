@@ -13,13 +13,14 @@ its exit status and seconds.
 script is tested where no GPU is.
 """
 
-import json
 import os
 import platform
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from jaxclip.fileio import write_json_atomic
 
 TOTAL_SECONDS = 480  # The lent machine's 8 minutes for the whole call.
 SETUP_SECONDS = 40  # Its start-up: the wheels' and the project's installs.
@@ -93,7 +94,7 @@ def run_benches(out: Path, dry_run: bool, benches=BENCHES) -> list[dict]:
             records.append(
                 {"bench": name, "command": command[3:], "status": status, "seconds": seconds}
             )
-    (out / "bench-gpu.json").write_text(json.dumps(records, indent=2) + "\n")
+    write_json_atomic(out / "bench-gpu.json", records)
     return records
 
 
