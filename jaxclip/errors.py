@@ -1,11 +1,33 @@
 """Errors the command line reports as one line with exit code 2."""
 
+import re
+
+_FIELD = re.compile("\x1f(\\w+)\x1f")
+
+
+def field(name: str) -> str:
+    """A setting's place in a ``UserInputError`` message: the library names the field
+    (``batch_size``), the command line renders it as its flag (``--batch-size``)."""
+    return f"\x1f{name}\x1f"
+
 
 class UserInputError(Exception):
-    """Bad input from the user: a file, a flag or a run directory we cannot use.
+    """Bad input from the user: a file, a setting or a run directory we cannot use.
 
-    The CLI prints the message on one line and exits with code 2, without a traceback.
+    The CLI prints the message on one line and exits with code 2, without a traceback. The
+    settings it is about are marked in it with ``field``: ``fields`` names them, ``str``
+    shows them as the library's field names and ``render`` as the caller names them.
     """
+
+    def __init__(self, message: str):
+        super().__init__(message)
+        self.fields = tuple(dict.fromkeys(_FIELD.findall(message)))
+
+    def render(self, name_of=lambda name: name) -> str:
+        return _FIELD.sub(lambda match: name_of(match.group(1)), self.args[0])
+
+    def __str__(self) -> str:
+        return self.render()
 
 
 class TrainingDivergedError(Exception):

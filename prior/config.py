@@ -3,7 +3,7 @@
 import dataclasses
 
 from jaxclip.nn.optim import OptimConfig
-from jaxclip.train.config import TrainConfig
+from jaxclip.train.config import Schedule, TrainConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -26,6 +26,9 @@ class PriorObjective:
 
     beta: float = 1.0  # The original's weight of the KL term.
     kl_reduction: str = "sum"  # "sum" over batch and latent (the original) or "mean".
+
+
+PRIOR_SCHEDULE = Schedule(epochs=500, checkpoint_every=50)
 
 
 def default_prior_train_config(seed: int = 0) -> TrainConfig:

@@ -8,12 +8,12 @@ import jax
 import jax.numpy as jnp
 
 from jaxclip import __version__
-from jaxclip.clip.training import samples_per_epoch
 from jaxclip.data.pairs import column_mean, fingerprint
 from jaxclip.memory import check_fits, step_estimate
 from jaxclip.nn.optim import apply_updates, make_optimizer
 from jaxclip.train.chunked import mean_over_batches
 from jaxclip.train.config import TrainConfig, config_to_dict, train_config_from_dict
+from jaxclip.train.epoch import samples_per_epoch
 from jaxclip.train.placement import plan_placement
 from jaxclip.train.recipe import recipe_epoch_body, recipe_epoch_fn
 from jaxclip.train.rundir import configs_of, load_finished_run, load_run_checkpoint

@@ -21,6 +21,7 @@ JAXCLIP_ROOT = (
     "jaxclip.fileio",
     "jaxclip.memory",
     "jaxclip.progress",
+    "jaxclip.crash_hook",
 )
 # Floors of groups, lowest first; a group is a package and everything under it. Groups on one
 # floor never import each other.
@@ -32,6 +33,17 @@ FLOORS = (
     ("prior", "policy_bridge"),
     ("experiments",),
 )
+# Inside experiments: the same, one floor above another; its root modules are its floor 0.
+EXPERIMENTS_ROOT = ("experiments", "experiments.synthetic_video", "experiments.bundle")
+EXPERIMENTS_FLOORS = (
+    ("experiments root",),
+    ("experiments.sweep",),
+    ("experiments.bench", "experiments.demo"),
+    ("experiments.cli",),
+    ("experiments.main",),
+)
+# The prior shares the training engine with the AV-CLIP, never the AV-CLIP's own code.
+PRIOR_APART_FROM = "jaxclip.clip"
 # Where argparse and torch may be imported; torch only lazily (inside a function) in jaxclip.
 ARGPARSE_HOME = "experiments.cli"
 TORCH_HOME = "policy_bridge"
@@ -70,15 +82,21 @@ def imports_of(source: str, modules) -> list[tuple[str, int, bool]]:
     return list(dict.fromkeys(found))
 
 
-def group_of(module: str) -> tuple[int, str] | None:
-    """``(floor, group)`` of one of the project's modules; None for anything outside it."""
-    if module in JAXCLIP_ROOT:
-        return 0, "jaxclip root"
-    for floor, groups in enumerate(FLOORS):
+def group_of(module: str, root=JAXCLIP_ROOT, floors=FLOORS) -> tuple[int, str] | None:
+    """``(floor, group)`` of one of the project's modules; None for anything outside it.
+    ``root``: the modules of floor 0's first group, named by ``floors[0][0]``."""
+    if module in root:
+        return 0, floors[0][0]
+    for floor, groups in enumerate(floors):
         for group in groups:
             if module == group or module.startswith(group + "."):
                 return floor, group
     return None
+
+
+def experiments_group_of(module: str) -> tuple[int, str] | None:
+    """``(floor, group)`` inside experiments; None for a module outside it."""
+    return group_of(module, EXPERIMENTS_ROOT, EXPERIMENTS_FLOORS)
 
 
 def import_graph(sources: dict[str, str]) -> dict[str, set[str]]:
@@ -135,15 +153,17 @@ def problems(sources: dict[str, str]) -> list[str]:
                     found.append(f"{where}: {top} outside {TORCH_HOME}")
                 elif not lazy:
                     found.append(f"{where}: {top} imported at module level, not lazily")
+            if _inside(module, "prior") and _inside(name, PRIOR_APART_FROM):
+                found.append(f"{where}: prior imports {name}; it shares jaxclip.train only")
+            inner = experiments_group_of(module), experiments_group_of(name)
+            found += _floor_problems(where, *inner, name)
             there = group_of(name)
             if here is None or there is None or here[1] == there[1]:
                 continue
             if here[1] == "jaxclip.nn":
                 found.append(f"{where}: jaxclip.nn imports {name}; it uses only jax and numpy")
-            elif there[0] > here[0]:
-                found.append(f"{where}: imports {name}, which is upward")
-            elif there[0] == here[0]:
-                found.append(f"{where}: imports {name}; {here[1]} and {there[1]} are independent")
+            else:
+                found += _floor_problems(where, here, there, name)
     found += [f"circle: {' -> '.join(component)}" for component in circles(import_graph(sources))]
     return found
 
@@ -157,6 +177,18 @@ def package_arrows(sources: dict[str, str]) -> set[tuple[str, str]]:
         for name in names
         if module.split(".")[0] != name.split(".")[0]
     }
+
+
+def _floor_problems(where: str, here, there, name: str) -> list[str]:
+    """An import from group ``here`` of group ``there`` (each ``(floor, group)`` or None):
+    upward, or between two groups of one floor, is a breach."""
+    if here is None or there is None or here[1] == there[1]:
+        return []
+    if there[0] > here[0]:
+        return [f"{where}: imports {name}, which is upward"]
+    if there[0] == here[0]:
+        return [f"{where}: imports {name}; {here[1]} and {there[1]} are independent"]
+    return []
 
 
 def _inside(module: str, package: str) -> bool:

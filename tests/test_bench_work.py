@@ -11,14 +11,12 @@ from experiments.bench import gpu
 from experiments.bench.work import (
     NATIVE_BF16_SHARE,
     XLA_BF16_GAIN,
-    clip_step_flops,
     peak_line,
-    prior_step_flops,
-    tower_products,
     work_line,
 )
 from experiments.cli.training import bf16_warning
 from jaxclip.nn.mapping import MappingConfig
+from jaxclip.train.work import clip_step_flops, prior_step_flops, tower_products
 from prior.config import PriorConfig
 
 
@@ -178,7 +176,11 @@ def test_a_failing_or_slow_bench_is_recorded_and_the_next_runs(tmp_path, monkeyp
     ]
     text = (tmp_path / "bench-gpu.txt").read_text()
     assert "== bench slow: exit timeout" in text and "steve-audio 0." in text
+    assert "(limit 3 s)" in text and "(limit 90 s)" in text  # A dry run's limits are 3x.
     assert json.loads((tmp_path / "bench-gpu.json").read_text()) == records
+    on_gpu = gpu.run_benches(tmp_path / "gpu", dry_run=False, benches=(("slow", 1, ["slow"], []),))
+    assert on_gpu[0]["status"] == "timeout"
+    assert "(limit 1 s)" in (tmp_path / "gpu" / "bench-gpu.txt").read_text()
 
 
 def test_the_dry_run_runs_every_bench_on_the_cpu(cli, tmp_path):
@@ -202,3 +204,41 @@ def test_bench_gpu_needs_an_out_folder(cli):
     result = cli("bench", "gpu", "--dry-run")
     assert result.code == 2
     assert result.err.strip() == "error: bench gpu needs --out, the folder for its figures"
+
+
+def test_the_stolen_share_of_cpu_time_is_read_from_proc_stat_and_warned_of(tmp_path):
+    from experiments.bench.steal import cpu_times, steal_line
+
+    stat = tmp_path / "stat"
+    # user nice system idle iowait irq softirq steal guest guest_nice
+    stat.write_text("cpu  100 0 20 800 5 0 5 70 40 0\ncpu0 50 0 10 400 2 0 3 35 20 0\n")
+    assert cpu_times(stat) == (70, 1000)  # Guest time is counted inside user already.
+    stat.write_text("intr 1 2 3\n")
+    assert cpu_times(stat) is None
+    assert cpu_times(tmp_path / "absent") is None
+    assert steal_line((10, 1000), (19, 2000)) == (
+        "cpu time stolen by the hypervisor during this bench: 0.9%"
+    )
+    warned = steal_line((10, 1000), (60, 2000))
+    assert warned.startswith("cpu time stolen by the hypervisor during this bench: 5.0%; warning:")
+    assert steal_line(None, (1, 2)) is None and steal_line((1, 2), (1, 2)) is None
+
+
+def test_the_torch_bf16_probe_keeps_the_best_of_its_windows():
+    from experiments.bench.work import PROBE_WINDOWS, torch_bf16_probe
+
+    # A stall in bf16's first window (8.5 GFLOP/s, as seen under steal), then its own rate.
+    seen = {"bf16": iter([8.5e9, 190e9, 185e9]), "float32": iter([160e9, 167e9, 150e9])}
+    asked = []
+
+    def rate(dtype, size, seconds):
+        asked.append((dtype, size, seconds))
+        return next(seen[dtype])
+
+    assert PROBE_WINDOWS == 3
+    assert torch_bf16_probe(256, 0.1, rate=rate) == (True, 190e9, 167e9)
+    assert asked == [("bf16", 256, 0.1), ("float32", 256, 0.1)] * 3
+    slow = {"bf16": iter([1.2e9] * 3), "float32": iter([70e9] * 3)}
+    assert torch_bf16_probe(rate=lambda d, s, t: next(slow[d])) == (False, 1.2e9, 70e9)
+    half = {"bf16": iter([35e9] * 3), "float32": iter([70e9] * 3)}
+    assert torch_bf16_probe(rate=lambda d, s, t: next(half[d]))[0] is True  # Half: native.

@@ -86,6 +86,16 @@ def test_a_shard_manifest_has_its_own_episodes(tmp_path):
     assert [source["episode"] for source in manifest["sources"]] == [1, 4]
     with pytest.raises(UserInputError, match=r"sources\[0\] is numbered episode 1;"):
         read_manifest(tmp_path, "manifest.shard-1-of-3.json")
+    # A rerun with fewer videos: its sources past them are read as they are, for the
+    # comparison of videos to name; those it has are still numbered as they must be.
+    fewer = read_manifest(tmp_path, "manifest.shard-1-of-3.json", episodes=[1])
+    assert [source["episode"] for source in fewer["sources"]] == [1, 4]
+    with pytest.raises(UserInputError, match=r"sources\[0\] is numbered episode 1;"):
+        read_manifest(tmp_path, "manifest.shard-1-of-3.json", episodes=[0])
+    rowless = {k: v for k, v in done(4, 2).items() if k != "rows"}
+    write_manifest(tmp_path, [done(1, 2), rowless], name="m.json")
+    with pytest.raises(UserInputError, match=r"sources\[1\] has no 'rows' field"):
+        read_manifest(tmp_path, "m.json", episodes=[1])
 
 
 DAMAGED = [

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from experiments.synthetic_video import write_video
+from jaxclip.crash_hook import CRASH_ENV
 from jaxclip.data.dataset_dir import load_dataset_dir, shard_path
-from jaxclip.train.crash_hook import CRASH_ENV
 from tests import test_dataset
 from tests.conftest import assert_clean_failure
 from tests.test_dataset import build_args
@@ -220,16 +220,6 @@ def test_a_ds_built_in_float32_refuses_to_continue_in_bf16(cli, media, videos, s
     assert_clean_failure(
         result, "other settings (encoder_precision is 'float32' there, 'bfloat16' now)"
     )
-
-
-def test_decode_workers_default_to_the_spare_cores_only_beside_a_gpu(monkeypatch):
-    import jaxclip.parallel.devices
-    from policy_bridge.dataset.decode import default_decode_workers
-
-    monkeypatch.setattr(jaxclip.parallel.devices, "usable_cores", lambda: 16)
-    assert default_decode_workers("cuda") == 15
-    assert default_decode_workers("cuda:1") == 15
-    assert default_decode_workers("cpu") == 0  # The CPU encoders use every core already.
 
 
 @pytest.mark.parametrize("shard", [None, {"index": 2, "count": 2, "videos": 6}, {"index": "0"}])

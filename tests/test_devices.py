@@ -102,7 +102,9 @@ def runs(tmp_path_factory, synthetic_files):
 # batch split over devices does not: the same sums, rounded in other orders. Adam normalises
 # the near-zero gradients of the LayerNorm biases (norms ~6e-3), which then differ by ~3e-5
 # of their own size, while the parameters as a whole stay within ~2e-7.
-LEAF_RTOL = {"prior": 1e-4}
+# The original recipe's masked 32-row tail (8 rows a device) does the same to the BatchNorm
+# biases of the AV-CLIP: ~1.0e-5 of their size on an AMD EPYC (Zen 4), the whole within 1e-5.
+LEAF_RTOL = {"prior": 1e-4, "clip_orig": 3e-5}
 
 
 @pytest.mark.parametrize("kind", ["clip", "clip_orig", "prior"])

@@ -57,6 +57,18 @@ BREACHES = [
     ("experiments.bench.clip", "import torch.nn.functional as F", True, "torch outside"),
     ("prior.training", "from transformers import ASTConfig", True, "transformers outside"),
     ("jaxclip.data.arrays", "import torch", False, "not lazily"),
+    (
+        "prior.training",
+        "from jaxclip.clip.training import clip_step",
+        False,
+        "shares jaxclip.train",
+    ),
+    ("prior.evaluate", "from jaxclip.clip.config import ClipConfig", True, "shares jaxclip.train"),
+    ("experiments.sweep.spec", "from experiments.cli.arguments import seed", False, "upward"),
+    ("experiments.demo.run", "from experiments.cli.demo import run_command", True, "upward"),
+    ("experiments.bench.clip", "from experiments.demo.plots import Panel", True, "independent"),
+    ("experiments.cli.clip", "from experiments.main import main", True, "upward"),
+    ("experiments.synthetic_video", "from experiments.sweep.run import run_sweep", True, "upward"),
 ]
 
 

@@ -288,8 +288,9 @@ def test_original_recipe_trains_fewer_rows_than_a_batch_as_torch_does(cli, tmp_p
     counts = [leaf for leaf in leaves if leaf.ndim == 0 and leaf.dtype.kind == "i"]
     assert counts and all(int(count) == 2 for count in counts)  # Two AdamW steps.
     # As above, a gradient near Adam's eps passes its float32 noise to the update; summed
-    # over 300 rows, that noise reaches a few 1e-3 of the step (lr = 0.01).
-    assert_same_params(state, model, rtol=1e-5, atol=5e-5)
+    # over 300 rows, that noise reaches a few 1e-3 of the step (lr = 0.01), past atol on an
+    # element here and there (with AVX-512 kernels: 1 of a bias's 512).
+    assert_same_params(state, model, rtol=1e-5, atol=5e-5, outliers=0.01)
 
 
 def test_original_recipe_trains_a_prior_on_fewer_rows_than_a_batch_as_torch_does(cli, tmp_path):

@@ -15,12 +15,12 @@ import pytest
 import soundfile
 import torch
 
+from jaxclip.crash_hook import CRASH_ENV
 from jaxclip.data.pairs import load_arrays
 from jaxclip.fileio import save_npz_atomic
 from jaxclip.nn.retrieval import retrieval_ranks
 from jaxclip.runlock import lock_run_dir
 from jaxclip.train.checkpoint import META_KEY
-from jaxclip.train.crash_hook import CRASH_ENV
 from jaxclip.train.rundir import checkpoint_path, read_metrics
 from tests.conftest import SMALL_NET, assert_clean_failure
 

@@ -14,10 +14,10 @@ import pytest
 from experiments.sweep.kinds import clip_configs
 from experiments.sweep.spec import group_trials, load_spec
 from jaxclip.clip.run import train_clip_run
+from jaxclip.crash_hook import CRASH_ENV
 from jaxclip.data.synth import synthesize
 from jaxclip.fileio import save_npz_atomic
 from jaxclip.train.checkpoint import META_KEY
-from jaxclip.train.crash_hook import CRASH_ENV
 from jaxclip.train.rundir import checkpoint_path, read_metrics
 from tests.conftest import assert_clean_failure, run_python
 
@@ -407,3 +407,40 @@ def test_a_group_side_by_side_runs_single_products_and_vmapped_batched_ones():
     assert side_by_side_for(one, MAX_SIDE_BY_SIDE + 1) is False  # Its compile would grow.
     assert side_by_side_for(one * 2, 2) is (one[0].platform == "cpu")  # One trial a device.
     assert side_by_side_for(one * 2, 2 * MAX_SIDE_BY_SIDE + 1) is False
+
+
+def test_trials_in_turn_train_bitwise_their_single_runs(cli, data_dir, tmp_path, monkeypatch):
+    """A group whose trials' steps each fill the CPU trains them one after another on one
+    compiled epoch: each trial, the 2-epoch one too, is its single run bit for bit."""
+    from jaxclip.data.pairs import load_pairs
+    from jaxclip.train import trials
+
+    monkeypatch.setattr(trials, "IN_TURN_FLOPS", 1)  # These small trials' steps count as full.
+    spec = write_spec(tmp_path, CLIP_SPEC.replace('"train.npz"', f'"{data_dir}/train.npz"'))
+    spec.write_text(spec.read_text().replace('"val.npz"', f'"{data_dir}/val.npz"'))
+    out = tmp_path / "sweep"
+    result = cli("sweep", spec, "--out", out)
+    assert result.code == 0, result.err
+    assert "compiled one epoch of 4 trials (in turn on 1 cpu device)" in result.err
+    data = [load_pairs(data_dir / f"{name}.npz", audio_dim=527) for name in ("train", "val")]
+    for name, settings in load_spec(spec)["trials"].items():
+        alone = tmp_path / f"alone_{name}"
+        config, train_config = clip_configs(settings)
+        train_clip_run(alone, config, train_config, *data, epochs=settings["epochs"],
+                       checkpoint_every=1, resume=False)  # fmt: skip
+        assert_bitwise_run(out / "trials" / name, alone)
+        expected = list(range(1, settings["epochs"] + 1))
+        assert [r["epoch"] for r in read_metrics(out / "trials" / name)] == expected
+
+
+def test_a_group_trains_in_turn_only_on_a_cpu_and_only_past_the_work_that_fills_it():
+    import types
+
+    from jaxclip.train.trials import IN_TURN_FLOPS, in_turn_for
+
+    cpu, gpu = types.SimpleNamespace(platform="cpu"), types.SimpleNamespace(platform="gpu")
+    assert IN_TURN_FLOPS == 20 * 10**9
+    assert in_turn_for([cpu], IN_TURN_FLOPS) and in_turn_for([cpu, cpu], 10**12)
+    assert not in_turn_for([cpu], IN_TURN_FLOPS - 1)
+    assert not in_turn_for([cpu], None)  # A caller that gives no work keeps the group at once.
+    assert not in_turn_for([gpu], 10**12) and not in_turn_for([cpu, gpu], 10**12)

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxclip.train.crash_hook import CRASH_ENV
+from jaxclip.crash_hook import CRASH_ENV
 from jaxclip.train.rundir import read_metrics
 from tests.conftest import SMALL_NET, SMALL_PRIOR, assert_clean_failure
 

@@ -22,16 +22,11 @@ import numpy as np
 
 from experiments.bench.profile import print_epoch_profile
 from experiments.bench.timing import product_rates, spread, timed_run_epochs
-from experiments.bench.work import (
-    clip_step_flops,
-    host_peak,
-    peak_line,
-    torch_bf16_probe,
-    work_line,
-)
+from experiments.bench.work import host_peak, peak_line, torch_bf16_probe, work_line
 from jaxclip.clip.config import ClipConfig
 from jaxclip.clip.training import init_clip_train_state, make_clip_epoch_fn
 from jaxclip.train.config import TrainConfig
+from jaxclip.train.work import clip_step_flops
 from policy_bridge.peers import torch_clip_trainer, torch_description
 
 

@@ -24,6 +24,9 @@ from jaxclip.fileio import write_json_atomic
 
 TOTAL_SECONDS = 480  # The lent machine's 8 minutes for the whole call.
 SETUP_SECONDS = 40  # Its start-up: the wheels' and the project's installs.
+# A dry run compiles the same programs on a 2-core CPU that the GPU run compiles on its host's
+# 16, each bench's tiny sizes notwithstanding; it checks the script, not the timings.
+DRY_RUN_LIMIT_FACTOR = 3
 
 # (name, limit in seconds, the bench's arguments on the GPU, its arguments in a dry run).
 BENCHES = (
@@ -64,7 +67,8 @@ def run_benches(out: Path, dry_run: bool, benches=BENCHES) -> list[dict]:
         env["JAX_PLATFORMS"] = "cpu"
     with open(report, "w") as text:
         text.write("\n".join(machine_lines(dry_run)) + "\n")
-        for name, limit, gpu_args, dry_args in benches:
+        for name, gpu_limit, gpu_args, dry_args in benches:
+            limit = gpu_limit * DRY_RUN_LIMIT_FACTOR if dry_run else gpu_limit
             command = [
                 sys.executable,
                 "-m",

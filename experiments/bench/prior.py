@@ -18,7 +18,8 @@ import numpy as np
 
 from experiments.bench.profile import print_epoch_profile
 from experiments.bench.timing import spread, timed_run_epochs
-from experiments.bench.work import host_peak, peak_line, prior_step_flops, work_line
+from experiments.bench.work import host_peak, peak_line, work_line
+from jaxclip.train.work import prior_step_flops
 from policy_bridge.peers import torch_description, torch_prior_epoch
 from prior.config import PriorConfig, PriorObjective, default_prior_train_config
 from prior.training import init_prior_train_state, make_prior_epoch_fn, train_prior_run

@@ -1,29 +1,45 @@
 """``steve-audio bench sweep``: K = 4 AV-CLIP configs trained in one program against the same 4
 trained one after another, at the paper's size (1024 wide, 10 layers) and at a small one (256
 wide, 4 layers). The group's program is timed in the layouts of ``jaxclip.train.trials``: vmapped
-(what a sweep runs on accelerators) and side by side on one device, and, where the CPU is split
-into several devices as the ``sweep`` command splits it (one per core), side by side on each of
-them: what the sweep command runs here. Each contender times whole epochs of ``--steps`` steps
-at ``--batch-size``, after compiling; rounds alternate, medians are reported. A trial here is
-one epoch. The sequential runs use one device, as ``train-clip`` does.
+(what a sweep runs on accelerators) and side by side on one device; where the CPU is split into
+several devices as the ``sweep`` command splits it (one per core), side by side on each of
+them; and in turn: one trial's epoch compiled once, the trials through it one after another.
+The last lines name the layout the sweep command picks for each size. Each contender times
+whole epochs of ``--steps`` steps at ``--batch-size``, after compiling; rounds alternate,
+medians are reported. A trial here is one epoch. The sequential runs use one device, as
+``train-clip`` does.
 
 Each sequential config compiles its own program (its hyperparameters are constants of its
 trace), where the group compiles once, so the compile times are measured too, and a second
 table projects whole trials of ``TRIAL_EPOCHS`` epochs: compile plus that many epochs.
 """
 
+import functools
 import statistics
 import time
 
 import jax
 import jax.numpy as jnp
 
-from experiments.bench.work import clip_step_flops, host_peak, peak_line
-from experiments.sweep.kinds import clip_configs, clip_group_body, clip_group_inputs
+from experiments.bench.work import host_peak, peak_line
+from experiments.sweep.kinds import (
+    clip_configs,
+    clip_group_body,
+    clip_group_inputs,
+    clip_trial_flops,
+)
 from experiments.sweep.spec import CLIP_SETTINGS
 from jaxclip.clip.training import init_clip_train_state, make_clip_epoch_fn
 from jaxclip.data.synth import synthesize
-from jaxclip.train.trials import MAX_SIDE_BY_SIDE, group_devices, group_epoch_fn, trial_mesh
+from jaxclip.train.trials import (
+    MAX_SIDE_BY_SIDE,
+    group_devices,
+    group_epoch_fn,
+    in_turn_for,
+    side_by_side_for,
+    trial_mesh,
+)
+from jaxclip.train.work import clip_step_flops
 
 LEARNING_RATES = (3e-4, 1e-3, 2e-3, 3e-3)
 TRIAL_EPOCHS = 20  # As in the sweep spec's example.
@@ -65,7 +81,7 @@ def _sequential(trials, data):
     return one_round, compile_seconds
 
 
-def _group(trials, data, side_by_side: bool, devices):
+def _group(trials, data, *, side_by_side: bool, devices):
     """``(one_round, compile seconds)``: the group compiles one program, over ``devices``."""
     started = time.perf_counter()
     mesh = trial_mesh(group_devices(devices, len(trials)))
@@ -88,13 +104,53 @@ def _group(trials, data, side_by_side: bool, devices):
     return one_round, compile_seconds
 
 
+def _in_turn(trials, data):
+    """``(one_round, compile seconds)``: one trial's epoch compiled once, the trials through
+    it one after another (what a sweep runs where a trial fills the CPU)."""
+    started = time.perf_counter()
+    lanes = [list(clip_group_inputs([trial], data, None, limit=10**9)) for trial in trials]
+    body = group_epoch_fn(clip_group_body(trials[0]), side_by_side=True)
+    stacked, hyper, limits, data = lanes[0]
+    compiled = jax.jit(body, donate_argnums=0).lower(stacked, hyper, limits, jnp.int32(1), data)
+    compiled = compiled.compile()
+    compile_seconds = time.perf_counter() - started
+    epoch = {"number": 1}
+
+    def one_round() -> float:
+        started = time.perf_counter()
+        for lane in lanes:
+            lane[0], metrics = compiled(lane[0], lane[1], lane[2], jnp.int32(epoch["number"]), data)
+            jax.block_until_ready(metrics)
+        epoch["number"] += 1
+        return time.perf_counter() - started
+
+    return one_round, compile_seconds
+
+
 def _layouts() -> dict:
-    """Layout name -> (``side_by_side``, devices)."""
+    """Layout name -> its builder of ``(one_round, compile seconds)``."""
     devices = jax.devices()
-    layouts = {"vmapped": (False, devices[:1]), "side by side": (True, devices[:1])}
+    layouts = {
+        "vmapped": functools.partial(_group, side_by_side=False, devices=devices[:1]),
+        "side by side": functools.partial(_group, side_by_side=True, devices=devices[:1]),
+    }
     if len(devices) > 1:
-        layouts[f"{len(devices)} devices"] = (True, devices)
+        layouts[f"{len(devices)} devices"] = functools.partial(
+            _group, side_by_side=True, devices=devices
+        )
+    if devices[0].platform == "cpu":  # Only a CPU's sweep trains trials in turn.
+        layouts["in turn"] = _in_turn
     return layouts
+
+
+def _sweeps_layout(trials) -> str:
+    """The layout the ``sweep`` command gives this group here."""
+    devices = group_devices(jax.devices(), len(trials))
+    if in_turn_for(devices, clip_trial_flops(trials[0])):
+        return "in turn"
+    if not side_by_side_for(devices, len(trials)):
+        return "vmapped"
+    return f"{len(devices)} devices" if len(devices) > 1 else "side by side"
 
 
 def run_bench_sweep(args) -> int:
@@ -110,14 +166,14 @@ def run_bench_sweep(args) -> int:
     )
     columns = ("sequential", *layouts)
     print(f"  {'trials/h':<18}" + "".join(f"{name:>14}" for name in columns) + "   ratios")
-    whole, work, reached = [], {}, {}
+    whole, work, reached, chosen = [], {}, {}, {}
     sizes = {k: v for k, v in SIZES.items() if args.size == "full" or k.startswith("small")}
     for label, (hidden, layers) in sizes.items():
         trials = [
             _settings(lr, hidden, layers, batch_size, args.precision) for lr in LEARNING_RATES
         ]
         built = {"sequential": _sequential(trials, data)}
-        built.update({name: _group(trials, data, *layout) for name, layout in layouts.items()})
+        built.update({name: build(trials, data) for name, build in layouts.items()})
         times = {name: [] for name in built}
         for _ in range(args.rounds):
             for name, (one_round, _) in built.items():
@@ -125,6 +181,7 @@ def run_bench_sweep(args) -> int:
         epoch = {name: statistics.median(t) for name, t in times.items()}
         rates = {name: 3600 * len(trials) / seconds for name, seconds in epoch.items()}
         print(f"  {label:<18}" + "".join(f"{rates[n]:>14.0f}" for n in columns) + _ratios(rates))
+        chosen[label] = _sweeps_layout(trials)
         whole.append((label, {name: (built[name][1], epoch[name]) for name in built}))
         config, _ = clip_configs(trials[0])
         work[label] = len(trials) * steps * clip_step_flops(config.audio, config.video, batch_size)
@@ -148,6 +205,8 @@ def run_bench_sweep(args) -> int:
         rates = {name: len(LEARNING_RATES) / h for name, h in hours.items()}
         cells = "".join(f"{rates[n]:>8.0f} ({parts[n][0]:>4.1f})" for n in columns)
         print(f"  {label:<18}{cells}{_ratios(rates)}")
+    for label, layout in chosen.items():
+        print(f"the sweep command trains the {label} group {layout}")
     return 0
 
 

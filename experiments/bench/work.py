@@ -12,7 +12,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxclip.nn.mapping import MappingConfig
 from policy_bridge.peers import torch_product, torch_threads
 
 PEAK_SIZE = 2048  # The square products the peak is taken on.
@@ -21,34 +20,6 @@ PROBE_SIZE = 256  # The quick product that tells whether torch's bf16 products a
 # torch's bf16 product at under this share of its float32 rate has no native support here
 # (a CPU without AVX-512 BF16 or AMX falls back to a slow path, 1/50 of float32 or less).
 NATIVE_BF16_SHARE = 0.5
-
-
-def tower_products(widths: list[int], input_needs_gradient: bool = False) -> int:
-    """FLOPs per sample of a stack of dense layers ``widths[0] -> ... -> widths[-1]``,
-    forward and backward: each layer's forward product, its weight gradient (as large), and
-    its input gradient, which the first layer skips when its input is data."""
-    layers = [2 * a * b for a, b in zip(widths[:-1], widths[1:], strict=True)]
-    input_gradients = layers if input_needs_gradient else layers[1:]
-    return 2 * sum(layers) + sum(input_gradients)
-
-
-def clip_step_flops(audio: MappingConfig, video: MappingConfig, batch_size: int) -> int:
-    """One AV-CLIP step: both mapping networks on the batch, and the B x B logits (forward
-    2·B²·D, their two gradients as much again each)."""
-    towers = tower_products(audio.widths()) + tower_products(video.widths())
-    logits = 3 * 2 * batch_size * batch_size * audio.out_dim
-    return batch_size * towers + logits
-
-
-def prior_step_flops(config, batch_size: int) -> int:
-    """One CVAE step. Encoder [visual ‖ condition] -> hidden -> hidden -> (mu, logvar): its
-    input is data. Decoder [z ‖ condition] -> hidden -> hidden -> visual: the gradient reaches
-    z through its first layer, never the condition."""
-    hidden, latent = config.hidden_dim, config.latent_dim
-    encoder = tower_products([config.input_dim + config.condition_dim, hidden, hidden, 2 * latent])
-    decoder = tower_products([latent + config.condition_dim, hidden, hidden, config.input_dim])
-    z_gradient = 2 * latent * hidden
-    return batch_size * (encoder + decoder + z_gradient)
 
 
 def _rate(run, flops: int, seconds: float) -> float:
@@ -107,11 +78,23 @@ def work_line(name: str, step_flops: int, steps_per_second: float, peak: dict) -
     )
 
 
-def torch_bf16_probe(size: int = PROBE_SIZE, seconds: float = 0.1) -> tuple[bool, float, float]:
-    """(whether torch's bf16 products run natively here, their FLOP/s, float32's), from a
-    short product of each."""
-    bf16 = torch_product_rate("bf16", size, seconds)
-    float32 = torch_product_rate("float32", size, seconds)
+# Short windows each precision is timed in, the best kept: a virtual machine's vCPUs may stall
+# for a whole window while the hypervisor runs other work, which only ever slows a product.
+PROBE_WINDOWS = 3
+
+
+def torch_bf16_probe(
+    size: int = PROBE_SIZE, seconds: float = 0.1, rate=None
+) -> tuple[bool, float, float]:
+    """(whether torch's bf16 products run natively here, their FLOP/s, float32's), from the
+    best of ``PROBE_WINDOWS`` short products of each, taken in turn. ``rate(dtype, size,
+    seconds)``: ``torch_product_rate``, or a stand-in."""
+    rate = rate or torch_product_rate
+    rates = {"bf16": 0.0, "float32": 0.0}
+    for _ in range(PROBE_WINDOWS):
+        for dtype in rates:
+            rates[dtype] = max(rates[dtype], rate(dtype, size, seconds))
+    bf16, float32 = rates["bf16"], rates["float32"]
     return bf16 >= NATIVE_BF16_SHARE * float32, bf16, float32
 
 

@@ -5,9 +5,7 @@ import math
 import re
 
 from jaxclip.nn.mapping import LAYER_LIMIT_REASON, MAX_NUM_LAYERS
-
-MAX_INT = 2**31 - 1  # Counts and sizes: what an int32 on the device holds.
-MAX_SEED = 2**63 - 1  # What every seeded generator takes: JAX's keys, numpy's and torch's.
+from jaxclip.train.config import MAX_INT, MAX_SEED, TrainConfig
 
 # Every form jaxclip.data.pairs.load_arrays reads, named once for each command's help.
 ARRAY_INPUTS = (
@@ -60,6 +58,11 @@ def finite_float(text: str) -> float:
     return value
 
 
+def flag_of(field: str) -> str:
+    """The flag that sets a config field: ``batch_size`` is ``--batch-size``."""
+    return "--" + field.replace("_", "-")
+
+
 def positive_float(text: str) -> float:
     value = finite_float(text)
     if not value > 0:
@@ -74,8 +77,11 @@ def non_negative_float(text: str) -> float:
     return value
 
 
-def add_schedule_arguments(parser, *, epochs: int, batch_size: int, lr: float, rows: str) -> None:
-    """The options every training command shares, its model's recipe as their defaults."""
+def add_schedule_arguments(parser, schedule, train_config, *, rows: str) -> None:
+    """The options every training command shares, defaulting to its model's recipe: the
+    ``schedule`` (a ``Schedule``) and ``train_config`` (a ``TrainConfig``) hold it."""
+    epochs, batch_size = schedule.epochs, train_config.batch_size
+    lr = train_config.optim.learning_rate
     parser.add_argument(
         "--epochs", type=positive_int, default=epochs, help="passes over the training set"
     )
@@ -86,7 +92,7 @@ def add_schedule_arguments(parser, *, epochs: int, batch_size: int, lr: float, r
     parser.add_argument(
         "--weight-decay",
         type=non_negative_float,
-        default=0.01,
+        default=train_config.optim.weight_decay,
         help="AdamW decoupled weight decay, on every parameter",
     )
 
@@ -100,7 +106,7 @@ def add_tensorboard_argument(parser) -> None:
     )
 
 
-def add_precision_argument(parser, default: str | None = "float32") -> None:
+def add_precision_argument(parser, default: str | None = TrainConfig.precision) -> None:
     from jaxclip.nn.layers import PRECISIONS
 
     parser.add_argument(
@@ -112,7 +118,9 @@ def add_precision_argument(parser, default: str | None = "float32") -> None:
     )
 
 
-def add_matmul_precision_argument(parser, default: str | None = "highest") -> None:
+def add_matmul_precision_argument(
+    parser, default: str | None = TrainConfig.matmul_precision
+) -> None:
     from jaxclip.train.config import MATMUL_PRECISIONS
 
     parser.add_argument(
@@ -173,7 +181,7 @@ def add_recipe_argument(parser) -> None:
     parser.add_argument(
         "--recipe",
         choices=RECIPES,
-        default="default",
+        default=TrainConfig.recipe,
         help="default: ours (see README); original: what the released training code did",
     )
 

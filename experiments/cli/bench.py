@@ -150,7 +150,18 @@ def check_bench_options(args) -> None:
 
 
 def _run_bench(args) -> int:
+    from experiments.bench.steal import cpu_times, steal_line
+
     check_bench_options(args)
+    before = cpu_times()
+    code = _bench(args)
+    line = steal_line(before, cpu_times())
+    if line:
+        print(line)
+    return code
+
+
+def _bench(args) -> int:
     if args.target == "sweep":
         from experiments.bench.sweep import run_bench_sweep
         from jaxclip.parallel.devices import split_cpu_into_devices

@@ -21,12 +21,15 @@ from experiments.cli.arguments import (
     seed,
 )
 from experiments.cli.training import run_options, start_training
-from jaxclip.clip.config import ClipConfig
+from jaxclip.clip.config import CLIP_SCHEDULE, ClipConfig
 from jaxclip.clip.training import MIN_PARTIAL_CLIP_ROWS
 from jaxclip.data.pairs import AST_LOGITS_DIM, load_pairs
 from jaxclip.fileio import save_arrays
 from jaxclip.nn.optim import OptimConfig
 from jaxclip.train.config import TrainConfig
+
+TRAIN_DEFAULTS = TrainConfig()  # The paper's AV-CLIP recipe: what every flag defaults to.
+MAPPING_DEFAULTS = ClipConfig().audio  # Both towers share these sizes.
 
 
 def register(subparsers) -> None:
@@ -50,9 +53,12 @@ def register(subparsers) -> None:
     )
     train.add_argument("--val", help=array_input_help("validation set with the same keys"))
     train.add_argument("--out", required=True, help="run directory")
-    add_schedule_arguments(train, epochs=100, batch_size=1024, lr=1e-3, rows="pairs")
+    add_schedule_arguments(train, CLIP_SCHEDULE, TRAIN_DEFAULTS, rows="pairs")
     train.add_argument(
-        "--seed", type=seed, default=0, help="seeds the init and the epochs' permutations"
+        "--seed",
+        type=seed,
+        default=TRAIN_DEFAULTS.seed,
+        help="seeds the init and the epochs' permutations",
     )
     add_recipe_argument(train)
     add_precision_argument(train)
@@ -64,7 +70,7 @@ def register(subparsers) -> None:
     train.add_argument(
         "--checkpoint-every",
         type=positive_int,
-        default=10,
+        default=CLIP_SCHEDULE.checkpoint_every,
         help="write checkpoints/last.npz every N epochs, and at the end",
     )
     train.add_argument("--resume", action="store_true", help="continue the run in --out")
@@ -75,12 +81,15 @@ def register(subparsers) -> None:
         help="clamp the logit scale at ln(100) after each step (open_clip)",
     )
     train.add_argument(
-        "--hidden-dim", type=positive_int, default=1024, help="mapping-net width (the paper: 1024)"
+        "--hidden-dim",
+        type=positive_int,
+        default=MAPPING_DEFAULTS.hidden_dim,
+        help="mapping-net width (the paper: 1024)",
     )
     train.add_argument(
         "--num-layers",
         type=layer_count,
-        default=10,
+        default=MAPPING_DEFAULTS.num_layers,
         help="equalized-LR layers per mapping net (the paper: 10)",
     )
     train.set_defaults(handler=run_train_clip)

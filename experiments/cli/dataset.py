@@ -148,9 +148,10 @@ def _overlap(text: str) -> float:
 
 
 def run_build_dataset(args) -> int:
-    from policy_bridge.dataset.build import BuildSettings, Shard, build_dataset
+    from policy_bridge.dataset.build import BuildSettings, build_dataset
     from policy_bridge.dataset.decode import default_decode_workers
     from policy_bridge.dataset.encoders import load_dataset_encoders, pick_device
+    from policy_bridge.dataset.manifest import Shard
     from policy_bridge.dataset.sources import collect_videos
     from policy_bridge.dataset.window_encoder import WindowEncoder, encoder_precision
 

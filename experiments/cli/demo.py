@@ -1,6 +1,8 @@
 """``steve-audio demo``: synthesise, train, evaluate and plot, end to end."""
 
-from experiments.cli.arguments import positive_float
+from pathlib import Path
+
+from experiments.cli.arguments import parse_command, positive_float
 
 
 def register(subparsers) -> None:
@@ -19,4 +21,17 @@ def register(subparsers) -> None:
 def _run_demo(args) -> int:
     from experiments.demo.run import run_demo
 
-    return run_demo(args)
+    return run_demo(Path(args.out), args.minutes, run_command)
+
+
+def run_command(argv) -> None:
+    """Runs the steve-audio command ``argv`` as a user who types it runs it: parsed with every
+    default filled in, then handled by the command's own handler."""
+    from experiments.cli import bridge, dataset, inspect, sweep
+
+    def register(subparsers):
+        for group in (bridge, dataset, inspect, sweep):
+            group.register(subparsers)
+
+    args = parse_command(register, argv)
+    args.handler(args)

@@ -28,7 +28,7 @@ from jaxclip.data.pairs import (
 from jaxclip.fileio import save_arrays
 from jaxclip.nn.optim import OptimConfig
 from jaxclip.train.config import TrainConfig
-from prior.config import PriorConfig, PriorObjective
+from prior.config import PRIOR_SCHEDULE, PriorConfig, PriorObjective, default_prior_train_config
 from prior.data import PRIOR_AUDIO_HINT, load_prior_pairs
 from prior.evaluate import MODES
 from prior.loss import KL_REDUCTIONS
@@ -54,24 +54,36 @@ def register(subparsers) -> None:
         "--val", help=array_input_help("held-out prior dataset; picks the best epoch")
     )
     train.add_argument("--out", required=True, help="run directory")
-    add_schedule_arguments(train, epochs=500, batch_size=2048, lr=1e-4, rows="rows")
+    add_schedule_arguments(train, PRIOR_SCHEDULE, default_prior_train_config(), rows="rows")
     train.add_argument(
-        "--beta", type=non_negative_float, default=1.0, help="weight of the KL term (>= 0)"
+        "--beta",
+        type=non_negative_float,
+        default=PriorObjective.beta,
+        help="weight of the KL term (>= 0)",
     )
     train.add_argument(
         "--kl-reduction",
         choices=KL_REDUCTIONS,
-        default="sum",
+        default=PriorObjective.kl_reduction,
         help="sum over batch and latent (the original) or mean per sample",
     )
     train.add_argument(
-        "--latent-dim", type=positive_int, default=256, help="width of z (STEVE-1's prior: 512)"
+        "--latent-dim",
+        type=positive_int,
+        default=PriorConfig.latent_dim,
+        help="width of z (STEVE-1's prior: 512)",
     )
     train.add_argument(
-        "--hidden-dim", type=positive_int, default=256, help="MLP width (STEVE-1's prior: 512)"
+        "--hidden-dim",
+        type=positive_int,
+        default=PriorConfig.hidden_dim,
+        help="MLP width (STEVE-1's prior: 512)",
     )
     train.add_argument(
-        "--seed", type=seed, default=0, help="seeds the init, the permutations and z"
+        "--seed",
+        type=seed,
+        default=default_prior_train_config().seed,
+        help="seeds the init, the permutations and z",
     )
     add_recipe_argument(train)
     add_precision_argument(train)
@@ -83,7 +95,7 @@ def register(subparsers) -> None:
     train.add_argument(
         "--checkpoint-every",
         type=positive_int,
-        default=50,
+        default=PRIOR_SCHEDULE.checkpoint_every,
         help="write checkpoints/last.npz every N epochs, and at the end",
     )
     train.add_argument("--resume", action="store_true", help="continue the run in --out")

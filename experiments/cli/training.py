@@ -2,8 +2,9 @@
 
 import sys
 
+from experiments.cli.arguments import flag_of
 from jaxclip.data.pairs import fingerprint
-from jaxclip.parallel.distributed import run_agreement, start_distributed
+from jaxclip.parallel.distributed import DistributedOptions, start_distributed
 from jaxclip.train.recipe import require_min_rows
 from jaxclip.train.scalars import check_scalar_dir
 
@@ -15,11 +16,38 @@ def start_training(args, train: dict, batch_size: int, min_partial_rows: int = 1
     require_min_rows(train, batch_size, args.train, args.recipe, min_partial_rows)
     check_scalar_dir(args.tensorboard)
     train_fingerprint = fingerprint(train)
-    start_distributed(args, run_agreement(args, train_fingerprint))
+    start_distributed(distributed_options(args), run_agreement(args, train_fingerprint))
     warning = bf16_warning(args.precision)
     if warning:
         print(warning, file=sys.stderr)
     return train_fingerprint
+
+
+# Flags that differ between the processes of one run by design, or name files that may sit
+# at other paths on other hosts (the data's content is compared instead).
+PER_PROCESS_FLAGS = ("process_id", "coordinator", "coordinator_timeout", "handler", "out")
+PATH_FLAGS = ("train", "val")
+
+
+def distributed_options(args) -> DistributedOptions:
+    return DistributedOptions(
+        coordinator=args.coordinator,
+        num_processes=args.num_processes,
+        process_id=args.process_id,
+        coordinator_timeout=args.coordinator_timeout,
+    )
+
+
+def run_agreement(args, data_fingerprint: str) -> dict:
+    """What every process of a run must share, by the names a difference is told by: its
+    flags (the per-process ones aside), its training data's fingerprint and whether it has
+    validation data."""
+    flags = {
+        flag_of(name): value
+        for name, value in vars(args).items()
+        if name not in PER_PROCESS_FLAGS + PATH_FLAGS
+    }
+    return {**flags, "data fingerprint": data_fingerprint, "--val": args.val is not None}
 
 
 def bf16_warning(precision: str, probe=None) -> str | None:

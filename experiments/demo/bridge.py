@@ -10,11 +10,6 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.cli.arguments import parse_command
-from experiments.cli.bridge import register as register_bridge
-from experiments.cli.bridge import run_export, run_goal
-from experiments.cli.inspect import register as register_inspect
-from experiments.cli.inspect import run_inspect
 from policy_bridge.models.ast_model import save_random_ast
 from policy_bridge.models.fbank import SAMPLE_RATE
 
@@ -38,13 +33,9 @@ def write_demo_prompts(root: Path) -> Path:
     return root
 
 
-def run_bridge_demo(out: Path, clip_dir: Path, prior_dir: Path) -> None:
+def run_bridge_demo(out: Path, clip_dir: Path, prior_dir: Path, run_command) -> None:
     bridge = out / "bridge"
-    run_export(
-        parse_command(
-            register_bridge, ["export", "--clip", clip_dir, "--prior", prior_dir, "--out", bridge]
-        )
-    )
+    run_command(["export", "--clip", clip_dir, "--prior", prior_dir, "--out", bridge])
     ast = save_random_ast(out / "ast_random")
     prompts = write_demo_prompts(out / "prompts")
     goals_path = out / "goals.npz"
@@ -52,7 +43,7 @@ def run_bridge_demo(out: Path, clip_dir: Path, prior_dir: Path) -> None:
         "goal", "--wav", prompts, "--bridge", bridge, "--ast", ast, "--mode", "deterministic",
         "--out", goals_path,
     ]  # fmt: skip
-    run_goal(parse_command(register_bridge, goal))
+    run_command(goal)
     with np.load(goals_path) as goals:
         print(
             "\nSTEVE-1 goals from audio prompts (random-init AST: plumbing only; real "
@@ -69,7 +60,7 @@ def run_bridge_demo(out: Path, clip_dir: Path, prior_dir: Path) -> None:
     )
     report = out / "inspect"
     inspect = ["inspect", "--goals", goals_path, "--data", out / "dataset", "--out", report]
-    run_inspect(parse_command(register_inspect, inspect))
+    run_command(inspect)
     print(
         f"\nwhat the goals ask for, before any rollout: {report / 'index.html'} (the random "
         "encoders' goals collapse to one, and the report shows it)"

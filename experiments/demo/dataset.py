@@ -7,9 +7,6 @@ MineCLIP attn.pth and AST weights. The AV-CLIP demo then trains on synthetic emb
 
 from pathlib import Path
 
-from experiments.cli.arguments import parse_command
-from experiments.cli.dataset import register as register_dataset
-from experiments.cli.dataset import run_build_dataset
 from experiments.synthetic_video import write_video
 from jaxclip.data.dataset_dir import read_manifest
 from policy_bridge.dataset.encoders import write_random_encoders
@@ -18,7 +15,7 @@ DEMO_VIDEOS = {"forest/clip_a.mp4": 6.0, "cave/clip_b.mp4": 5.0, "cave/clip_c.mk
 DEMO_SKIP_SECONDS = 1.0  # The paper skips 120 s of intro; these clips are seconds long.
 
 
-def run_dataset_demo(out: Path) -> None:
+def run_dataset_demo(out: Path, run_command) -> None:
     videos = out / "videos"
     for index, (name, seconds) in enumerate(DEMO_VIDEOS.items()):
         if not (videos / name).is_file():
@@ -33,7 +30,7 @@ def run_dataset_demo(out: Path) -> None:
         "--ast", encoders / "ast", "--out", dataset, "--skip-seconds", DEMO_SKIP_SECONDS,
         "--device", "cpu", "--task-from-folder",
     ]  # fmt: skip
-    run_build_dataset(parse_command(register_dataset, build))
+    run_command(build)
     manifest = read_manifest(dataset)
     done = [s for s in manifest["sources"] if s["status"] == "done"]
     per_window = manifest["frames_encoded_per_window"]

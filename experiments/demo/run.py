@@ -75,13 +75,14 @@ def clip_epochs(out: Path, minutes: float, train_one_epoch) -> int:
     return epochs
 
 
-def run_demo(args) -> int:
+def run_demo(out: Path, minutes: float, run_command) -> int:
+    """The demo in ``out``; ``run_command(argv)`` runs a steve-audio command as typed (the
+    dataset build, the sweep, the export, the goals and the report are the CLI's own)."""
     started = time.perf_counter()
-    out = Path(args.out)
     if out.exists() and any(out.iterdir()):
         print(f"demo: reusing {out}; delete it for a fresh run", file=sys.stderr)
     out.mkdir(parents=True, exist_ok=True)
-    run_dataset_demo(out)
+    run_dataset_demo(out, run_command)
     splits = _splits(out)
     config, train_config = ClipConfig(), TrainConfig()
     clip_dir = out / CLIP_RUN
@@ -103,7 +104,7 @@ def run_demo(args) -> int:
         train_clip(1)
         return read_metrics(clip_dir)[0]["epoch_seconds"]
 
-    epochs = clip_epochs(out, args.minutes, train_one_epoch)
+    epochs = clip_epochs(out, minutes, train_one_epoch)
     print(
         f"demo: AV-CLIP, paper architecture, {TRAIN_ROWS} pairs, {epochs} epochs", file=sys.stderr
     )
@@ -126,9 +127,9 @@ def run_demo(args) -> int:
             for d in ("a2v", "v2a")
         ],
     )
-    run_sweep_demo(out)
+    run_sweep_demo(out, run_command)
     prior_dir, prior_metrics = _train_and_evaluate_prior(out, state, splits, config)
-    run_bridge_demo(out, clip_dir, prior_dir)
+    run_bridge_demo(out, clip_dir, prior_dir, run_command)
     plot_curves(
         demo_panels(
             read_metrics(clip_dir),

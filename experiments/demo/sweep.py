@@ -3,9 +3,7 @@ learning rates and weight decays, printed as a ranked table."""
 
 from pathlib import Path
 
-from experiments.cli.arguments import parse_command
-from experiments.cli.sweep import register as register_sweep
-from experiments.sweep.run import SWEEP_FILE, run_sweep
+from experiments.sweep.run import SWEEP_FILE
 
 DEMO_SPEC = """# The demo's sweep: small nets, a few epochs; see the README's Sweeps section.
 kind = "clip"
@@ -22,9 +20,9 @@ weight_decay = [0.0, 0.01]
 """
 
 
-def run_sweep_demo(out: Path) -> None:
+def run_sweep_demo(out: Path, run_command) -> None:
     spec = out / "sweep_spec.toml"
     spec.write_text(DEMO_SPEC)
     sweep_dir = out / "sweep"
     resume = ["--resume"] if (sweep_dir / SWEEP_FILE).is_file() else []
-    run_sweep(parse_command(register_sweep, ["sweep", spec, "--out", sweep_dir, *resume]))
+    run_command(["sweep", spec, "--out", sweep_dir, *resume])

@@ -10,6 +10,7 @@ from jaxclip.data.pairs import AST_LOGITS_DIM, load_pairs
 from jaxclip.nn.optim import OptimConfig
 from jaxclip.train.config import TrainConfig
 from jaxclip.train.trials import Trial, place_group, stack_trials
+from jaxclip.train.work import clip_step_flops, prior_step_flops
 from prior.config import PriorConfig, PriorObjective
 from prior.data import load_prior_pairs
 from prior.training import (
@@ -148,7 +149,27 @@ def prior_trial_estimate(settings: dict) -> dict[str, int]:
     return prior_step_estimate(config, train_config.batch_size)
 
 
+def clip_trial_flops(settings: dict) -> int:
+    config, train_config = clip_configs(settings)
+    return clip_step_flops(config.audio, config.video, train_config.batch_size)
+
+
+def prior_trial_flops(settings: dict) -> int:
+    config, _, train_config = prior_configs(settings)
+    return prior_step_flops(config, train_config.batch_size)
+
+
 KINDS = {
-    "clip": {"trial": clip_trial, "body": clip_group_body, "estimate": clip_trial_estimate},
-    "prior": {"trial": prior_trial, "body": prior_group_body, "estimate": prior_trial_estimate},
+    "clip": {
+        "trial": clip_trial,
+        "body": clip_group_body,
+        "estimate": clip_trial_estimate,
+        "flops": clip_trial_flops,
+    },
+    "prior": {
+        "trial": prior_trial,
+        "body": prior_group_body,
+        "estimate": prior_trial_estimate,
+        "flops": prior_trial_flops,
+    },
 }

@@ -117,6 +117,7 @@ def run_sweep(args) -> int:
                 train,
                 resume=args.resume,
                 label=f"sweep group {number}/{len(groups)}",
+                step_flops=KINDS[kind]["flops"](spec["trials"][chunk[0]]),
             )
     rows = collect_results(out, spec)
     write_results(out, rows)

@@ -21,48 +21,55 @@ import math
 import tomllib
 from pathlib import Path
 
-from experiments.cli.arguments import MAX_INT, MAX_SEED
+from jaxclip.clip.config import CLIP_SCHEDULE, ClipConfig
 from jaxclip.errors import UserInputError
+from jaxclip.nn.layers import PRECISIONS
 from jaxclip.nn.mapping import LAYER_LIMIT_REASON, MAX_NUM_LAYERS
+from jaxclip.train.config import MAX_INT, MAX_SEED, RECIPES, TrainConfig
+from prior.config import PRIOR_SCHEDULE, PriorConfig, PriorObjective, default_prior_train_config
+from prior.loss import KL_REDUCTIONS
 
-# Name -> (type, default); the types TOML values must have (an int is a fine float).
+# Name -> (type, default); the types TOML values must have (an int is a fine float). The
+# defaults are the config dataclasses' own, as the CLI's are.
+_CLIP, _MAPPING, _TRAIN = ClipConfig(), ClipConfig().audio, TrainConfig()
+_PRIOR, _OBJECTIVE, _PRIOR_TRAIN = PriorConfig(), PriorObjective(), default_prior_train_config()
 CLIP_SETTINGS = {
-    "lr": (float, 1e-3),
-    "weight_decay": (float, 0.01),
-    "b1": (float, 0.9),
-    "b2": (float, 0.999),
-    "logit_scale_init": (float, math.log(1 / 0.07)),
-    "clamp_logit_scale": (bool, False),
-    "lr_multiplier": (float, 0.01),
-    "leaky_slope": (float, 0.2),
-    "seed": (int, 0),
-    "epochs": (int, 100),
-    "batch_size": (int, 1024),
-    "hidden_dim": (int, 1024),
-    "num_layers": (int, 10),
+    "lr": (float, _TRAIN.optim.learning_rate),
+    "weight_decay": (float, _TRAIN.optim.weight_decay),
+    "b1": (float, _TRAIN.optim.b1),
+    "b2": (float, _TRAIN.optim.b2),
+    "logit_scale_init": (float, _CLIP.init_logit_scale),
+    "clamp_logit_scale": (bool, _CLIP.clamp_logit_scale),
+    "lr_multiplier": (float, _MAPPING.lr_multiplier),
+    "leaky_slope": (float, _MAPPING.leaky_slope),
+    "seed": (int, _TRAIN.seed),
+    "epochs": (int, CLIP_SCHEDULE.epochs),
+    "batch_size": (int, _TRAIN.batch_size),
+    "hidden_dim": (int, _MAPPING.hidden_dim),
+    "num_layers": (int, _MAPPING.num_layers),
 }
 PRIOR_SETTINGS = {
-    "beta": (float, 1.0),
-    "kl_reduction": (str, "sum"),
-    "latent_dim": (int, 256),
-    "hidden_dim": (int, 256),
-    "lr": (float, 1e-4),
-    "weight_decay": (float, 0.01),
-    "seed": (int, 0),
-    "batch_size": (int, 2048),
+    "beta": (float, _OBJECTIVE.beta),
+    "kl_reduction": (str, _OBJECTIVE.kl_reduction),
+    "latent_dim": (int, _PRIOR.latent_dim),
+    "hidden_dim": (int, _PRIOR.hidden_dim),
+    "lr": (float, _PRIOR_TRAIN.optim.learning_rate),
+    "weight_decay": (float, _PRIOR_TRAIN.optim.weight_decay),
+    "seed": (int, _PRIOR_TRAIN.seed),
+    "batch_size": (int, _PRIOR_TRAIN.batch_size),
 }
 # Settings that are not axes: fixed for the whole sweep.
 BASE_ONLY = {
     "clip": {
-        "checkpoint_every": (int, 10),
-        "recipe": (str, "default"),
-        "precision": (str, "float32"),
+        "checkpoint_every": (int, CLIP_SCHEDULE.checkpoint_every),
+        "recipe": (str, _TRAIN.recipe),
+        "precision": (str, _TRAIN.precision),
     },
     "prior": {
-        "epochs": (int, 500),
-        "checkpoint_every": (int, 50),
-        "recipe": (str, "default"),
-        "precision": (str, "float32"),
+        "epochs": (int, PRIOR_SCHEDULE.epochs),
+        "checkpoint_every": (int, PRIOR_SCHEDULE.checkpoint_every),
+        "recipe": (str, _PRIOR_TRAIN.recipe),
+        "precision": (str, _PRIOR_TRAIN.precision),
     },
 }
 SWEEPABLE = {"clip": CLIP_SETTINGS, "prior": PRIOR_SETTINGS}
@@ -73,11 +80,7 @@ GROUP_KEYS = {
     "clip": ("batch_size", "hidden_dim", "num_layers", "b1", "b2"),
     "prior": ("batch_size", "hidden_dim", "latent_dim", "kl_reduction"),
 }
-CHOICES = {
-    "kl_reduction": ("sum", "mean"),
-    "recipe": ("default", "original"),
-    "precision": ("float32", "bf16"),
-}
+CHOICES = {"kl_reduction": KL_REDUCTIONS, "recipe": RECIPES, "precision": PRECISIONS}
 POSITIVE = {
     "lr",
     "epochs",

@@ -4,6 +4,9 @@ import dataclasses
 import math
 
 from jaxclip.nn.mapping import MappingConfig
+from jaxclip.train.config import Schedule
+
+CLIP_SCHEDULE = Schedule(epochs=100, checkpoint_every=10)
 
 
 @dataclasses.dataclass(frozen=True)

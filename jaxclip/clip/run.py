@@ -14,17 +14,17 @@ from jaxclip.clip.training import (
     MIN_PARTIAL_CLIP_ROWS,
     init_clip_train_state,
     make_clip_epoch_fn,
-    samples_per_epoch,
     validation_metrics,
 )
 from jaxclip.data.pairs import fingerprint
-from jaxclip.errors import UserInputError
+from jaxclip.errors import UserInputError, field
 from jaxclip.memory import FLOAT_BYTES, check_fits, step_estimate
 from jaxclip.train.config import (
     TrainConfig,
     config_to_dict,
     train_config_from_dict,
 )
+from jaxclip.train.epoch import samples_per_epoch
 from jaxclip.train.placement import plan_placement
 from jaxclip.train.rundir import configs_of, load_finished_run, load_run_checkpoint
 from jaxclip.train.trainer import FitSpec, run_identity, train_run
@@ -183,8 +183,9 @@ def check_clip_batch(batch_size: int, devices: int) -> None:
     if batch_size < MIN_ROWS_PER_DEVICE * devices:
         per = f" per device ({devices} devices)" if devices > 1 else ""
         raise UserInputError(
-            f"--batch-size {batch_size}: BatchNorm needs at least {MIN_ROWS_PER_DEVICE} rows"
-            f"{per} to train; use --batch-size {MIN_ROWS_PER_DEVICE * devices} or more"
+            f"{field('batch_size')} {batch_size}: BatchNorm needs at least {MIN_ROWS_PER_DEVICE} "
+            f"rows{per} to train; use {field('batch_size')} {MIN_ROWS_PER_DEVICE * devices} or "
+            "more"
         )
 
 

@@ -15,7 +15,6 @@ from jaxclip.nn.optim import after_every_gradient, apply_updates, make_optimizer
 from jaxclip.nn.retrieval import bidirectional_retrieval
 from jaxclip.train.chunked import apply_in_chunks, mean_over_batches
 from jaxclip.train.config import TrainConfig
-from jaxclip.train.epoch import partial_batch_rows
 from jaxclip.train.recipe import recipe_epoch_body, recipe_epoch_fn
 
 
@@ -170,14 +169,6 @@ def make_clip_epoch_fn(
         batch_sharding=batch_sharding,
         host_chunk_steps=host_chunk_steps,
     )
-
-
-def samples_per_epoch(num_rows: int, train_config: TrainConfig, min_partial_rows: int = 1) -> int:
-    """Rows trained per epoch: full batches, plus the partial one if the recipe trains it."""
-    full = (num_rows // train_config.batch_size) * train_config.batch_size
-    if not train_config.rules().train_partial_batch:
-        return full
-    return full + partial_batch_rows(num_rows, train_config.batch_size, min_partial_rows)
 
 
 @functools.partial(jax.jit, static_argnames="config")

@@ -70,6 +70,8 @@ def read_manifest(dataset_dir, name: str = MANIFEST_FILE, episodes=None) -> dict
                     f"sources[{number}] {field!r} is {type(value).__name__}, not "
                     + " or ".join(t.__name__ for t in types),
                 )
+        if episodes is not None and number >= len(episodes):
+            continue  # More sources than this run has videos: the video comparison refuses.
         expected = number if episodes is None else episodes[number]
         if source["episode"] != expected:
             raise _damaged(path, f"sources[{number}] is numbered episode {source['episode']}")

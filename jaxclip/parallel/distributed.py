@@ -7,6 +7,7 @@ process reads only its own rows of each global batch (``jaxclip.train.host_epoch
 collectives go over gloo.
 """
 
+import dataclasses
 import json
 import os
 import socket
@@ -15,7 +16,7 @@ import time
 import jax
 import numpy as np
 
-from jaxclip.errors import UserInputError
+from jaxclip.errors import UserInputError, field
 
 # Environments in which ``jax.distributed.initialize()`` finds its cluster by itself.
 CLUSTER_HINTS = ("SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE", "JAX_COORDINATOR_ADDRESS")
@@ -28,78 +29,78 @@ def _cluster_size() -> int:
     return 2 if os.environ.get("JAX_COORDINATOR_ADDRESS") else 1
 
 
-# Flags that differ between the processes of one run by design, or name files that may sit
-# at other paths on other hosts (the data's content is compared instead).
-PER_PROCESS_FLAGS = ("process_id", "coordinator", "coordinator_timeout", "handler", "out")
-PATH_FLAGS = ("train", "val")
+@dataclasses.dataclass(frozen=True)
+class DistributedOptions:
+    """How this process joins a run of several: process 0's HOST:PORT, the number of processes
+    and this one's id (all None for a run of one, unless a cluster environment names more),
+    and how long the processes wait for each other."""
 
-
-def run_agreement(args, data_fingerprint: str) -> dict:
-    """What every process of a run must share: its command, its flags (the per-process ones
-    aside) and its training data's fingerprint."""
-    flags = {
-        name: value
-        for name, value in sorted(vars(args).items())
-        if name not in PER_PROCESS_FLAGS + PATH_FLAGS
-    }
-    return {"flags": flags, "data fingerprint": data_fingerprint, "--val": args.val is not None}
+    coordinator: str | None = None
+    num_processes: int | None = None
+    process_id: int | None = None
+    coordinator_timeout: int = 120
 
 
 def describe_difference(ours: dict, theirs: dict, process_id: int) -> str | None:
-    """One line naming the first setting in which process ``process_id`` differs from process
-    0, or None when they agree."""
-    flat = [
-        ({**a["flags"], **{k: v for k, v in a.items() if k != "flags"}}) for a in (ours, theirs)
-    ]
-    for name in sorted(set(flat[0]) | set(flat[1])):
-        mine, other = flat[0].get(name), flat[1].get(name)
+    """One line naming the first setting (a key of the agreements, as the caller names it) in
+    which process ``process_id`` differs from process 0, or None when they agree."""
+    for name in sorted(set(ours) | set(theirs)):
+        mine, other = ours.get(name), theirs.get(name)
         if mine != other:
-            label = name if name.startswith(("-", "data")) else f"--{name.replace('_', '-')}"
             return (
-                f"the processes of this run disagree: process {process_id} has {label} "
+                f"the processes of this run disagree: process {process_id} has {name} "
                 f"{other!r}, process 0 has {mine!r}; start every process with the same flags "
                 "and data"
             )
     return None
 
 
-def start_distributed(args, agreement: dict | None = None) -> None:
+def start_distributed(options: DistributedOptions, agreement: dict | None = None) -> None:
     """Starts the runtime when asked to (or when the environment names a cluster); must run
-    before anything touches a JAX device. Bad flags are one-line errors. With ``--coordinator``,
-    every process first checks that the others bring the same ``agreement``
-    (``run_agreement``); all of them exit with one line naming a difference."""
-    if args.coordinator is None:
-        if args.num_processes is not None or args.process_id is not None:
-            raise UserInputError("--num-processes and --process-id need --coordinator HOST:PORT")
+    before anything touches a JAX device. Bad options are one-line errors. With a
+    coordinator, every process first checks that the others bring the same ``agreement``
+    (JSON values by the names a difference is reported under) and the same number of
+    processes; all of them exit with one line naming a difference."""
+    coordinator, count, process_id = options.coordinator, options.num_processes, options.process_id
+    timeout = options.coordinator_timeout
+    if coordinator is None:
+        if count is not None or process_id is not None:
+            raise UserInputError(
+                f"{field('num_processes')} and {field('process_id')} need "
+                f"{field('coordinator')} HOST:PORT"
+            )
         if _cluster_size() > 1:
-            _initialize(args.coordinator_timeout)
+            _initialize(timeout)
         return
-    host, _, port = args.coordinator.rpartition(":")
+    host, _, port = coordinator.rpartition(":")
     if not host or not port.isdigit():
-        raise UserInputError(f"--coordinator {args.coordinator!r}: expected HOST:PORT")
+        raise UserInputError(f"{field('coordinator')} {coordinator!r}: expected HOST:PORT")
     if not 1 <= int(port) <= 65535:
-        raise UserInputError(f"--coordinator {args.coordinator!r}: port {port} is not in 1-65535")
-    if args.num_processes is None or args.process_id is None:
-        raise UserInputError("--coordinator needs --num-processes and --process-id")
-    if not 0 <= args.process_id < args.num_processes:
         raise UserInputError(
-            f"--process-id {args.process_id} is out of range for --num-processes "
-            f"{args.num_processes} (0 .. {args.num_processes - 1})"
+            f"{field('coordinator')} {coordinator!r}: port {port} is not in 1-65535"
+        )
+    if count is None or process_id is None:
+        raise UserInputError(
+            f"{field('coordinator')} needs {field('num_processes')} and {field('process_id')}"
+        )
+    if not 0 <= process_id < count:
+        raise UserInputError(
+            f"{field('process_id')} {process_id} is out of range for "
+            f"{field('num_processes')} {count} (0 .. {count - 1})"
         )
     # As JSON, so process 0's own record compares equal to what its peers send.
-    agreement = json.loads(
-        json.dumps({**(agreement or {}), "--num-processes": args.num_processes}, default=str)
-    )
-    if args.process_id == 0:
-        _gather_processes(int(port), args.num_processes, args.coordinator_timeout, agreement)
+    agreement = json.loads(json.dumps({**(agreement or {}), PROCESS_COUNT: count}, default=str))
+    if process_id == 0:
+        _gather_processes(int(port), count, timeout, agreement)
     else:
-        _join_coordinator(host, int(port), args.process_id, args.coordinator_timeout, agreement)
+        _join_coordinator(host, int(port), process_id, timeout, agreement)
     _initialize(
-        args.coordinator_timeout,
-        coordinator_address=args.coordinator,
-        num_processes=args.num_processes,
-        process_id=args.process_id,
+        timeout, coordinator_address=coordinator, num_processes=count, process_id=process_id
     )
+
+
+# The process count's name in an agreement: compared whatever else the caller brings.
+PROCESS_COUNT = "the number of processes"
 
 
 # XLA's coordination service aborts the whole process (a C++ fatal error, no exception) when
@@ -146,7 +147,7 @@ def _gather_processes(port: int, count: int, timeout: int, agreement: dict) -> N
                     continue
                 difference = describe_difference(agreement, theirs, peer)
                 if difference is None and peer in joined:
-                    difference = f"two processes were started with --process-id {peer}"
+                    difference = f"two processes were started with {field('process_id')} {peer}"
                 if difference is None:
                     joined[peer] = connection
                 else:

@@ -9,10 +9,10 @@ import json
 import jax
 import numpy as np
 
+from jaxclip.crash_hook import crash_point
 from jaxclip.data.arrays import load_npz
 from jaxclip.errors import UserInputError
 from jaxclip.fileio import save_npz_atomic
-from jaxclip.train.crash_hook import crash_point
 
 META_KEY = "__meta__"
 

@@ -5,9 +5,19 @@ import dataclasses
 from jaxclip.nn.optim import OptimConfig
 
 RECIPES = ("default", "original")
+MAX_INT = 2**31 - 1  # Counts and sizes: what an int32 on the device holds.
+MAX_SEED = 2**63 - 1  # What every seeded generator takes: JAX's keys, numpy's and torch's.
 
 
 MATMUL_PRECISIONS = ("highest", "high", "default")
+
+
+@dataclasses.dataclass(frozen=True)
+class Schedule:
+    """How long a run trains by default, and how often it writes its checkpoint."""
+
+    epochs: int
+    checkpoint_every: int
 
 
 @dataclasses.dataclass(frozen=True)

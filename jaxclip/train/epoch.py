@@ -28,6 +28,14 @@ def partial_batch_rows(num_rows: int, batch_size: int, min_rows: int = 1) -> int
     return remainder if remainder >= min_rows else 0
 
 
+def samples_per_epoch(num_rows: int, train_config, min_partial_rows: int = 1) -> int:
+    """Rows trained per epoch: full batches, plus the partial one if the recipe trains it."""
+    full = (num_rows // train_config.batch_size) * train_config.batch_size
+    if not train_config.rules().train_partial_batch:
+        return full
+    return full + partial_batch_rows(num_rows, train_config.batch_size, min_partial_rows)
+
+
 def make_epoch_fn(
     step_fn: StepFn,
     batch_size: int,

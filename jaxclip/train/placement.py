@@ -4,7 +4,7 @@ import dataclasses
 
 from jax.sharding import Mesh
 
-from jaxclip.errors import UserInputError
+from jaxclip.errors import UserInputError, field
 from jaxclip.memory import (
     format_size,
 )
@@ -36,8 +36,9 @@ def plan_placement(
     if is_multi_process():
         if data_on == "device":
             raise UserInputError(
-                "--data-on device needs one process; with several, each process streams its "
-                "own rows of each batch from the host (--data-on host or auto)"
+                f"{field('data_on')} device needs one process; with several, each process "
+                f"streams its own rows of each batch from the host ({field('data_on')} host or "
+                "auto)"
             )
         data_on = "host"
     host = choose_data_on(data_on, train_data, budget) == "host"

@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxclip.errors import UserInputError
+from jaxclip.errors import UserInputError, field
 from jaxclip.train.config import RECIPE_RULES
 from jaxclip.train.epoch import epoch_body, with_matmul_precision
 
@@ -29,9 +29,9 @@ def require_min_rows(
         return
     if n < batch_size:
         raise UserInputError(
-            f"{source}: {n} samples is fewer than one batch of {batch_size}; "
-            "lower --batch-size or add data (or --recipe original, which trains a partial "
-            "batch)"
+            f"{source}: {n} samples is fewer than one batch of {batch_size}; lower "
+            f"{field('batch_size')} or add data (or {field('recipe')} original, which trains a "
+            "partial batch)"
         )
 
 

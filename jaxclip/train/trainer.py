@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxclip.crash_hook import crash_point
 from jaxclip.errors import TrainingDivergedError, UserInputError
 from jaxclip.parallel.devices import replicated
 from jaxclip.parallel.distributed import (
@@ -29,7 +30,6 @@ from jaxclip.parallel.distributed import (
 from jaxclip.progress import progress
 from jaxclip.runlock import lock_run_dir
 from jaxclip.train.checkpoint import load_checkpoint, save_checkpoint
-from jaxclip.train.crash_hook import crash_point
 from jaxclip.train.rundir import (
     append_metrics,
     check_checkpoint_identity,

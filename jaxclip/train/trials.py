@@ -187,6 +187,99 @@ def place_group(states, hyper, limits, data, mesh: Mesh | None):
     )
 
 
+# On a CPU, a trial whose step does this much work keeps every core busy by itself: trials side
+# by side on a device per core then only split the cores between them, and lose to the same
+# trials run one after another (BENCHMARKS.md, ``bench sweep``: the paper's size, 117 GFLOP a
+# step, loses; the small size, 7.5, gains). Such a group's trials train in turn.
+IN_TURN_FLOPS = 20 * 10**9
+
+
+def in_turn_for(devices, step_flops: int | None) -> bool:
+    """Whether a group's trials train in turn, each epoch one trial after another on the one
+    compiled epoch of a single trial: on CPU devices, when a trial's step is large enough to
+    fill the cores alone (``IN_TURN_FLOPS``)."""
+    on_cpu = all(device.platform == "cpu" for device in devices)
+    return on_cpu and step_flops is not None and step_flops >= IN_TURN_FLOPS
+
+
+class _AtOnce:
+    """A group's trials stacked on a trial axis: one program advances them all an epoch."""
+
+    def __init__(self, make_body, states, todo, data, devices):
+        self.devices = devices
+        mesh = trial_mesh(devices)
+        padding = -len(todo) % len(devices)
+        lanes = todo + [todo[0]] * padding  # Padded lanes never advance: their limit is 0.
+        limits = jnp.asarray([t.epochs for t in todo] + [0] * padding, jnp.int32)
+        self.stacked, self.hyper, self.limits, self.data = place_group(
+            stack_trials(states + [states[0]] * padding), _hyper_arrays(lanes), limits, data, mesh
+        )
+        side_by_side = side_by_side_for(devices, len(todo))
+        self.layout = "side by side" if side_by_side else "vmapped"
+        body = group_epoch_fn(make_body, side_by_side=side_by_side, mesh=mesh)
+        started = time.perf_counter()
+        self.compiled = (
+            jax.jit(body, donate_argnums=0)
+            .lower(self.stacked, self.hyper, self.limits, jnp.int32(1), self.data)
+            .compile()
+        )
+        self.compile_seconds = time.perf_counter() - started
+        self.split = lane_splitter(len(todo))
+
+    def advance(self, epoch: int, active: list[bool]):
+        """(the epoch's metrics on the host by trial, each trial's state after it); the
+        inactive trials' lanes compute and keep their state."""
+        del active
+        self.stacked, metrics = self.compiled(
+            self.stacked, self.hyper, self.limits, jnp.int32(epoch), self.data
+        )
+        return jax.device_get(metrics), self.split(self.stacked)
+
+
+class _InTurn:
+    """A group's trials one after another each epoch, all through one trial's compiled epoch:
+    the program of a single run, compiled once for the group."""
+
+    layout = "in turn"
+
+    def __init__(self, make_body, states, todo, data, device):
+        self.devices = [device]
+        self.data = jax.device_put(data, device)
+        self.lanes = [
+            jax.device_put(
+                (stack_trials([state]), _hyper_arrays([trial]), jnp.asarray([trial.epochs])),
+                device,
+            )
+            for state, trial in zip(states, todo, strict=True)
+        ]
+        body = group_epoch_fn(make_body, side_by_side=True)
+        stacked, hyper, limits = self.lanes[0]
+        started = time.perf_counter()
+        self.compiled = (
+            jax.jit(body, donate_argnums=0)
+            .lower(stacked, hyper, limits, jnp.int32(1), self.data)
+            .compile()
+        )
+        self.compile_seconds = time.perf_counter() - started
+        self.split = lane_splitter(1)
+
+    def advance(self, epoch: int, active: list[bool]):
+        """As ``_AtOnce.advance``; an inactive trial (finished, diverged or behind) is not run."""
+        metrics = {}
+        for index, (stacked, hyper, limits) in enumerate(self.lanes):
+            if not active[index]:
+                continue
+            stacked, trial_metrics = self.compiled(
+                stacked, hyper, limits, jnp.int32(epoch), self.data
+            )
+            self.lanes[index] = (stacked, hyper, limits)
+            metrics[index] = jax.device_get(trial_metrics)
+        keys = next(iter(metrics.values()), {})
+        host = {key: [metrics[i][key][0] if i in metrics else None for i in range(len(active))]
+                for key in keys}  # fmt: skip
+        return host, [self.split(stacked)[0] for stacked, _, _ in self.lanes]
+
+
 def train_trials(
     trials: list[Trial],
     make_body,
@@ -196,16 +289,19 @@ def train_trials(
     label: str,
     devices=None,
     on_epoch_end=None,
+    step_flops: int | None = None,
 ) -> list[Trial]:
     """Trains one group (trials of equal shapes and batch size) to each trial's epochs.
 
-    Finished trials are left alone on resume. Returns the trials that trained here.
+    ``step_flops``: one trial's training step's work, which picks the layout on a CPU (see
+    ``in_turn_for``). Finished trials are left alone on resume. Returns the trials that
+    trained here.
     """
     todo = [t for t in trials if not (resume and is_finished(t))]
     if not todo:
         return []
     devices = group_devices(devices or jax.local_devices(), len(todo))
-    mesh = trial_mesh(devices)
+    in_turn = in_turn_for(devices, step_flops)
     with contextlib.ExitStack() as stack:
         opened = [
             stack.enter_context(
@@ -224,41 +320,30 @@ def train_trials(
         scores = [math.inf] * len(todo)  # Each trial's lowest validation (or training) loss.
         done = [int(state["epoch"]) for state in states]
         stack.enter_context(scalar_logs((t.spec, d + 1) for t, d in zip(todo, done, strict=True)))
-        padding = -len(todo) % len(devices)
-        lanes = todo + [todo[0]] * padding  # Padded lanes never advance: their limit is 0.
-        limits = jnp.asarray([t.epochs for t in todo] + [0] * padding, jnp.int32)
-        placed = place_group(
-            stack_trials(states + [states[0]] * padding),
-            _hyper_arrays(lanes),
-            limits,
-            {"audio": train_data["audio"], "video": train_data["video"]},
-            mesh,
-        )
-        stacked, hyper, limits, data = placed
-        side_by_side = side_by_side_for(devices, len(todo))
-        body = group_epoch_fn(make_body, side_by_side=side_by_side, mesh=mesh)
-        step = jax.jit(body, donate_argnums=0)
-        started = time.perf_counter()
-        compiled = step.lower(stacked, hyper, limits, jnp.int32(1), data).compile()
-        split = lane_splitter(len(todo))
+        data = {"audio": train_data["audio"], "video": train_data["video"]}
+        if in_turn:
+            group = _InTurn(make_body, states, todo, data, devices[0])
+        else:
+            group = _AtOnce(make_body, states, todo, data, devices)
         print(
-            f"{label}: compiled one epoch of {_count(todo, 'trial')} "
-            f"({'side by side' if side_by_side else 'vmapped'} on "
-            f"{_count(devices, devices[0].platform + ' device')}) in "
-            f"{time.perf_counter() - started:.1f} s",
+            f"{label}: compiled one epoch of {_count(todo, 'trial')} ({group.layout} on "
+            f"{_count(group.devices, group.devices[0].platform + ' device')}) in "
+            f"{group.compile_seconds:.1f} s",
             file=sys.stderr,
         )
         first, last = min(done), max(t.epochs for t in todo)
         bar = progress(total=last, initial=first, desc=label, unit="epoch", file=sys.stderr)
         try:
             for epoch in range(first + 1, last + 1):
+                active = [
+                    not trial.diverged and done[lane] == epoch - 1 and epoch <= trial.epochs
+                    for lane, trial in enumerate(todo)
+                ]
                 started = time.perf_counter()
-                stacked, metrics = compiled(stacked, hyper, limits, jnp.int32(epoch), data)
-                host = jax.device_get(metrics)
+                host, lane_states = group.advance(epoch, active)
                 seconds = time.perf_counter() - started
-                lane_states = split(stacked)
                 for lane, trial in enumerate(todo):
-                    if trial.diverged or done[lane] != epoch - 1 or epoch > trial.epochs:
+                    if not active[lane]:
                         continue
                     train = {key: float(np.mean(value[lane])) for key, value in host.items()}
                     if not math.isfinite(train["loss"]):

@@ -63,7 +63,7 @@ def layout_name(layout) -> str:
 
     count = len(layout.channels)
     if layout.name == f"{count} channels":
-        with contextlib.suppress(ValueError, av.FFmpegError):
+        with contextlib.suppress(ValueError):  # ffmpeg has no default layout for the count.
             return av.AudioLayout(f"{count}c").name
     return layout.name
 
@@ -72,7 +72,7 @@ def frame_channel_mean(frame) -> np.ndarray:
     """(samples,) float32 channel mean of one PyAV audio frame, integers scaled to [-1, 1)."""
     data = frame.to_ndarray()
     channels = len(frame.layout.channels)
-    name = frame.format.name.rstrip("p")
+    name = frame.format.name.removesuffix("p")  # Planar or packed, the same samples.
     if not frame.format.is_planar:
         data = data.reshape(-1, channels).T
     data = data.astype(np.float64)
@@ -92,8 +92,8 @@ class _Resampler:
         self.rate = rate
         self.outputs = []
         self.resampler = None
-        if rate != SAMPLE_RATE:
-            self.resampler = av.AudioResampler(format="flt", layout="mono", rate=SAMPLE_RATE)
+        if rate != SAMPLE_RATE:  # Its format and layout stay the input's: flt, mono.
+            self.resampler = av.AudioResampler(rate=SAMPLE_RATE)
 
     def push(self, samples: np.ndarray) -> None:
         import av
@@ -181,7 +181,7 @@ def jitter_tolerance(time_base, rate: int) -> int:
 
 
 def _decode_stream(container, stream, origin, max_seconds) -> AudioTrack:
-    rate = int(stream.codec_context.sample_rate or stream.rate)
+    rate = int(stream.codec_context.sample_rate)
     tolerance = jitter_tolerance(stream.time_base, rate)
     resampler = _Resampler(rate)
     position = None  # Source samples placed so far, from the origin.

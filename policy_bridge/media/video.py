@@ -21,8 +21,8 @@ from policy_bridge.media.timeline import (
     video_holes,
 )
 from policy_bridge.media.windows import TIMELINE_FPS
-from policy_bridge.models.mineclip_model import FRAME_HEIGHT, FRAME_WIDTH
 
+FRAME_HEIGHT, FRAME_WIDTH = 160, 256  # MineCLIP's input (and STEVE-1's observations).
 TICK_EPSILON = 1e-6  # Seconds; a frame stamped exactly on a tick belongs to it.
 RESIZES = ("linear", "area")
 

@@ -13,9 +13,8 @@ Sizes are read off the tensors, so small random-init checkpoints in either layou
 """
 
 from jaxclip.errors import UserInputError
+from policy_bridge.media.video import FRAME_HEIGHT, FRAME_WIDTH
 from policy_bridge.models.mineclip_model import (
-    FRAME_HEIGHT,
-    FRAME_WIDTH,
     HEAD_WIDTH,
     MineClipVideoEncoder,
     TemporalTransformer,

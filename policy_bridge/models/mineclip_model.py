@@ -19,7 +19,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-FRAME_HEIGHT, FRAME_WIDTH = 160, 256
 MINECLIP_MEAN = (0.3331, 0.3245, 0.3051)  # MineCLIP's frame statistics (mineclip/base.py).
 MINECLIP_STD = (0.2439, 0.2493, 0.2873)
 HEAD_WIDTH = 64  # Both towers use 64-wide attention heads (CLIP, and x-transformers' default).

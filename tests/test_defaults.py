@@ -1,0 +1,56 @@
+"""Each default lives once, in the config dataclasses: the CLI's flags and the sweep spec's
+settings agree with them and with the paper's recipe, written out here by hand (REFERENCE
+§1 and §2), for every setting the CLI and the sweep share."""
+
+import pytest
+
+from experiments.cli.parser import build_parser
+from experiments.sweep.kinds import clip_configs, prior_configs
+from experiments.sweep.spec import BASE_ONLY, SWEEPABLE
+from jaxclip.clip.config import ClipConfig
+from jaxclip.train.config import TrainConfig
+from prior.config import PriorConfig, PriorObjective, default_prior_train_config
+
+# The recipe by hand: the AV-CLIP's (train_avclip.py) and the prior's (train_audio_prior.py).
+PAPER = {
+    "clip": {
+        "lr": 1e-3, "weight_decay": 0.01, "batch_size": 1024, "hidden_dim": 1024,
+        "num_layers": 10, "epochs": 100, "seed": 0, "checkpoint_every": 10,
+        "recipe": "default", "precision": "float32", "clamp_logit_scale": False,
+    },
+    "prior": {
+        "lr": 1e-4, "weight_decay": 0.01, "batch_size": 2048, "hidden_dim": 256,
+        "latent_dim": 256, "beta": 1.0, "kl_reduction": "sum", "epochs": 500, "seed": 0,
+        "checkpoint_every": 50, "recipe": "default", "precision": "float32",
+    },
+}  # fmt: skip
+COMMANDS = {"clip": "train-clip", "prior": "train-prior"}
+
+
+def cli_defaults(kind: str) -> dict:
+    args = build_parser().parse_args([COMMANDS[kind], "--train", "t.npz", "--out", "o"])
+    return vars(args)
+
+
+def sweep_defaults(kind: str) -> dict:
+    table = {**SWEEPABLE[kind], **BASE_ONLY[kind]}
+    return {name: default for name, (_, default) in table.items()}
+
+
+@pytest.mark.parametrize("kind", ["clip", "prior"])
+def test_the_cli_and_the_sweep_default_every_shared_setting_to_the_recipe(kind):
+    cli, sweep = cli_defaults(kind), sweep_defaults(kind)
+    shared = sorted(cli.keys() & sweep.keys())
+    assert shared == sorted(PAPER[kind])  # No shared setting goes unchecked.
+    for name in shared:
+        assert cli[name] == sweep[name] == PAPER[kind][name], name
+        assert type(cli[name]) is type(sweep[name]) is type(PAPER[kind][name]), name
+
+
+def test_the_sweeps_default_trial_is_the_config_dataclasses_own():
+    """The third place: a trial of nothing but defaults builds the dataclasses' defaults."""
+    config, train_config = clip_configs(sweep_defaults("clip"))
+    assert config == ClipConfig() and train_config == TrainConfig()
+    config, objective, train_config = prior_configs(sweep_defaults("prior"))
+    assert config == PriorConfig() and objective == PriorObjective()
+    assert train_config == default_prior_train_config()
