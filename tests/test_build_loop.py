@@ -119,6 +119,8 @@ def test_a_shard_builds_its_episodes_into_its_own_manifest(encoder, folder, tmp_
     assert manifest["shard"]["videos"] == 3
     assert [entry[0] for entry in manifest["shard"]["video_list"]] == list(map(str, videos(folder)))
     assert not (out / "manifest.json").exists()  # A shard leaves the joining to the merge.
+    again = build_dataset(videos(folder), encoder, out, SETTINGS, ENCODERS, shard=Shard(1, 2))
+    assert again.built == 0 and again.manifest == manifest  # Its own, read as shard 1's.
     first = build_dataset(videos(folder), encoder, out, SETTINGS, ENCODERS, shard=Shard(0, 2))
     assert first.built == 2
     assert [s["episode"] for s in first.manifest["sources"]] == [0, 2]

@@ -288,5 +288,18 @@ def test_decode_workers_default_to_the_spare_cores_only_beside_a_gpu(monkeypatch
 
     monkeypatch.setattr(jaxclip.parallel.devices, "usable_cores", lambda: 16)
     assert default_decode_workers("cuda") == 15
+    assert default_decode_workers() == 15  # Asked with no device: beside a GPU.
     assert default_decode_workers("cuda:1") == 15
     assert default_decode_workers("cpu") == 0  # The CPU encoders use every core already.
+    monkeypatch.setattr(jaxclip.parallel.devices, "usable_cores", lambda: 1)
+    assert default_decode_workers("cuda") == 0  # One core: the encoder's, no worker beside it.
+
+
+def test_a_chunk_of_unequal_ticks_and_frames_is_an_error_not_a_short_video():
+    from tests.test_mutation_pins import ListQueue
+
+    alive = types.SimpleNamespace(is_alive=lambda: True, exitcode=None)
+    uneven = (np.array([0, 2, 4]), np.zeros((2, 160, 256, 3), np.uint8))
+    messages = decode._Messages(ListQueue([("frames", 1, uneven), ("end", 1, None)]), alive, 1)
+    with pytest.raises(ValueError, match="zip"):
+        list(messages.frames())
