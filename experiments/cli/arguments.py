@@ -5,6 +5,7 @@ import math
 import re
 
 from jaxclip.nn.mapping import LAYER_LIMIT_REASON, MAX_NUM_LAYERS
+from jaxclip.parallel.distributed import DistributedOptions
 from jaxclip.train.config import MAX_INT, MAX_SEED, TrainConfig
 
 # Every form jaxclip.data.pairs.load_arrays reads, named once for each command's help.
@@ -197,7 +198,7 @@ def add_distributed_arguments(parser) -> None:
     parser.add_argument(
         "--coordinator-timeout",
         type=positive_int,
-        default=120,
+        default=DistributedOptions.coordinator_timeout,
         help="seconds to wait for every process to join before giving up",
     )
 
