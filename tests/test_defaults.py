@@ -54,3 +54,16 @@ def test_the_sweeps_default_trial_is_the_config_dataclasses_own():
     config, objective, train_config = prior_configs(sweep_defaults("prior"))
     assert config == PriorConfig() and objective == PriorObjective()
     assert train_config == default_prior_train_config()
+
+
+def test_an_error_names_its_fields_and_the_cli_renders_them_as_flags():
+    from experiments.cli.arguments import flag_of
+    from jaxclip.errors import UserInputError, field
+
+    error = UserInputError(f"{field('batch_size')} 66 is not divisible; fewer {field('devices')}")
+    assert error.fields == ("batch_size", "devices")
+    assert str(error) == "batch_size 66 is not divisible; fewer devices"
+    assert error.render(flag_of) == "--batch-size 66 is not divisible; fewer --devices"
+    plain = UserInputError("x.npz: {not a field}")  # Braces of a message stay as they are.
+    assert plain.fields == () and plain.render(flag_of) == "x.npz: {not a field}"
+    assert flag_of("device_data_budget") == "--device-data-budget"
