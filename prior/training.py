@@ -9,6 +9,7 @@ import jax.numpy as jnp
 
 from jaxclip import __version__
 from jaxclip.data.pairs import column_mean, fingerprint
+from jaxclip.errors import field
 from jaxclip.memory import check_fits, step_estimate
 from jaxclip.nn.optim import apply_updates, make_optimizer
 from jaxclip.train.chunked import mean_over_batches
@@ -269,7 +270,7 @@ def train_prior_run(
     check_fits(
         prior_step_estimate(config, train_config.batch_size),
         placement.mesh.devices.flatten(),
-        advice="lower --hidden-dim, --latent-dim or --batch-size",
+        advice=f"lower {field('hidden_dim')}, {field('latent_dim')} or {field('batch_size')}",
     )
     record = run_record(config, objective, train_config, train_data, data_fingerprint)
     spec = prior_fit_spec(

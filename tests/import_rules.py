@@ -6,6 +6,7 @@ import still runs, so it still ties the two modules together. ``problems(sources
 """
 
 import ast
+import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,6 +50,10 @@ ARGPARSE_HOME = "experiments.cli"
 TORCH_HOME = "policy_bridge"
 LAZY_TORCH_READERS = ("jaxclip.data.arrays", "jaxclip.fileio")
 TORCH_MODULES = ("torch", "transformers")
+# The libraries name a setting by its field (``jaxclip.errors.field``); only the command line
+# knows its flag. Docstrings may still say which flag sets what.
+FIELD_NAMING = ("jaxclip", "prior")
+FLAG = re.compile(r"(?<![\w-])--[a-z][a-z0-9-]*")
 
 
 def tree_sources(root: Path = ROOT) -> dict[str, str]:
@@ -164,8 +169,31 @@ def problems(sources: dict[str, str]) -> list[str]:
                 found.append(f"{where}: jaxclip.nn imports {name}; it uses only jax and numpy")
             else:
                 found += _floor_problems(where, here, there, name)
+        if any(_inside(module, package) for package in FIELD_NAMING):
+            found += [f"{module}:{line}: names the flag {flag}" for flag, line in flags_in(text)]
     found += [f"circle: {' -> '.join(component)}" for component in circles(import_graph(sources))]
     return found
+
+
+def flags_in(source: str) -> list[tuple[str, int]]:
+    """``(flag, line)`` for each CLI flag that a string literal of ``source`` names, docstrings
+    aside."""
+    tree = ast.parse(source)
+    docstrings = {
+        id(node.body[0].value)
+        for node in ast.walk(tree)
+        if isinstance(node, (ast.Module, ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))
+        and node.body
+        and isinstance(node.body[0], ast.Expr)
+        and isinstance(node.body[0].value, ast.Constant)
+    }
+    return [
+        (flag, node.lineno)
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Constant) and isinstance(node.value, str)
+        if id(node) not in docstrings
+        for flag in FLAG.findall(node.value)
+    ]
 
 
 def package_arrows(sources: dict[str, str]) -> set[tuple[str, str]]:

@@ -6,6 +6,7 @@ import json
 import numpy as np
 import pytest
 
+from experiments.cli.arguments import flag_of
 from jaxclip.data.dataset_dir import (
     content_groups,
     is_dataset_dir,
@@ -132,7 +133,8 @@ def test_a_damaged_manifest_names_the_field(tmp_path, fields, what):
     (tmp_path / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(UserInputError) as error:
         read_manifest(tmp_path)
-    assert str(error.value) == (
+    assert error.value.fields == ("out",)
+    assert error.value.render(flag_of) == (
         f"{tmp_path / 'manifest.json'}: damaged manifest: {what}; "
         "build the videos again into a new --out"
     )

@@ -10,7 +10,14 @@ import zipfile
 
 import pytest
 
-from tests.import_rules import PACKAGES, ROOT, package_arrows, problems, tree_sources
+from tests.import_rules import (
+    PACKAGES,
+    ROOT,
+    flags_in,
+    package_arrows,
+    problems,
+    tree_sources,
+)
 
 IGNORED = shutil.ignore_patterns("__pycache__", "*.pyc")
 
@@ -69,7 +76,16 @@ BREACHES = [
     ("experiments.bench.clip", "from experiments.demo.plots import Panel", True, "independent"),
     ("experiments.cli.clip", "from experiments.main import main", True, "upward"),
     ("experiments.synthetic_video", "from experiments.sweep.run import run_sweep", True, "upward"),
+    ("jaxclip.train.rundir", 'HINT = "pass --resume"', False, "names the flag --resume"),
+    ("prior.training", 'HINT = f"lower {x} --latent-dim"', False, "names the flag --latent-dim"),
 ]
+
+
+def test_a_docstring_may_name_a_flag_and_the_cli_may_name_any():
+    assert flags_in('"""Set by --lr."""\n\ndef f():\n    """--beta."""\n    return "-- x"') == []
+    assert flags_in('X = ("a", f"b --batch-size {n}")') == [("--batch-size", 1)]
+    cli = {"experiments.cli.clip": 'HELP = "pass --resume"'}
+    assert problems(cli) == []
 
 
 @pytest.mark.parametrize(("module", "line", "lazy", "said"), BREACHES)

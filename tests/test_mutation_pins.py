@@ -7,6 +7,7 @@ import types
 
 import pytest
 
+from experiments.cli.arguments import flag_of
 from jaxclip import memory
 from jaxclip.data.split import check_shares, split_episodes
 from jaxclip.errors import UserInputError
@@ -191,7 +192,7 @@ def test_check_shares_line_and_its_edges():
     check_shares({"train": 70, "val": 20, "test": 10}, asked, 0.1 + 1e-12)
     with pytest.raises(UserInputError) as refused:
         check_shares({"train": 80, "val": 11, "test": 9}, asked, 0.005)
-    assert str(refused.value) == (
+    assert refused.value.render(flag_of) == (
         "split: val would get 11% of the rows, not 10% within --tolerance 0.005 (train 80 rows "
         "(80%, asked 80%), val 11 rows (11%, asked 10%), test 9 rows (9%, asked 10%)); whole "
         "episodes are too coarse here: add episodes, change --val/--test or widen --tolerance"
@@ -247,7 +248,7 @@ def test_check_scalar_dir(tmp_path, monkeypatch):
     check_scalar_dir(tmp_path / "new")  # Not there yet: made by the writer.
     check_scalar_dir(tmp_path)
     (tmp_path / "file").write_text("x")
-    with pytest.raises(UserInputError, match="--tensorboard .*file: exists and is not a dir"):
+    with pytest.raises(UserInputError, match="^tensorboard .*file: exists and is not a dir"):
         check_scalar_dir(tmp_path / "file")
     import builtins
 
@@ -259,7 +260,7 @@ def test_check_scalar_dir(tmp_path, monkeypatch):
         return real_import(name, *args, **kwargs)
 
     monkeypatch.setattr(builtins, "__import__", no_tensorboardx)
-    with pytest.raises(UserInputError, match="--tensorboard needs tensorboardX: pip install"):
+    with pytest.raises(UserInputError, match="^tensorboard needs tensorboardX: pip install"):
         check_scalar_dir(tmp_path)
 
 

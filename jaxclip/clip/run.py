@@ -162,7 +162,7 @@ def load_clip_run(run_dir) -> tuple[ClipConfig, TrainConfig, dict, dict]:
 
 MIN_ROWS_PER_DEVICE = 2  # BatchNorm's training statistics need two rows.
 LOGIT_COPIES = 4  # The loss's logits, both softmaxes and their gradient, each batch x batch.
-CLIP_ADVICE = "lower --hidden-dim, --num-layers or --batch-size"
+CLIP_ADVICE = f"lower {field('hidden_dim')}, {field('num_layers')} or {field('batch_size')}"
 
 
 def clip_step_estimate(config: ClipConfig, batch_size: int) -> dict[str, int]:

@@ -12,7 +12,7 @@ import numpy as np
 
 from jaxclip.data.arrays import load_npz, memmap_npz
 from jaxclip.data.row_shards import RowShards
-from jaxclip.errors import UserInputError
+from jaxclip.errors import UserInputError, field
 from jaxclip.fileio import read_json
 
 MANIFEST_FILE = "manifest.json"
@@ -60,14 +60,14 @@ def read_manifest(dataset_dir, name: str = MANIFEST_FILE, episodes=None) -> dict
         status = source.get("status")
         if status not in STATUSES:
             raise _damaged(path, f"sources[{number}] has status {status!r}, not one of {STATUSES}")
-        for field, types in {**SOURCE_FIELDS, **STATUS_FIELDS.get(status, {})}.items():
-            value = source.get(field, KeyError)
+        for name, types in {**SOURCE_FIELDS, **STATUS_FIELDS.get(status, {})}.items():
+            value = source.get(name, KeyError)
             if value is KeyError:
-                raise _damaged(path, f"sources[{number}] has no {field!r} field")
+                raise _damaged(path, f"sources[{number}] has no {name!r} field")
             if not isinstance(value, types) or (isinstance(value, bool) and int in types):
                 raise _damaged(
                     path,
-                    f"sources[{number}] {field!r} is {type(value).__name__}, not "
+                    f"sources[{number}] {name!r} is {type(value).__name__}, not "
                     + " or ".join(t.__name__ for t in types),
                 )
         if episodes is not None and number >= len(episodes):
@@ -80,7 +80,7 @@ def read_manifest(dataset_dir, name: str = MANIFEST_FILE, episodes=None) -> dict
 
 def _damaged(path: Path, what: str) -> UserInputError:
     return UserInputError(
-        f"{path}: damaged manifest: {what}; build the videos again into a new --out"
+        f"{path}: damaged manifest: {what}; build the videos again into a new {field('out')}"
     )
 
 

@@ -13,7 +13,7 @@ from jaxclip.data.arrays import (
     load_torch_tensors,
     release_memmap,
 )
-from jaxclip.errors import UserInputError
+from jaxclip.errors import UserInputError, field
 from jaxclip.fileio import TORCH_SUFFIXES
 
 AST_LOGITS_DIM = 527
@@ -72,7 +72,7 @@ def validate_embeddings(
         if not drop_nonfinite:
             raise UserInputError(
                 f"{source}: {bad} of {n} rows contain NaN or Inf; "
-                "pass --drop-nonfinite to skip them"
+                f"pass {field('drop_nonfinite')} to skip them"
             )
         print(f"warning: {source}: dropped {bad} of {n} rows with NaN or Inf", file=sys.stderr)
         checked = {key: array[finite] for key, array in checked.items()}
@@ -173,7 +173,7 @@ def load_arrays(path, mapped: bool = False) -> dict[str, np.ndarray]:
     if path.is_dir() and any(path.glob(SHARD_MANIFEST_GLOB)):
         raise UserInputError(
             f"{path}: holds the shards of a split build but no manifest.json; join them with "
-            f"steve-audio build-dataset --merge {path} --out {path}"
+            f"steve-audio build-dataset {field('merge')} {path} {field('out')} {path}"
         )
     if path.is_dir():
         raise UserInputError(

@@ -12,7 +12,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from jaxclip.errors import UserInputError
+from jaxclip.errors import UserInputError, field
 from jaxclip.fileio import read_json, write_json_atomic, write_text_atomic
 from jaxclip.runlock import is_unlocked, raise_if_locked
 from jaxclip.train.checkpoint import load_checkpoint
@@ -41,8 +41,8 @@ def check_new_run_dir(run_dir) -> None:
         raise_if_locked(run_dir)
         if any(run_dir.iterdir()):
             raise UserInputError(
-                f"{run_dir}: already exists and is not empty; pass --resume to continue it "
-                "or choose a new --out"
+                f"{run_dir}: already exists and is not empty; pass {field('resume')} to continue "
+                f"it or choose a new {field('out')}"
             )
         run_dir.rmdir()
 
@@ -93,16 +93,20 @@ def prepare_resume(run_dir, record: dict) -> dict:
     if run_dir.exists() and not run_dir.is_dir():
         raise UserInputError(f"{run_dir}: exists and is not a directory")
     if not (run_dir / RUN_FILE).is_file() or not checkpoint_path(run_dir).is_file():
-        raise UserInputError(f"{run_dir}: --resume needs a run directory with a checkpoint")
+        raise UserInputError(
+            f"{run_dir}: {field('resume')} needs a run directory with a checkpoint"
+        )
     stored = read_run_record(run_dir)
     if stored["kind"] != record["kind"]:
         raise UserInputError(f"{run_dir}: is a {stored['kind']!r} run, not {record['kind']!r}")
     if stored["config"] != record["config"]:
         diff = _first_difference(stored["config"], record["config"])
-        raise UserInputError(f"{run_dir}: --resume config differs from the checkpoint's ({diff})")
+        raise UserInputError(
+            f"{run_dir}: {field('resume')} config differs from the checkpoint's ({diff})"
+        )
     if stored["data_fingerprint"] != record["data_fingerprint"]:
         raise UserInputError(
-            f"{run_dir}: --resume training data differs from the checkpoint's "
+            f"{run_dir}: {field('resume')} training data differs from the checkpoint's "
             "(data fingerprint mismatch)"
         )
     return stored
@@ -137,7 +141,9 @@ def load_finished_run(run_dir, kind: str) -> dict:
     if record["kind"] != kind:
         raise UserInputError(f"{run_dir}: is a {record['kind']!r} run, expected a {kind!r} run")
     if not record.get("finished"):
-        raise UserInputError(f"{run_dir}: the run has not finished; resume it with --resume first")
+        raise UserInputError(
+            f"{run_dir}: the run has not finished; resume it with {field('resume')} first"
+        )
     if not checkpoint_path(run_dir).is_file():
         raise UserInputError(f"{run_dir}: the run's checkpoint is missing")
     return record

@@ -8,7 +8,7 @@ one scalar, tagged with the field's name, at the epoch as its step.
 import contextlib
 from pathlib import Path
 
-from jaxclip.errors import UserInputError
+from jaxclip.errors import UserInputError, field
 
 INSTALL_HINT = "pip install 'steve-audio[tensorboard]' (or pip install tensorboardX)"
 
@@ -21,9 +21,9 @@ def check_scalar_dir(log_dir) -> None:
     try:
         import tensorboardX  # noqa: F401
     except ImportError:
-        raise UserInputError(f"--tensorboard needs tensorboardX: {INSTALL_HINT}") from None
+        raise UserInputError(f"{field('tensorboard')} needs tensorboardX: {INSTALL_HINT}") from None
     if Path(log_dir).exists() and not Path(log_dir).is_dir():
-        raise UserInputError(f"--tensorboard {log_dir}: exists and is not a directory")
+        raise UserInputError(f"{field('tensorboard')} {log_dir}: exists and is not a directory")
 
 
 def purge_step(first_epoch: int) -> int | None:

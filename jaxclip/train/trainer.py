@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxclip.crash_hook import crash_point
-from jaxclip.errors import TrainingDivergedError, UserInputError
+from jaxclip.errors import TrainingDivergedError, UserInputError, field
 from jaxclip.parallel.devices import replicated
 from jaxclip.parallel.distributed import (
     host_copy,
@@ -97,7 +97,7 @@ def resume_state(run_dir, template, record: dict, epochs: int) -> tuple[dict, li
     check_checkpoint_identity(meta, record, path)
     if epochs < meta["epoch"]:
         raise UserInputError(
-            f"{run_dir}: --epochs {epochs} is fewer than the {meta['epoch']} epochs its "
+            f"{run_dir}: {field('epochs')} {epochs} is fewer than the {meta['epoch']} epochs its "
             "checkpoint has; a resumed run can only grow"
         )
     records = [r for r in read_metrics(run_dir) if r["epoch"] <= meta["epoch"]]
@@ -161,7 +161,7 @@ def _create_run_dir(run_dir: Path, record: dict, state: dict, epochs: int):
             if run_dir.exists():
                 raise UserInputError(
                     f"{run_dir}: another process created this run meanwhile; "
-                    "pass --resume to continue it or choose a new --out"
+                    f"pass {field('resume')} to continue it or choose a new {field('out')}"
                 ) from None
             raise
     except OSError as error:
