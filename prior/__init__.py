@@ -3,7 +3,8 @@
 The names a script uses::
 
     from prior import PriorConfig, PriorObjective, init_cvae, cvae_loss, sample_goal
-    from prior import init_prior_train_state, prior_train_step, make_prior_epoch_fn
+    from prior import PriorRun, init_prior_train_state, prior_train_step, train_prior_run
+    from jaxclip.train.recipe import make_epoch  # make_epoch(PriorRun(config, objective, train))
 """
 
 from prior.config import PriorConfig, PriorObjective, default_prior_train_config
@@ -11,9 +12,9 @@ from prior.evaluate import evaluate_prior, predict_goals
 from prior.loss import cvae_loss, gaussian_kl
 from prior.model import decode, encode, init_cvae, sample_goal
 from prior.training import (
+    PriorRun,
     init_prior_train_state,
     load_prior_run,
-    make_prior_epoch_fn,
     prior_train_step,
     train_prior_run,
 )
@@ -21,6 +22,7 @@ from prior.training import (
 __all__ = [
     "PriorConfig",
     "PriorObjective",
+    "PriorRun",
     "cvae_loss",
     "decode",
     "default_prior_train_config",
@@ -30,7 +32,6 @@ __all__ = [
     "init_cvae",
     "init_prior_train_state",
     "load_prior_run",
-    "make_prior_epoch_fn",
     "predict_goals",
     "prior_train_step",
     "sample_goal",

@@ -48,6 +48,7 @@ def cvae_loss(
     mask=None,
     precision: str = "float32",
     groups: int = 1,
+    beta=None,
 ):
     """Reparameterised ``beta * KL + mean MSE`` on ``batch = {audio: cond, video: target}``.
 
@@ -59,6 +60,8 @@ def cvae_loss(
     Every row is independent up to the loss's sums (LayerNorm normalises rows), so the math is
     the same and z the same draw; but XLA's CPU runtime can then run the slices' products
     concurrently, where the one narrow chain of a whole batch keeps its cores partly idle.
+
+    ``beta``: a program's traced input, read in place of ``objective.beta``.
     """
     noise = jax.random.normal(key, (batch["video"].shape[0], config.latent_dim), jnp.float32)
     kl_rows, error_rows = [], []
@@ -72,7 +75,7 @@ def cvae_loss(
     mse = reduce_rows(jnp.concatenate(error_rows), "mean", mask)
     kl_rows = jnp.concatenate(kl_rows)
     kl = reduce_rows(kl_rows, objective.kl_reduction, mask)
-    loss = objective.beta * kl + mse
+    loss = (objective.beta if beta is None else beta) * kl + mse
     # The summed KL, and so the loss, grows with the rows of a batch: a partial batch (a
     # validation set's last) scores lower. Per sample, batches of any size compare.
     kl_per_sample = reduce_rows(kl_rows, "mean", mask)

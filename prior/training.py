@@ -1,24 +1,21 @@
-"""The prior's train step, validation loss and run directories, on jaxclip's training pieces."""
+"""The prior's train step, its validation loss, and the prior as a kind of run
+(``jaxclip.train.kind.RunKind``) on jaxclip's training engine."""
 
 import dataclasses
 import functools
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 
-from jaxclip import __version__
-from jaxclip.data.pairs import column_mean, fingerprint
+from jaxclip.data.pairs import column_mean
 from jaxclip.errors import field
-from jaxclip.memory import check_fits, step_estimate
+from jaxclip.memory import step_estimate
 from jaxclip.nn.optim import apply_updates, make_optimizer
 from jaxclip.train.chunked import mean_over_batches
 from jaxclip.train.config import TrainConfig, config_to_dict, train_config_from_dict
-from jaxclip.train.epoch import samples_per_epoch
-from jaxclip.train.placement import plan_placement
-from jaxclip.train.recipe import recipe_epoch_body, recipe_epoch_fn
-from jaxclip.train.rundir import configs_of, load_finished_run, load_run_checkpoint
-from jaxclip.train.trainer import FitSpec, run_identity, train_run
+from jaxclip.train.kind import bind_step
+from jaxclip.train.run import load_run, train_run
+from jaxclip.train.work import prior_step_flops
 from prior.config import PriorConfig, PriorObjective
 from prior.loss import cvae_loss
 from prior.model import init_cvae
@@ -54,78 +51,35 @@ def row_groups_for(batch_sharding=None) -> int:
 
 
 def prior_train_step(
-    state, batch, key, *, config, objective, optimizer, mask=None, precision="float32", groups=1
+    state,
+    batch,
+    key,
+    *,
+    config,
+    objective,
+    optimizer,
+    mask=None,
+    precision="float32",
+    groups=1,
+    traced=None,
 ):
     """One AdamW step on ``beta * KL + MSE`` with a reparameterised z drawn from ``key``.
 
     ``mask`` (B,) marks the real rows of a padded partial batch (``--recipe original``);
     ``precision`` is what the matmuls read (``TrainConfig.precision``); ``groups``: the row
-    slices the networks run on side by side (``cvae_loss``).
+    slices the networks run on side by side (``cvae_loss``); ``traced``: a program's inputs,
+    of which ``beta`` is read in place of the objective's (the others are the optimizer's).
     """
+    beta = (traced or {}).get("beta")
     grads, metrics = jax.grad(
-        lambda params: cvae_loss(params, batch, key, config, objective, mask, precision, groups),
+        lambda params: cvae_loss(
+            params, batch, key, config, objective, mask, precision, groups, beta
+        ),
         has_aux=True,
     )(state["params"])
     updates, opt_state = optimizer.update(grads, state["opt_state"], state["params"])
     params = apply_updates(state["params"], updates)
     return {**state, "params": params, "opt_state": opt_state}, metrics
-
-
-# The settings a single run and a sweep's group program take as traced scalars.
-PRIOR_TRACED = ("lr", "weight_decay", "beta")
-
-
-def prior_hyper(objective: PriorObjective, train_config: TrainConfig) -> dict:
-    """The ``PRIOR_TRACED`` values of a run's configs."""
-    optim = train_config.optim
-    return {"lr": optim.learning_rate, "weight_decay": optim.weight_decay, "beta": objective.beta}
-
-
-def prior_step_with(config, objective, train_config: TrainConfig, batch_sharding=None):
-    """``make_step(hyper)``: the prior's train step with the ``PRIOR_TRACED`` settings read
-    from the traced scalars ``hyper``."""
-    groups = row_groups_for(batch_sharding)
-
-    def make_step(hyper):
-        optim = dataclasses.replace(
-            train_config.optim, learning_rate=hyper["lr"], weight_decay=hyper["weight_decay"]
-        )
-        return functools.partial(
-            prior_train_step,
-            config=config,
-            objective=dataclasses.replace(objective, beta=hyper["beta"]),
-            optimizer=make_optimizer(optim),
-            precision=train_config.precision,
-            groups=groups,
-        )
-
-    return make_step
-
-
-def prior_epoch_body(config, objective, train_config: TrainConfig, batch_sharding=None):
-    """``make_body(hyper)``: the unjitted prior epoch from traced hyperparameters, what a
-    sweep's group writes out per trial."""
-    return recipe_epoch_body(
-        prior_step_with(config, objective, train_config, batch_sharding),
-        train_config,
-        batch_sharding=batch_sharding,
-    )
-
-
-def make_prior_epoch_fn(
-    config, objective, train_config: TrainConfig, *, batch_sharding=None, host_chunk_steps=None
-):
-    """The epoch; under ``--recipe original`` a masked step trains the partial batch, as the
-    original's DataLoader (drop_last=False) does. Its hyperparameters are traced inputs
-    (``jaxclip.train.recipe.recipe_epoch_fn``), so on device-resident data it equals the same sweep
-    trial bitwise; ``host_chunk_steps`` streams a host-resident dataset."""
-    return recipe_epoch_fn(
-        prior_step_with(config, objective, train_config, batch_sharding),
-        prior_hyper(objective, train_config),
-        train_config,
-        batch_sharding=batch_sharding,
-        host_chunk_steps=host_chunk_steps,
-    )
 
 
 @functools.partial(jax.jit, static_argnames=("config", "objective"))
@@ -183,129 +137,99 @@ def prior_step_estimate(config: PriorConfig, batch_size: int) -> dict[str, int]:
     return step_estimate(matrices, layer_norms, batch_size)
 
 
-def run_record(config, objective, train_config, train_data, data_fingerprint=None) -> dict:
-    """The run's record; ``data_fingerprint``: ``fingerprint(train_data)`` when known."""
-    return {
-        "kind": KIND,
-        "version": __version__,
-        "config": {
-            "model": config_to_dict(config),
-            "objective": config_to_dict(objective),
-            "train": config_to_dict(train_config),
-        },
-        "data_fingerprint": data_fingerprint or fingerprint(train_data),
-        "num_train": int(train_data["audio"].shape[0]),
-        # The "always predict the training mean" baseline of eval-prior needs it.
-        "train_video_mean": column_mean(train_data["video"]).tolist(),
-        "finished": False,
-    }
+# The settings a single run and a sweep's group program take as traced scalars.
+PRIOR_TRACED = ("lr", "weight_decay", "beta")
 
 
-def prior_fit_spec(
-    run_dir,
-    record: dict,
-    config,
-    objective,
-    train_config,
-    train_data,
-    val_data,
-    *,
-    epochs,
-    checkpoint_every,
-    on_epoch_end=None,
-) -> FitSpec:
-    """What the host loop needs for a prior run whose ``run_record`` is ``record`` (a sweep's
-    trials use the same)."""
-    batch_size = train_config.batch_size
-    fresh_z = train_config.rules().prior_fresh_validation_z
-    evaluate = None
-    if val_data is not None:
+@dataclasses.dataclass(frozen=True)
+class PriorRun:
+    """A prior run's configs, and what the training engine asks of them
+    (``jaxclip.train.kind.RunKind``)."""
 
-        def evaluate(s):
-            epoch = int(s["epoch"]) if fresh_z else None
-            metrics = validation_metrics(
-                s["params"], val_data, config, objective, batch_size, epoch
-            )
-            return {f"val_{key}": value for key, value in metrics.items()}
+    config: PriorConfig
+    objective: PriorObjective
+    train_config: TrainConfig
+    name = KIND
+    min_partial_rows = 1
+    advice = f"lower {field('hidden_dim')}, {field('latent_dim')} or {field('batch_size')}"
 
-    return FitSpec(
-        run_dir=Path(run_dir),
-        epochs=epochs,
-        checkpoint_every=checkpoint_every,
-        samples_per_epoch=samples_per_epoch(train_data["audio"].shape[0], train_config),
-        learning_rate=train_config.optim.learning_rate,
-        evaluate=evaluate,
-        select_best="val_loss" if val_data is not None else "train_loss",
-        on_epoch_end=on_epoch_end,
-        identity=run_identity(record),
-        progress_label="train-prior",
+    def init_state(self) -> dict:
+        return init_prior_train_state(self.config, self.train_config)
+
+    def hyper_of(self) -> dict:
+        """The ``PRIOR_TRACED`` values."""
+        optim = self.train_config.optim
+        return {
+            "lr": optim.learning_rate,
+            "weight_decay": optim.weight_decay,
+            "beta": self.objective.beta,
+        }
+
+    def make_step(self, hyper: dict, batch_sharding=None):
+        groups = row_groups_for(batch_sharding)
+        fixed = {"config": self.config, "objective": self.objective, "groups": groups}
+        return bind_step(prior_train_step, self.train_config, hyper, **fixed)
+
+    def evaluate(self, state: dict, val_data: dict) -> dict:
+        """The validation objective and its terms, ``val_``; with the original's recipe, a
+        fresh z each epoch (``validation_metrics``)."""
+        fresh_z = self.train_config.rules().prior_fresh_validation_z
+        metrics = validation_metrics(
+            state["params"],
+            val_data,
+            self.config,
+            self.objective,
+            self.train_config.batch_size,
+            int(state["epoch"]) if fresh_z else None,
+        )
+        return {f"val_{key}": value for key, value in metrics.items()}
+
+    def describe(self, state: dict) -> dict:
+        return {}
+
+    def record(self, train_data: dict) -> dict:
+        return {
+            "config": {
+                "model": config_to_dict(self.config),
+                "objective": config_to_dict(self.objective),
+                "train": config_to_dict(self.train_config),
+            },
+            # The "always predict the training mean" baseline of eval-prior needs it.
+            "train_video_mean": column_mean(train_data["video"]).tolist(),
+        }
+
+    def select_best(self, has_validation: bool) -> str:
+        """The lowest validation loss, or without validation data the lowest training loss."""
+        return "val_loss" if has_validation else "train_loss"
+
+    def check(self, train_data: dict, devices: int) -> tuple[str, ...]:
+        return ()
+
+    def step_estimate(self) -> dict[str, int]:
+        return prior_step_estimate(self.config, self.train_config.batch_size)
+
+    def step_flops(self) -> int:
+        return prior_step_flops(self.config, self.train_config.batch_size)
+
+
+def prior_run_of(configs: dict) -> PriorRun:
+    """The kind of a run record's ``config``."""
+    return PriorRun(
+        PriorConfig(**configs["model"]),
+        PriorObjective(**configs["objective"]),
+        train_config_from_dict(configs["train"]),
     )
 
 
-def train_prior_run(
-    run_dir,
-    config: PriorConfig,
-    objective: PriorObjective,
-    train_config: TrainConfig,
-    train_data: dict,
-    val_data: dict | None,
-    *,
-    epochs: int,
-    checkpoint_every: int,
-    resume: bool,
-    on_epoch_end=None,
-    devices: int | None = None,
-    data_on: str = "auto",
-    device_data_budget: int | None = None,
-    data_fingerprint: str | None = None,
-    tensorboard_dir=None,
-) -> dict:
-    """Trains (or resumes) a prior run. With validation data, ``best`` keeps the epoch of the
-    lowest validation loss; without it, ``best`` is the lowest training loss. ``devices``:
-    data parallel over that many local devices (default: all of them); ``data_on`` and
-    ``device_data_budget``: see ``jaxclip.train.host_epoch``."""
-    placement = plan_placement(
-        train_config, train_data, devices=devices, data_on=data_on, budget=device_data_budget
-    )
-    check_fits(
-        prior_step_estimate(config, train_config.batch_size),
-        placement.mesh.devices.flatten(),
-        advice=f"lower {field('hidden_dim')}, {field('latent_dim')} or {field('batch_size')}",
-    )
-    record = run_record(config, objective, train_config, train_data, data_fingerprint)
-    spec = prior_fit_spec(
-        run_dir,
-        record,
-        config,
-        objective,
-        train_config,
-        train_data,
-        val_data,
-        epochs=epochs,
-        checkpoint_every=checkpoint_every,
-        on_epoch_end=on_epoch_end,
-    )
-    spec.tensorboard_dir = tensorboard_dir
-    return train_run(
-        spec,
-        record,
-        lambda: init_prior_train_state(config, train_config),
-        make_prior_epoch_fn(config, objective, train_config, **placement.epoch_options),
-        train_data,
-        resume=resume,
-        notes=placement.notes,
-        mesh=placement.mesh,
-        host_data=placement.host_data,
-    )
+def train_prior_run(run_dir, config, objective, train_config, train_data, val_data, **options):
+    """``jaxclip.train.run.train_run`` of a prior run; returns the final train state. With
+    validation data, ``best`` keeps the epoch of the lowest validation loss; without it, the
+    lowest training loss."""
+    kind = PriorRun(config, objective, train_config)
+    return train_run(kind, run_dir, train_data, val_data, **options)
 
 
 def load_prior_run(run_dir, which: str = "best"):
     """(config, objective, params, record) of a finished prior run's ``best`` (or ``last``)."""
-    record = load_finished_run(run_dir, KIND)
-    with configs_of(run_dir):
-        config = PriorConfig(**record["config"]["model"])
-        objective = PriorObjective(**record["config"]["objective"])
-        train_config = train_config_from_dict(record["config"]["train"])
-    template = jax.eval_shape(lambda: init_prior_train_state(config, train_config))
-    state = load_run_checkpoint(run_dir, record, template, which)
-    return config, objective, state["params"], record
+    kind, state, record = load_run(run_dir, KIND, prior_run_of, which)
+    return kind.config, kind.objective, state["params"], record

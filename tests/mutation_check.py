@@ -61,8 +61,8 @@ MUTATIONS = (
     Mutation(
         "resampling to 16001 Hz",
         "policy_bridge/media/audio_io.py",
-        'layout="mono", rate=SAMPLE_RATE)',
-        'layout="mono", rate=SAMPLE_RATE + 1)',
+        "av.AudioResampler(rate=SAMPLE_RATE)",
+        "av.AudioResampler(rate=SAMPLE_RATE + 1)",
     ),
     Mutation(
         "the left channel only",
@@ -158,8 +158,8 @@ MUTATIONS = (
         (
             (
                 "a shard beside another build's shards is not refused",
-                "policy_bridge/dataset/build.py",
-                "        _refuse_other_builds(out, manifest, name)\n",
+                "policy_bridge/dataset/manifest.py",
+                "        refuse_other_builds(out, manifest, name)\n",
                 "        pass\n",
                 (f"{SCALE[0]}::test_a_shard_of_another_build_is_refused_before_it_writes",),
             ),
@@ -447,7 +447,7 @@ ADAM_DIRECTION = "m / (jnp.sqrt(v) / bias_correction2_sqrt + eps) / bias_correct
 UPDATE = "        params = apply_updates(params, updates)\n    # A select"
 FIRST_LAYER = (
     '    for layer in params["layers"]:\n'
-    "        h = apply_equalized_linear(layer, h, config.lr_multiplier, precision)"
+    "        h = apply_equalized_linear(layer, h, lr_multiplier, precision)"
 )
 CLIP_SEED = (
     '        batch_size=settings["batch_size"],\n'
@@ -463,8 +463,8 @@ TRAINING_MUTATIONS = (
     Mutation(
         "prior: the run's key as every step's noise key",
         "prior/training.py",
-        "cvae_loss(params, batch, key, config, objective, mask, precision, groups)",
-        'cvae_loss(params, batch, state["key"], config, objective, mask, precision, groups)',
+        "params, batch, key, config, objective, mask, precision, groups, beta",
+        'params, batch, state["key"], config, objective, mask, precision, groups, beta',
         RNG,
     ),
     Mutation(
@@ -485,8 +485,8 @@ TRAINING_MUTATIONS = (
     Mutation(
         "CLIP per-epoch 1200-row test: the epoch left out of the seed",
         "jaxclip/clip/run.py",
-        'seed=(train_config.seed, int(s["epoch"]))',
-        "seed=(train_config.seed, 0)",
+        'seed = (self.train_config.seed, int(state["epoch"]))',
+        "seed = (self.train_config.seed, 0)",
         RNG,
     ),
     Mutation(
@@ -521,14 +521,14 @@ TRAINING_MUTATIONS = (
         FIRST_LAYER,
         '    for index, layer in enumerate(params["layers"]):\n'
         '        h = jax.lax.stop_gradient(h) if index == 0 and precision == "bf16" else h\n'
-        "        h = apply_equalized_linear(layer, h, config.lr_multiplier, precision)",
+        "        h = apply_equalized_linear(layer, h, lr_multiplier, precision)",
         PRECISION,
     ),
     Mutation(
         "sweep: weight decay not traced (every trial gets its group's first)",
-        "jaxclip/clip/training.py",
-        'weight_decay=hyper["weight_decay"],\n        )\n        return bind_clip_step(',
-        "weight_decay=train_config.optim.weight_decay,\n        )\n        return bind_clip_step(",
+        "jaxclip/nn/optim.py",
+        'hyper.get("weight_decay", optim.weight_decay),',
+        "optim.weight_decay,",
         SWEEP_SETTINGS,
     ),
     Mutation(
@@ -568,7 +568,7 @@ TRAINING_MUTATIONS = (
     ),
     Mutation(
         "device data: the partial batch reuses the last full step's key",
-        "jaxclip/train/epoch.py",
+        "jaxclip/train/recipe.py",
         "state, batch, mask, jax.random.fold_in(step_key, num_batches)",
         "state, batch, mask, jax.random.fold_in(step_key, num_batches - 1)",
         ("tests/test_streaming.py",),
@@ -603,9 +603,9 @@ TRAINING_MUTATIONS = (
     ),
     Mutation(
         "original recipe: one optimizer step per batch",
-        "jaxclip/clip/training.py",
-        "optimizer_steps=train_config.rules().clip_steps_per_batch,",
-        "optimizer_steps=1,",
+        "jaxclip/clip/run.py",
+        "steps_per_batch = self.train_config.rules().clip_steps_per_batch",
+        "steps_per_batch = 1",
         RECIPE,
     ),
     Mutation(

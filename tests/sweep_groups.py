@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.sweep.kinds import clip_group_body, clip_group_inputs
+from experiments.sweep.kinds import group_body, group_inputs
 from experiments.sweep.spec import BASE_ONLY, CLIP_SETTINGS
 from jaxclip.data.synth import synthesize
 from jaxclip.train.trials import group_epoch_fn, trial_mesh
@@ -26,8 +26,8 @@ def compiled_group(side_by_side: bool, devices, trials: int = 2):
     trial axis is split over ``devices``."""
     settings, mesh = small_trials(trials), trial_mesh(devices)
     data = {k: v for k, v in synthesize(64, seed=0).items() if k in ("audio", "video")}
-    inputs = clip_group_inputs(settings, data, mesh, limit=5)
-    body = group_epoch_fn(clip_group_body(settings[0]), side_by_side=side_by_side, mesh=mesh)
+    inputs = group_inputs("clip", settings, data, mesh, limit=5)
+    body = group_epoch_fn(group_body("clip", settings[0]), side_by_side=side_by_side, mesh=mesh)
     states, hyper, limits, data = inputs
     return jax.jit(body).lower(states, hyper, limits, jnp.int32(1), data).compile(), inputs
 

@@ -197,6 +197,12 @@ def test_a_rerun_of_a_shard_is_the_same_shard_of_the_same_videos(tmp_path):
     )
 
 
+def refusal_of_shard_0(folder, own: dict) -> str:
+    with pytest.raises(UserInputError) as raised:
+        m.refuse_other_builds(folder, own, "manifest.shard-0-of-2.json")
+    return str(raised.value)
+
+
 def test_a_shard_refuses_a_folder_of_another_builds_shards(tmp_path):
     own = build([], shard=shard_record(0, 2, video_list=VIDEO_LIST))
     write(tmp_path, "manifest.shard-0-of-2.json", {"not": "read"})  # Its own: not compared.
@@ -205,9 +211,7 @@ def test_a_shard_refuses_a_folder_of_another_builds_shards(tmp_path):
     m.refuse_other_builds(tmp_path, own, "manifest.shard-0-of-2.json")  # One build.
     other = build([], settings={"overlap": 0.5}, shard=shard_record(1, 2))
     write(tmp_path, "manifest.shard-1-of-2.json", other)
-    with pytest.raises(UserInputError) as raised:
-        m.refuse_other_builds(tmp_path, own, "manifest.shard-0-of-2.json")
-    assert str(raised.value) == (
+    assert refusal_of_shard_0(tmp_path, own) == (
         f"{tmp_path}: holds manifest.shard-1-of-2.json, a shard of another build (settings: "
         "overlap is 0.5 there, 0.75 now); nothing was written; use a new --out, or the same "
         "settings, encoders, videos and shard count"
@@ -219,9 +223,7 @@ def test_a_shard_refuses_a_folder_of_another_builds_shards(tmp_path):
         {"shard": {}, "settings": "x", "encoders": {}},
     ):
         write(tmp_path, "manifest.shard-1-of-2.json", damaged)
-        with pytest.raises(UserInputError) as raised:
-            m.refuse_other_builds(tmp_path, own, "manifest.shard-0-of-2.json")
-        assert str(raised.value) == (
+        assert refusal_of_shard_0(tmp_path, own) == (
             f"{tmp_path / 'manifest.shard-1-of-2.json'}: not a shard manifest of a build; use "
             "a new --out"
         )

@@ -58,19 +58,9 @@ def test_eval_prior_prints_every_key(cli, pipeline):
     metrics = json.loads(result.out)
     assert PRIOR_KEYS <= metrics.keys()
     assert metrics["n"] == 256 and 0 <= metrics["task_accuracy"] <= 1
-    stochastic = json.loads(
-        cli(
-            "eval-prior",
-            "--run",
-            pipeline["prior"],
-            "--data",
-            pipeline["val"],
-            "--mode",
-            "stochastic",
-            "--samples",
-            "3",
-        ).out
-    )
+    drawn = ("--mode", "stochastic", "--samples", "3")
+    result = cli("eval-prior", "--run", pipeline["prior"], "--data", pipeline["val"], *drawn)
+    stochastic = json.loads(result.out)
     assert stochastic["mode"] == "stochastic" and stochastic["mse"] != metrics["mse"]
 
 
@@ -83,21 +73,8 @@ def test_task_accuracy_is_null_without_task_key(cli, pipeline, write_npz):
 
 def test_predict_goal_writes_float32_goals(cli, pipeline, tmp_path):
     out = tmp_path / "g.npz"
-    result = cli(
-        "predict-goal",
-        "--run",
-        pipeline["prior"],
-        "--data",
-        pipeline["val"],
-        "--mode",
-        "stochastic",
-        "--samples",
-        "2",
-        "--seed",
-        "4",
-        "--out",
-        out,
-    )
+    options = ("--mode", "stochastic", "--samples", "2", "--seed", "4", "--out", out)
+    result = cli("predict-goal", "--run", pipeline["prior"], "--data", pipeline["val"], *options)
     assert result.code == 0, result.err
     with np.load(out) as goals:
         assert goals["goal"].shape == (256, 512) and goals["goal"].dtype == np.float32

@@ -140,7 +140,9 @@ SHARDED_PROGRAM = """
 import json
 import jax.numpy as jnp
 from jaxclip.clip.run import small_variant
-from jaxclip.clip.training import init_clip_train_state, make_clip_epoch_fn
+from jaxclip.clip.training import init_clip_train_state
+from jaxclip.clip.run import ClipRun
+from jaxclip.train.recipe import make_epoch
 from jaxclip.clip.config import ClipConfig
 from jaxclip.train.config import TrainConfig
 from jaxclip.parallel.devices import batch_sharding, data_mesh
@@ -149,7 +151,7 @@ config = small_variant(ClipConfig(), hidden_dim=32, num_layers=3)
 train_config = TrainConfig(batch_size=64)
 state = init_clip_train_state(config, train_config)
 data = {"audio": jnp.ones((128, 527)), "video": jnp.ones((128, 512))}
-epoch = make_clip_epoch_fn(config, train_config, batch_sharding=batch_sharding(mesh))
+epoch = make_epoch(ClipRun(config, train_config), batch_sharding=batch_sharding(mesh))
 text = epoch.lower(state, data).compile().as_text()
 print(json.dumps({"all_reduce": "all-reduce" in text, "quarter_batch": "f32[16,527]" in text,
                   "whole_batch": "f32[64,527]" in text}))

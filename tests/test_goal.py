@@ -103,19 +103,8 @@ def bridge(pipeline, exported, tmp_path_factory):
 
 def test_goal_command_matches_the_jax_pipeline(cli, bridge, tmp_path):
     out = tmp_path / "goals.npz"
-    result = cli(
-        "goal",
-        "--wav",
-        bridge["prompts"],
-        "--bridge",
-        bridge["bridge"],
-        "--ast",
-        bridge["ast"],
-        "--mode",
-        "deterministic",
-        "--out",
-        out,
-    )
+    sources = ("--wav", bridge["prompts"], "--bridge", bridge["bridge"], "--ast", bridge["ast"])
+    result = cli("goal", *sources, "--mode", "deterministic", "--out", out)
     assert result.code == 0, result.err
     with np.load(out) as goals:
         assert goals["goal"].shape == (2, 512) and goals["goal"].dtype == np.float32

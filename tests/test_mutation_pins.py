@@ -356,3 +356,13 @@ def test_apply_in_chunks_compiles_once_for_a_ragged_last_chunk():
     out = apply_in_chunks(double, np.arange(10.0).reshape(10, 1), chunk_size=4)
     assert out.ravel().tolist() == [2.0 * i for i in range(10)]
     assert traces == [(4, 1)]  # The last 2 rows padded to a chunk of 4, not traced anew.
+
+
+def test_every_planted_bug_of_make_mutate_still_finds_its_line():
+    # ``make mutate`` plants each bug by replacing a pattern that must occur exactly once; a
+    # refactor that moves the line would leave the mutation testing nothing.
+    from tests.mutation_check import ALL_MUTATIONS, ROOT
+
+    counts = {m.name: (ROOT / m.path).read_text().count(m.pattern) for m in ALL_MUTATIONS}
+    assert {name: count for name, count in counts.items() if count != 1} == {}
+    assert len(counts) == len(ALL_MUTATIONS)  # Every name says which bug it is.

@@ -177,15 +177,16 @@ def test_matmul_precision_reaches_every_float32_product_of_the_step(name, hlo):
     import re as regex
 
     from jaxclip.clip.config import ClipConfig
-    from jaxclip.clip.run import small_variant
-    from jaxclip.clip.training import init_clip_train_state, make_clip_epoch_fn
+    from jaxclip.clip.run import ClipRun, small_variant
+    from jaxclip.clip.training import init_clip_train_state
     from jaxclip.train.config import TrainConfig
+    from jaxclip.train.recipe import make_epoch
 
     config = small_variant(ClipConfig(), hidden_dim=16, num_layers=2)
     train_config = TrainConfig(batch_size=8, matmul_precision=name)
     state = init_clip_train_state(config, train_config)
     data = {"audio": jnp.ones((16, 527)), "video": jnp.ones((16, 512))}
-    text = make_clip_epoch_fn(config, train_config).lower(state, data).as_text()
+    text = make_epoch(ClipRun(config, train_config)).lower(state, data).as_text()
     precisions = regex.findall(r"dot_general.*?precision = \[(\w+), (\w+)\]", text)
     # Two layers of two towers, forward and two gradients each, and the similarity matrix.
     assert len(precisions) >= 3 * 2 * 2 + 1
@@ -225,10 +226,11 @@ def test_one_bf16_step_moves_every_leaf_as_the_float32_step_does():
     bf16 would lose a 1e-3 update; a dropped input gradient would leave BatchNorm's scale and
     shift with none."""
     from jaxclip.clip.config import ClipConfig
-    from jaxclip.clip.run import small_variant
-    from jaxclip.clip.training import init_clip_train_state, make_clip_epoch_fn
+    from jaxclip.clip.run import ClipRun, small_variant
+    from jaxclip.clip.training import init_clip_train_state
     from jaxclip.nn.optim import OptimConfig
     from jaxclip.train.config import TrainConfig
+    from jaxclip.train.recipe import make_epoch
 
     lr = 1e-3
     config = small_variant(ClipConfig(), hidden_dim=32, num_layers=3)
@@ -244,7 +246,7 @@ def test_one_bf16_step_moves_every_leaf_as_the_float32_step_does():
         )
         state = init_clip_train_state(config, train_config)
         before = jax.tree.map(np.asarray, state["params"])
-        state, _ = make_clip_epoch_fn(config, train_config)(state, data)  # One step.
+        state, _ = make_epoch(ClipRun(config, train_config))(state, data)  # One step.
         moved[precision] = jax.tree.map(
             lambda new, old: np.asarray(new, np.float64) - old, state["params"], before
         )

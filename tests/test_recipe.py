@@ -13,20 +13,23 @@ import torch.nn.functional as F
 from experiments.cli.clip import clip_config_from_args
 from experiments.cli.parser import build_parser
 from jaxclip.clip.loss import symmetric_infonce_loss
+from jaxclip.clip.run import ClipRun
 from jaxclip.clip.training import (
     init_clip_train_state,
-    make_clip_epoch_fn,
     original_test_metrics,
 )
 from jaxclip.nn.layers import apply_batch_norm, init_batch_norm
 from jaxclip.train.chunked import mean_over_batches
-from jaxclip.train.epoch import epoch_order, make_epoch_fn
+from jaxclip.train.config import TrainConfig
+from jaxclip.train.epoch import epoch_order
+from jaxclip.train.recipe import make_epoch
 from policy_bridge.export import clip_key_table, to_torch_state_dict
 from policy_bridge.models.torch_mapping import AudioVideoProjections
 from prior.config import PriorConfig, PriorObjective
 from prior.loss import cvae_loss
 from prior.model import decode, encode, init_cvae
 from prior.training import validation_loss
+from tests.step_kind import StepKind
 
 HIDDEN, LAYERS, BATCH = 16, 3, 16
 
@@ -103,7 +106,7 @@ def test_cli_step_matches_torch_adamw_on_every_parameter(recipe, rows, steps_per
     optimizer = torch.optim.AdamW(model.parameters(), lr=0.01, weight_decay=0.5)
     order = np.asarray(epoch_order(state, rows)[0])
 
-    state, metrics = make_clip_epoch_fn(config, train_config)(state, jax.device_put(data))
+    state, metrics = make_epoch(ClipRun(config, train_config))(state, jax.device_put(data))
     torch_original_epoch(model, optimizer, data, order, BATCH, steps_per_batch)
 
     assert metrics["loss"].shape == (-(-rows // BATCH),)  # The partial batch trained last.
@@ -118,7 +121,7 @@ def test_cli_step_matches_torch_adamw_on_every_parameter(recipe, rows, steps_per
 def test_default_recipe_drops_the_partial_batch():
     config, train_config = cli_configs()
     state = init_clip_train_state(config, train_config)
-    _, metrics = make_clip_epoch_fn(config, train_config)(state, jax.device_put(random_pairs(22)))
+    _, metrics = make_epoch(ClipRun(config, train_config))(state, jax.device_put(random_pairs(22)))
     assert metrics["loss"].shape == (1,)
 
 
@@ -127,13 +130,13 @@ def test_logit_scale_is_unclamped_by_default():
     start = math.log(200.0)  # Above open_clip's clamp at ln(100).
     state = init_clip_train_state(config, train_config)
     state["params"]["logit_scale"] = jnp.asarray(start, jnp.float32)
-    state, _ = make_clip_epoch_fn(config, train_config)(state, jax.device_put(random_pairs(BATCH)))
+    state, _ = make_epoch(ClipRun(config, train_config))(state, jax.device_put(random_pairs(BATCH)))
     assert float(state["params"]["logit_scale"]) > math.log(100.0)
 
     clamped_config, _ = cli_configs("--lr", "0.01", "--clamp-logit-scale")
     state = init_clip_train_state(clamped_config, train_config)
     state["params"]["logit_scale"] = jnp.asarray(start, jnp.float32)
-    state, _ = make_clip_epoch_fn(clamped_config, train_config)(
+    state, _ = make_epoch(ClipRun(clamped_config, train_config))(
         state, jax.device_put(random_pairs(BATCH))
     )
     assert float(state["params"]["logit_scale"]) <= math.log(100.0) + 1e-6
@@ -201,7 +204,7 @@ def test_every_epoch_draws_a_different_permutation():
     def recording_step(state, batch, key):
         return state, {"rows": batch["row"]}
 
-    run_epoch = make_epoch_fn(recording_step, batch_size)
+    run_epoch = make_epoch(StepKind(recording_step, TrainConfig(batch_size=batch_size)))
     state = {"key": jax.random.PRNGKey(0), "epoch": jnp.zeros((), jnp.int32)}
     data = jax.device_put({"row": jnp.arange(rows)})
     orders = []

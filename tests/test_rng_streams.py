@@ -11,13 +11,15 @@ import numpy as np
 
 import jaxclip.clip.training as clip_training
 from jaxclip.clip.config import ClipConfig
-from jaxclip.clip.run import clip_fit_spec, run_record, small_variant
+from jaxclip.clip.run import ClipRun, small_variant
 from jaxclip.clip.training import init_clip_train_state, original_test_metrics
 from jaxclip.nn.optim import OptimConfig
 from jaxclip.train.config import TrainConfig
+from jaxclip.train.recipe import make_epoch
+from jaxclip.train.run import fit_spec, run_record
 from prior.config import PriorConfig, PriorObjective
 from prior.model import init_cvae
-from prior.training import init_prior_train_state, make_prior_epoch_fn, validation_loss
+from prior.training import PriorRun, init_prior_train_state, validation_loss
 
 PRIOR = PriorConfig(hidden_dim=16, latent_dim=4)
 FROZEN = OptimConfig(learning_rate=1e-30, weight_decay=0.0)  # Updates below float32's ulp.
@@ -32,7 +34,7 @@ def identical_rows(count: int, seed: int = 0) -> dict:
 
 def prior_step_losses(rows: int, epochs: int = 2) -> np.ndarray:
     train_config = TrainConfig(batch_size=8, seed=0, optim=FROZEN)
-    run_epoch = make_prior_epoch_fn(PRIOR, PriorObjective(kl_reduction="mean"), train_config)
+    run_epoch = make_epoch(PriorRun(PRIOR, PriorObjective(kl_reduction="mean"), train_config))
     state = init_prior_train_state(PRIOR, train_config)
     params = jax.tree.map(np.asarray, state["params"])
     data = identical_rows(rows)
@@ -99,10 +101,10 @@ def test_each_epoch_validates_on_its_own_1200_row_draws(monkeypatch, tmp_path):
         "audio": rng.normal(size=(300, 527)).astype(np.float32),
         "video": rng.normal(size=(300, 512)).astype(np.float32),
     }
-    spec = clip_fit_spec(
-        tmp_path / "run", run_record(config, train_config, val), config, train_config, val,
-        val, epochs=3, checkpoint_every=1,
-    )  # fmt: skip
+    kind = ClipRun(config, train_config)
+    spec = fit_spec(
+        kind, tmp_path / "run", run_record(kind, val), val, val, epochs=3, checkpoint_every=1
+    )
     state = init_clip_train_state(config, train_config)
     draws = record_draws(monkeypatch)
 

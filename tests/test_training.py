@@ -6,14 +6,15 @@ import numpy as np
 import pytest
 
 from jaxclip.clip.config import ClipConfig
-from jaxclip.clip.run import small_variant, train_clip_run
-from jaxclip.clip.training import bind_clip_step, init_clip_train_state
+from jaxclip.clip.run import ClipRun, small_variant, train_clip_run
+from jaxclip.clip.training import init_clip_train_state
 from jaxclip.data.synth import synthesize
 from jaxclip.errors import TrainingDivergedError
 from jaxclip.train.checkpoint import read_checkpoint
 from jaxclip.train.config import TrainConfig
-from jaxclip.train.epoch import make_epoch_fn
+from jaxclip.train.recipe import make_epoch
 from jaxclip.train.rundir import checkpoint_path, read_metrics
+from tests.step_kind import StepKind
 
 CONFIG = small_variant(ClipConfig(), hidden_dim=32, num_layers=3)
 TRAIN = TrainConfig(batch_size=64)
@@ -26,13 +27,14 @@ def data():
 
 def test_step_traces_once_across_epochs(data):
     traces = []
-    step = bind_clip_step(CONFIG, TRAIN)
+    kind = ClipRun(CONFIG, TRAIN)
+    step = kind.make_step(kind.hyper_of())
 
     def counting_step(state, batch, key):
         traces.append(1)  # Python side effects run only while tracing.
         return step(state, batch, key)
 
-    run_epoch = make_epoch_fn(counting_step, TRAIN.batch_size)
+    run_epoch = make_epoch(StepKind(counting_step, TRAIN))
     state = init_clip_train_state(CONFIG, TRAIN)
     device_data = jax.device_put({"audio": data["audio"], "video": data["video"]})
     for _ in range(3):
@@ -43,7 +45,7 @@ def test_step_traces_once_across_epochs(data):
 
 
 def test_epoch_runs_under_disallowed_transfers(data):
-    run_epoch = make_epoch_fn(bind_clip_step(CONFIG, TRAIN), TRAIN.batch_size)
+    run_epoch = make_epoch(ClipRun(CONFIG, TRAIN))
     state = init_clip_train_state(CONFIG, TRAIN)
     device_data = jax.device_put({"audio": data["audio"], "video": data["video"]})
     state, _ = run_epoch(state, device_data)
@@ -62,7 +64,7 @@ def test_float32_epoch_updates_the_weights_in_place(data):
     # The float32 backward reads the weights that the update overwrites; unless every update
     # waits for the whole backward (optim.after_every_gradient), XLA copies each weight
     # every step. A 3-layer net has a weight copy for each layer with an input gradient.
-    run_epoch = make_epoch_fn(bind_clip_step(CONFIG, TRAIN), TRAIN.batch_size)
+    run_epoch = make_epoch(ClipRun(CONFIG, TRAIN))
     state = init_clip_train_state(CONFIG, TRAIN)
     device_data = jax.device_put({"audio": data["audio"], "video": data["video"]})
     text = run_epoch.lower(state, device_data).compile().as_text()

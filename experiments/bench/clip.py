@@ -13,7 +13,6 @@ fraction of float32's rate), the bf16-autocast peer would take hours; a short pr
 and ``--torch-bf16`` runs it anyway.
 """
 
-import functools
 import platform
 import statistics
 
@@ -24,20 +23,16 @@ from experiments.bench.profile import print_epoch_profile
 from experiments.bench.timing import product_rates, spread, timed_run_epochs
 from experiments.bench.work import host_peak, peak_line, torch_bf16_probe, work_line
 from jaxclip.clip.config import ClipConfig
-from jaxclip.clip.training import init_clip_train_state, make_clip_epoch_fn
+from jaxclip.clip.run import ClipRun
 from jaxclip.train.config import TrainConfig
+from jaxclip.train.recipe import make_epoch
 from jaxclip.train.work import clip_step_flops
 from policy_bridge.peers import torch_clip_trainer, torch_description
 
 
 def _jax_trainer(config, train_config, data_np, steps):
-    """``train-clip``'s own run loop (``train_clip_run``), resumed for a few epochs a round."""
-    from jaxclip.clip.run import train_clip_run
-
-    train = functools.partial(
-        train_clip_run, config=config, train_config=train_config, train_data=data_np, val_data=None
-    )
-    one_round = timed_run_epochs(train)
+    """``train-clip``'s own run loop (``train_run``), resumed for a few epochs a round."""
+    one_round = timed_run_epochs(ClipRun(config, train_config), data_np)
     return lambda: steps * train_config.batch_size / one_round()
 
 
@@ -124,8 +119,8 @@ def run_bench_clip(args) -> int:
     if args.profile:
         print_epoch_profile(
             f"jax {precision} epoch",
-            make_clip_epoch_fn(config, train_config),
-            init_clip_train_state(config, train_config),
+            make_epoch(ClipRun(config, train_config)),
+            ClipRun(config, train_config).init_state(),
             jax.device_put(data_np),
             steps,
         )
@@ -148,8 +143,8 @@ def _print_quality(config, batch_size) -> None:
     results = {}
     for precision in ("float32", "bf16"):
         train_config = TrainConfig(batch_size=batch_size, precision=precision)
-        state = init_clip_train_state(config, train_config)
-        run_epoch = make_clip_epoch_fn(config, train_config)
+        kind = ClipRun(config, train_config)
+        state, run_epoch = kind.init_state(), make_epoch(kind)
         for _ in range(QUALITY_EPOCHS):
             state, _ = run_epoch(state, data)
         results[precision] = validation_metrics(state, val, config, batch_size)

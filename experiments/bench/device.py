@@ -7,7 +7,6 @@ pairs) for each, and with ``--devices N`` the JAX trainer's scaling from 1 to N 
 The same code runs on CPU (``--device cpu``), which is how it is tested.
 """
 
-import functools
 import statistics
 
 import jax
@@ -32,18 +31,10 @@ def _check_platform(platform: str) -> None:
 
 
 def _jax_rate(config, train_config, data, steps, rounds, devices) -> float:
-    from jaxclip.clip.run import train_clip_run
+    from jaxclip.clip.run import ClipRun
 
-    train = functools.partial(
-        train_clip_run,
-        config=config,
-        train_config=train_config,
-        train_data=data,
-        val_data=None,
-        devices=devices,
-        data_on="device",
-    )
-    one_round = timed_run_epochs(train)
+    kind = ClipRun(config, train_config)
+    one_round = timed_run_epochs(kind, data, devices=devices, data_on="device")
     return statistics.median(steps * train_config.batch_size / one_round() for _ in range(rounds))
 
 

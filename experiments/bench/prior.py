@@ -9,7 +9,6 @@ round by round.
 """
 
 import dataclasses
-import functools
 import statistics
 import warnings
 
@@ -19,25 +18,16 @@ import numpy as np
 from experiments.bench.profile import print_epoch_profile
 from experiments.bench.timing import spread, timed_run_epochs
 from experiments.bench.work import host_peak, peak_line, work_line
+from jaxclip.train.recipe import make_epoch
 from jaxclip.train.work import prior_step_flops
 from policy_bridge.peers import torch_description, torch_prior_epoch
 from prior.config import PriorConfig, PriorObjective, default_prior_train_config
-from prior.training import init_prior_train_state, make_prior_epoch_fn, train_prior_run
+from prior.training import PriorRun
 
 
 def _jax_epoch(data, train_config):
-    """``train-prior``'s own run loop (``train_prior_run``), resumed for a few epochs a round."""
-    config, objective = PriorConfig(), PriorObjective()
-
-    train = functools.partial(
-        train_prior_run,
-        config=config,
-        objective=objective,
-        train_config=train_config,
-        train_data=data,
-        val_data=None,
-    )
-    return timed_run_epochs(train)
+    """``train-prior``'s own run loop (``train_run``), resumed for a few epochs a round."""
+    return timed_run_epochs(PriorRun(PriorConfig(), PriorObjective(), train_config), data)
 
 
 def torch_device(device: str | None) -> str:
@@ -117,8 +107,8 @@ def run_bench_prior(args) -> int:
         config, objective = PriorConfig(), PriorObjective()
         print_epoch_profile(
             f"jax {args.precision} epoch",
-            make_prior_epoch_fn(config, objective, train_config),
-            init_prior_train_state(config, train_config),
+            make_epoch(PriorRun(config, objective, train_config)),
+            PriorRun(config, objective, train_config).init_state(),
             jax.device_put(data),
             args.steps,
         )

@@ -22,15 +22,10 @@ import jax
 import jax.numpy as jnp
 
 from experiments.bench.work import host_peak, peak_line
-from experiments.sweep.kinds import (
-    clip_configs,
-    clip_group_body,
-    clip_group_inputs,
-    clip_trial_flops,
-)
+from experiments.sweep.kinds import KINDS, group_body, group_inputs
 from experiments.sweep.spec import CLIP_SETTINGS
-from jaxclip.clip.training import init_clip_train_state, make_clip_epoch_fn
 from jaxclip.data.synth import synthesize
+from jaxclip.train.recipe import make_epoch
 from jaxclip.train.trials import (
     MAX_SIDE_BY_SIDE,
     group_devices,
@@ -39,7 +34,6 @@ from jaxclip.train.trials import (
     side_by_side_for,
     trial_mesh,
 )
-from jaxclip.train.work import clip_step_flops
 
 LEARNING_RATES = (3e-4, 1e-3, 2e-3, 3e-3)
 TRIAL_EPOCHS = 20  # As in the sweep spec's example.
@@ -65,9 +59,8 @@ def _sequential(trials, data):
     runs = []
     started = time.perf_counter()
     for settings in trials:
-        config, train_config = clip_configs(settings)
-        state = init_clip_train_state(config, train_config)
-        run_epoch = make_clip_epoch_fn(config, train_config)
+        kind = KINDS["clip"](settings)
+        state, run_epoch = kind.init_state(), make_epoch(kind)
         runs.append([run_epoch.compile_for(state, data), state])
     compile_seconds = time.perf_counter() - started
 
@@ -85,8 +78,8 @@ def _group(trials, data, *, side_by_side: bool, devices):
     """``(one_round, compile seconds)``: the group compiles one program, over ``devices``."""
     started = time.perf_counter()
     mesh = trial_mesh(group_devices(devices, len(trials)))
-    stacked, hyper, limits, data = clip_group_inputs(trials, data, mesh, limit=10**9)
-    body = group_epoch_fn(clip_group_body(trials[0]), side_by_side=side_by_side, mesh=mesh)
+    stacked, hyper, limits, data = group_inputs("clip", trials, data, mesh, limit=10**9)
+    body = group_epoch_fn(group_body("clip", trials[0]), side_by_side=side_by_side, mesh=mesh)
     step = jax.jit(body, donate_argnums=0)
     holder = {"state": stacked, "epoch": 1}
     compiled = step.lower(stacked, hyper, limits, jnp.int32(1), data).compile()
@@ -108,8 +101,8 @@ def _in_turn(trials, data):
     """``(one_round, compile seconds)``: one trial's epoch compiled once, the trials through
     it one after another (what a sweep runs where a trial fills the CPU)."""
     started = time.perf_counter()
-    lanes = [list(clip_group_inputs([trial], data, None, limit=10**9)) for trial in trials]
-    body = group_epoch_fn(clip_group_body(trials[0]), side_by_side=True)
+    lanes = [list(group_inputs("clip", [trial], data, None, limit=10**9)) for trial in trials]
+    body = group_epoch_fn(group_body("clip", trials[0]), side_by_side=True)
     stacked, hyper, limits, data = lanes[0]
     compiled = jax.jit(body, donate_argnums=0).lower(stacked, hyper, limits, jnp.int32(1), data)
     compiled = compiled.compile()
@@ -146,7 +139,7 @@ def _layouts() -> dict:
 def _sweeps_layout(trials) -> str:
     """The layout the ``sweep`` command gives this group here."""
     devices = group_devices(jax.devices(), len(trials))
-    if in_turn_for(devices, clip_trial_flops(trials[0])):
+    if in_turn_for(devices, KINDS["clip"](trials[0]).step_flops()):
         return "in turn"
     if not side_by_side_for(devices, len(trials)):
         return "vmapped"
@@ -183,8 +176,7 @@ def run_bench_sweep(args) -> int:
         print(f"  {label:<18}" + "".join(f"{rates[n]:>14.0f}" for n in columns) + _ratios(rates))
         chosen[label] = _sweeps_layout(trials)
         whole.append((label, {name: (built[name][1], epoch[name]) for name in built}))
-        config, _ = clip_configs(trials[0])
-        work[label] = len(trials) * steps * clip_step_flops(config.audio, config.video, batch_size)
+        work[label] = len(trials) * steps * KINDS["clip"](trials[0]).step_flops()
         reached[label] = {name: work[label] / seconds for name, seconds in epoch.items()}
     peak = host_peak(args.precision)
     print(peak_line(args.precision, peak))

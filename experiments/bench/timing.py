@@ -11,6 +11,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxclip.train.run import train_run
+
 
 def spread(values, form: str = ".0f") -> str:
     """min–median–max of the rounds' figures."""
@@ -18,11 +20,11 @@ def spread(values, form: str = ".0f") -> str:
     return f"{low:{form}}–{mid:{form}}–{high:{form}}"
 
 
-def timed_run_epochs(train_run, epochs_per_round: int = 4):
-    """Times epochs the way a user gets them: through the command's own run loop.
+def timed_run_epochs(kind, train_data: dict, epochs_per_round: int = 4, **options):
+    """Times epochs the way a user gets them: through the commands' own run loop.
 
-    ``train_run`` is ``train_clip_run`` or ``train_prior_run`` with everything but the run
-    directory and the epoch keywords bound (a ``functools.partial``). Each round resumes the
+    A run of ``kind`` on ``train_data``, without validation (``jaxclip.train.run.train_run``,
+    which takes ``options`` too: devices, data placement). Each round resumes the
     run for ``epochs_per_round`` more epochs and returns the median seconds between the ends
     of consecutive epochs, so the host's bookkeeping (metrics, ``best``, the progress bar) is
     counted. The round's first epoch (after the compile) and its last (the end-of-run
@@ -41,11 +43,15 @@ def timed_run_epochs(train_run, epochs_per_round: int = 4):
         holder["epochs"] += epochs_per_round
         with contextlib.redirect_stderr(io.StringIO()):  # The run's progress bar and notes.
             train_run(
+                kind,
                 run_dir,
+                train_data,
+                None,
                 epochs=holder["epochs"],
                 checkpoint_every=10**6,  # Only the end-of-round checkpoint, not timed.
                 resume=resume,
                 on_epoch_end=lambda epoch: ends.append(time.perf_counter()),
+                **options,
             )
         return statistics.median(np.diff(ends[:-1]))
 

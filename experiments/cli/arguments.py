@@ -78,6 +78,14 @@ def non_negative_float(text: str) -> float:
     return value
 
 
+def add_field(parser, config, name: str, kind, helptext: str) -> None:
+    """The flag of the config field ``name`` (``flag_of``), defaulting to ``config``'s value
+    (a dataclass or an instance of one), so the default lives in the config alone; ``kind``
+    is the flag's type, or a tuple of its choices."""
+    options = {"choices": kind} if isinstance(kind, tuple) else {"type": kind}
+    parser.add_argument(flag_of(name), **options, default=getattr(config, name), help=helptext)
+
+
 def add_schedule_arguments(parser, schedule, train_config, *, rows: str) -> None:
     """The options every training command shares, defaulting to its model's recipe: the
     ``schedule`` (a ``Schedule``) and ``train_config`` (a ``TrainConfig``) hold it."""
@@ -201,6 +209,36 @@ def add_distributed_arguments(parser) -> None:
         default=DistributedOptions.coordinator_timeout,
         help="seconds to wait for every process to join before giving up",
     )
+
+
+def add_training_command(subparsers, name: str, helptext: str, train: str, val: str):
+    """A training command's parser with its data and its run directory: ``--train`` and
+    ``--val`` (``train`` and ``val`` describe them) and ``--out``."""
+    parser = subparsers.add_parser(name, help=helptext)
+    parser.add_argument("--train", required=True, help=array_input_help(train))
+    parser.add_argument("--val", help=array_input_help(val))
+    parser.add_argument("--out", required=True, help="run directory")
+    return parser
+
+
+def add_run_arguments(parser, schedule) -> None:
+    """The flags of train-clip and train-prior after their model's: how and where a run trains,
+    and its checkpoints (``schedule``: the kind's default ``Schedule``)."""
+    add_recipe_argument(parser)
+    add_precision_argument(parser)
+    add_devices_argument(parser)
+    add_data_placement_arguments(parser)
+    add_distributed_arguments(parser)
+    add_tensorboard_argument(parser)
+    add_matmul_precision_argument(parser)
+    parser.add_argument(
+        "--checkpoint-every",
+        type=positive_int,
+        default=schedule.checkpoint_every,
+        help="write checkpoints/last.npz every N epochs, and at the end",
+    )
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out")
+    parser.add_argument("--drop-nonfinite", action="store_true", help="skip rows with NaN/Inf")
 
 
 class OneLineErrorParser(argparse.ArgumentParser):

@@ -6,116 +6,68 @@ import sys
 import numpy as np
 
 from experiments.cli.arguments import (
-    add_data_placement_arguments,
-    add_devices_argument,
-    add_distributed_arguments,
-    add_matmul_precision_argument,
-    add_precision_argument,
-    add_recipe_argument,
+    add_field,
+    add_run_arguments,
     add_schedule_arguments,
-    add_tensorboard_argument,
+    add_training_command,
     array_input_help,
     layer_count,
     non_negative_float,
     positive_int,
     seed,
 )
-from experiments.cli.training import run_options, start_training
+from experiments.cli.training import train_config_from_args, train_from_args
 from jaxclip.clip.config import CLIP_SCHEDULE, ClipConfig
-from jaxclip.clip.training import MIN_PARTIAL_CLIP_ROWS
 from jaxclip.data.pairs import AST_LOGITS_DIM, load_pairs
 from jaxclip.fileio import save_arrays
-from jaxclip.nn.optim import OptimConfig
 from jaxclip.train.config import TrainConfig
 
 TRAIN_DEFAULTS = TrainConfig()  # The paper's AV-CLIP recipe: what every flag defaults to.
-MAPPING_DEFAULTS = ClipConfig().audio  # Both towers share these sizes.
+MAPPING = ClipConfig().audio  # Both towers share these sizes.
+TRAIN_CLIP_HELP = "train the Audio-Video CLIP"
+TRAIN_HELP = "paired training set: audio (N,527) AST logits, video (N,512)"
+VAL_HELP = "validation set with the same keys"
+WORLD_SEED_HELP = "fixes the tasks and the audio/video maps; keep it for a held-out split"
+LAYERS_HELP = "equalized-LR layers per mapping net (the paper: 10)"
+EMBED_OUT_HELP = "output .npz (or .pt): audio and video (N, 512) embeddings"
 
 
 def register(subparsers) -> None:
     synth = subparsers.add_parser("synth", help="write synthetic paired embeddings")
     synth.add_argument("--n", type=positive_int, required=True, help="number of samples")
     synth.add_argument("--seed", type=seed, default=0, help="draws the episodes and the noise")
-    synth.add_argument(
-        "--world-seed",
-        type=seed,
-        default=0,
-        help="fixes the tasks and the audio/video maps; keep it for a held-out split",
-    )
+    synth.add_argument("--world-seed", type=seed, default=0, help=WORLD_SEED_HELP)
     synth.add_argument("--out", required=True, help="output .npz")
     synth.set_defaults(handler=run_synth)
 
-    train = subparsers.add_parser("train-clip", help="train the Audio-Video CLIP")
-    train.add_argument(
-        "--train",
-        required=True,
-        help=array_input_help("paired training set: audio (N,527) AST logits, video (N,512)"),
-    )
-    train.add_argument("--val", help=array_input_help("validation set with the same keys"))
-    train.add_argument("--out", required=True, help="run directory")
+    train = add_training_command(subparsers, "train-clip", TRAIN_CLIP_HELP, TRAIN_HELP, VAL_HELP)
     add_schedule_arguments(train, CLIP_SCHEDULE, TRAIN_DEFAULTS, rows="pairs")
-    train.add_argument(
-        "--seed",
-        type=seed,
-        default=TRAIN_DEFAULTS.seed,
-        help="seeds the init and the epochs' permutations",
-    )
-    add_recipe_argument(train)
-    add_precision_argument(train)
-    add_devices_argument(train)
-    add_data_placement_arguments(train)
-    add_distributed_arguments(train)
-    add_tensorboard_argument(train)
-    add_matmul_precision_argument(train)
-    train.add_argument(
-        "--checkpoint-every",
-        type=positive_int,
-        default=CLIP_SCHEDULE.checkpoint_every,
-        help="write checkpoints/last.npz every N epochs, and at the end",
-    )
-    train.add_argument("--resume", action="store_true", help="continue the run in --out")
-    train.add_argument("--drop-nonfinite", action="store_true", help="skip rows with NaN/Inf")
+    add_field(train, TRAIN_DEFAULTS, "seed", seed, "seeds the init and the epochs' permutations")
+    add_run_arguments(train, CLIP_SCHEDULE)
     train.add_argument(
         "--clamp-logit-scale",
         action="store_true",
         help="clamp the logit scale at ln(100) after each step (open_clip)",
     )
-    train.add_argument(
-        "--hidden-dim",
-        type=positive_int,
-        default=MAPPING_DEFAULTS.hidden_dim,
-        help="mapping-net width (the paper: 1024)",
-    )
-    train.add_argument(
-        "--num-layers",
-        type=layer_count,
-        default=MAPPING_DEFAULTS.num_layers,
-        help="equalized-LR layers per mapping net (the paper: 10)",
-    )
+    add_field(train, MAPPING, "hidden_dim", positive_int, "mapping-net width (the paper: 1024)")
+    add_field(train, MAPPING, "num_layers", layer_count, LAYERS_HELP)
     train.set_defaults(handler=run_train_clip)
 
-    evaluate = subparsers.add_parser("eval-clip", help="retrieval metrics of a CLIP run, as JSON")
-    evaluate.add_argument("--run", required=True, help="finished train-clip run directory")
-    evaluate.add_argument(
-        "--data",
-        required=True,
-        help=array_input_help("paired dataset: audio (N,527), video (N,512)"),
-    )
-    evaluate.add_argument("--drop-nonfinite", action="store_true", help="skip rows with NaN/Inf")
-    evaluate.set_defaults(handler=run_eval_clip)
-
-    embed = subparsers.add_parser("embed", help="project a dataset with a CLIP run")
-    embed.add_argument("--run", required=True, help="finished train-clip run directory")
-    embed.add_argument(
-        "--data",
-        required=True,
-        help=array_input_help("paired dataset: audio (N,527), video (N,512)"),
-    )
-    embed.add_argument(
-        "--out", required=True, help="output .npz (or .pt): audio and video (N, 512) embeddings"
-    )
-    embed.add_argument("--drop-nonfinite", action="store_true", help="skip rows with NaN/Inf")
-    embed.set_defaults(handler=run_embed)
+    for name, helptext, handler in (
+        ("eval-clip", "retrieval metrics of a CLIP run, as JSON", run_eval_clip),
+        ("embed", "project a dataset with a CLIP run", run_embed),
+    ):
+        command = subparsers.add_parser(name, help=helptext)
+        command.add_argument("--run", required=True, help="finished train-clip run directory")
+        command.add_argument(
+            "--data",
+            required=True,
+            help=array_input_help("paired dataset: audio (N,527), video (N,512)"),
+        )
+        if name == "embed":
+            command.add_argument("--out", required=True, help=EMBED_OUT_HELP)
+        command.add_argument("--drop-nonfinite", action="store_true", help="skip rows with NaN/Inf")
+        command.set_defaults(handler=handler)
 
     split = subparsers.add_parser("split", help="train/val/test splits by episode")
     split.add_argument(
@@ -159,31 +111,18 @@ def clip_config_from_args(args) -> tuple[ClipConfig, TrainConfig]:
         hidden_dim=args.hidden_dim,
         num_layers=args.num_layers,
     )
-    optim = OptimConfig(learning_rate=args.lr, weight_decay=args.weight_decay)
-    return config, TrainConfig(
-        batch_size=args.batch_size,
-        seed=args.seed,
-        optim=optim,
-        recipe=args.recipe,
-        precision=args.precision,
-        matmul_precision=args.matmul_precision,
-    )
+    return config, train_config_from_args(args)
 
 
 def run_train_clip(args) -> int:
-    from jaxclip.clip.run import train_clip_run
+    from jaxclip.clip.run import ClipRun
 
-    config, train_config = clip_config_from_args(args)
-    train = load_pairs(
-        args.train, audio_dim=AST_LOGITS_DIM, drop_nonfinite=args.drop_nonfinite, mapped=True
-    )
-    train_fingerprint = start_training(args, train, train_config.batch_size, MIN_PARTIAL_CLIP_ROWS)
-    val = None
-    if args.val:
-        val = load_pairs(args.val, audio_dim=AST_LOGITS_DIM, drop_nonfinite=args.drop_nonfinite)
-    train_clip_run(
-        args.out, config, train_config, train, val, **run_options(args, train_fingerprint)
-    )
+    def load(path, mapped):
+        return load_pairs(
+            path, audio_dim=AST_LOGITS_DIM, drop_nonfinite=args.drop_nonfinite, mapped=mapped
+        )
+
+    train_from_args(args, ClipRun(*clip_config_from_args(args)), load)
     print(f"finished: {args.out}", file=sys.stderr)
     return 0
 

@@ -6,32 +6,34 @@ import sys
 import numpy as np
 
 from experiments.cli.arguments import (
-    add_data_placement_arguments,
-    add_devices_argument,
-    add_distributed_arguments,
-    add_matmul_precision_argument,
-    add_precision_argument,
-    add_recipe_argument,
+    add_field,
+    add_run_arguments,
     add_schedule_arguments,
-    add_tensorboard_argument,
+    add_training_command,
     array_input_help,
     non_negative_float,
     positive_int,
     seed,
 )
-from experiments.cli.training import run_options, start_training
+from experiments.cli.training import train_config_from_args, train_from_args
 from jaxclip.data.pairs import (
     AST_LOGITS_DIM,
     load_conditions,
     load_pairs,
 )
 from jaxclip.fileio import save_arrays
-from jaxclip.nn.optim import OptimConfig
-from jaxclip.train.config import TrainConfig
 from prior.config import PRIOR_SCHEDULE, PriorConfig, PriorObjective, default_prior_train_config
 from prior.data import PRIOR_AUDIO_HINT, load_prior_pairs
 from prior.evaluate import MODES
 from prior.loss import KL_REDUCTIONS
+
+TRAIN_DEFAULTS = default_prior_train_config()  # STEVE-1's prior recipe: what the flags default to.
+# The help of --train and --val.
+DATA_HELP = (
+    "prior dataset from prior-data: audio (N,512), video (N,512)",
+    "held-out prior dataset; picks the best epoch",
+)
+KL_REDUCTION_HELP = "sum over batch and latent (the original) or mean per sample"
 
 
 def register(subparsers) -> None:
@@ -44,62 +46,14 @@ def register(subparsers) -> None:
     data.add_argument("--drop-nonfinite", action="store_true", help="skip rows with NaN/Inf")
     data.set_defaults(handler=run_prior_data)
 
-    train = subparsers.add_parser("train-prior", help="train the CVAE prior")
-    train.add_argument(
-        "--train",
-        required=True,
-        help=array_input_help("prior dataset from prior-data: audio (N,512), video (N,512)"),
-    )
-    train.add_argument(
-        "--val", help=array_input_help("held-out prior dataset; picks the best epoch")
-    )
-    train.add_argument("--out", required=True, help="run directory")
-    add_schedule_arguments(train, PRIOR_SCHEDULE, default_prior_train_config(), rows="rows")
-    train.add_argument(
-        "--beta",
-        type=non_negative_float,
-        default=PriorObjective.beta,
-        help="weight of the KL term (>= 0)",
-    )
-    train.add_argument(
-        "--kl-reduction",
-        choices=KL_REDUCTIONS,
-        default=PriorObjective.kl_reduction,
-        help="sum over batch and latent (the original) or mean per sample",
-    )
-    train.add_argument(
-        "--latent-dim",
-        type=positive_int,
-        default=PriorConfig.latent_dim,
-        help="width of z (STEVE-1's prior: 512)",
-    )
-    train.add_argument(
-        "--hidden-dim",
-        type=positive_int,
-        default=PriorConfig.hidden_dim,
-        help="MLP width (STEVE-1's prior: 512)",
-    )
-    train.add_argument(
-        "--seed",
-        type=seed,
-        default=default_prior_train_config().seed,
-        help="seeds the init, the permutations and z",
-    )
-    add_recipe_argument(train)
-    add_precision_argument(train)
-    add_devices_argument(train)
-    add_data_placement_arguments(train)
-    add_distributed_arguments(train)
-    add_tensorboard_argument(train)
-    add_matmul_precision_argument(train)
-    train.add_argument(
-        "--checkpoint-every",
-        type=positive_int,
-        default=PRIOR_SCHEDULE.checkpoint_every,
-        help="write checkpoints/last.npz every N epochs, and at the end",
-    )
-    train.add_argument("--resume", action="store_true", help="continue the run in --out")
-    train.add_argument("--drop-nonfinite", action="store_true", help="skip rows with NaN/Inf")
+    train = add_training_command(subparsers, "train-prior", "train the CVAE prior", *DATA_HELP)
+    add_schedule_arguments(train, PRIOR_SCHEDULE, TRAIN_DEFAULTS, rows="rows")
+    add_field(train, PriorObjective, "beta", non_negative_float, "weight of the KL term (>= 0)")
+    add_field(train, PriorObjective, "kl_reduction", KL_REDUCTIONS, KL_REDUCTION_HELP)
+    add_field(train, PriorConfig, "latent_dim", positive_int, "width of z (STEVE-1's prior: 512)")
+    add_field(train, PriorConfig, "hidden_dim", positive_int, "MLP width (STEVE-1's prior: 512)")
+    add_field(train, TRAIN_DEFAULTS, "seed", seed, "seeds the init, the permutations and z")
+    add_run_arguments(train, PRIOR_SCHEDULE)
     train.set_defaults(handler=run_train_prior)
 
     for name, helptext in (
@@ -149,30 +103,12 @@ def run_prior_data(args) -> int:
 
 
 def run_train_prior(args) -> int:
-    from prior.training import train_prior_run
+    from prior.training import PriorRun
 
     config = PriorConfig(hidden_dim=args.hidden_dim, latent_dim=args.latent_dim)
     objective = PriorObjective(beta=args.beta, kl_reduction=args.kl_reduction)
-    train_config = TrainConfig(
-        batch_size=args.batch_size,
-        seed=args.seed,
-        optim=OptimConfig(learning_rate=args.lr, weight_decay=args.weight_decay),
-        recipe=args.recipe,
-        precision=args.precision,
-        matmul_precision=args.matmul_precision,
-    )
-    train = load_prior_pairs(args.train, args.drop_nonfinite)
-    train_fingerprint = start_training(args, train, train_config.batch_size)
-    val = load_prior_pairs(args.val, args.drop_nonfinite) if args.val else None
-    train_prior_run(
-        args.out,
-        config,
-        objective,
-        train_config,
-        train,
-        val,
-        **run_options(args, train_fingerprint),
-    )
+    kind = PriorRun(config, objective, train_config_from_args(args))
+    train_from_args(args, kind, lambda path, mapped: load_prior_pairs(path, args.drop_nonfinite))
     print(f"finished: {args.out} (best epoch in checkpoints/best.npz)", file=sys.stderr)
     return 0
 

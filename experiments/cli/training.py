@@ -1,12 +1,42 @@
-"""What train-clip and train-prior do alike between loading their data and training."""
+"""What train-clip and train-prior do alike: their training settings from the flags, the
+checks before any device is touched, and the run of their kind."""
 
 import sys
 
 from experiments.cli.arguments import flag_of
 from jaxclip.data.pairs import fingerprint
+from jaxclip.nn.optim import OptimConfig
 from jaxclip.parallel.distributed import DistributedOptions, start_distributed
+from jaxclip.train.config import TrainConfig
+from jaxclip.train.kind import RunKind
 from jaxclip.train.recipe import require_min_rows
 from jaxclip.train.scalars import check_scalar_dir
+
+
+def train_config_from_args(args) -> TrainConfig:
+    """The run's ``TrainConfig`` from the flags both training commands share."""
+    return TrainConfig(
+        batch_size=args.batch_size,
+        seed=args.seed,
+        optim=OptimConfig(learning_rate=args.lr, weight_decay=args.weight_decay),
+        recipe=args.recipe,
+        precision=args.precision,
+        matmul_precision=args.matmul_precision,
+    )
+
+
+def train_from_args(args, kind: RunKind, load) -> None:
+    """Loads ``--train`` (``load(path, mapped)``; memory-mapped where it can be), checks it and
+    starts the processes (``start_training``), loads ``--val`` and trains the run of ``kind``
+    in ``--out``."""
+    from jaxclip.train.run import train_run
+
+    train = load(args.train, True)
+    train_fingerprint = start_training(
+        args, train, kind.train_config.batch_size, kind.min_partial_rows
+    )
+    val = load(args.val, False) if args.val else None
+    train_run(kind, args.out, train, val, **run_options(args, train_fingerprint))
 
 
 def start_training(args, train: dict, batch_size: int, min_partial_rows: int = 1) -> str:
@@ -73,8 +103,8 @@ def bf16_warning(precision: str, probe=None) -> str | None:
 
 
 def run_options(args, data_fingerprint: str) -> dict:
-    """The keyword arguments of ``train_clip_run`` and ``train_prior_run`` that come from the
-    shared flags."""
+    """The keyword arguments of ``jaxclip.train.run.train_run`` that come from the shared
+    flags."""
     return {
         "epochs": args.epochs,
         "checkpoint_every": args.checkpoint_every,

@@ -17,15 +17,16 @@ from experiments.demo.dataset import run_dataset_demo
 from experiments.demo.plots import Panel, plot_curves
 from experiments.demo.sweep import run_sweep_demo
 from jaxclip.clip.config import ClipConfig
-from jaxclip.clip.run import train_clip_run
+from jaxclip.clip.run import ClipRun
 from jaxclip.clip.training import embed_dataset, evaluate_clip
 from jaxclip.data.synth import synthesize
 from jaxclip.fileio import read_json, save_npz_atomic, write_json_atomic
 from jaxclip.train.config import TrainConfig
+from jaxclip.train.run import train_run
 from jaxclip.train.rundir import read_metrics
 from prior.config import PriorConfig, PriorObjective, default_prior_train_config
 from prior.evaluate import evaluate_prior
-from prior.training import load_prior_run, train_prior_run
+from prior.training import PriorRun, load_prior_run
 
 TRAIN_ROWS, HELD_OUT_ROWS = 12_288, 3_072
 MIN_CLIP_EPOCHS = 3
@@ -88,16 +89,7 @@ def run_demo(out: Path, minutes: float, run_command) -> int:
     clip_dir = out / CLIP_RUN
 
     def train_clip(epochs: int) -> dict:
-        return train_clip_run(
-            clip_dir,
-            config,
-            train_config,
-            splits["train"],
-            splits["val"],
-            epochs=epochs,
-            checkpoint_every=5,
-            resume=(clip_dir / "run.json").is_file(),
-        )
+        return _train(ClipRun(config, train_config), clip_dir, splits, epochs, checkpoint_every=5)
 
     def train_one_epoch() -> float:
         print(f"demo: AV-CLIP, timing its first epoch on {TRAIN_ROWS} pairs", file=sys.stderr)
@@ -181,6 +173,14 @@ def demo_panels(clip_records, prior_records, *, batch_size, val_rows, baseline_m
     ]
 
 
+def _train(kind, run_dir: Path, splits: dict, epochs: int, checkpoint_every: int) -> dict:
+    """A run of ``kind`` on the train and val splits to ``epochs``, resumed where an earlier
+    demo left it."""
+    resume = (run_dir / "run.json").is_file()
+    options = {"epochs": epochs, "checkpoint_every": checkpoint_every, "resume": resume}
+    return train_run(kind, run_dir, splits["train"], splits["val"], **options)
+
+
 def _train_and_evaluate_prior(out: Path, clip_state, splits, config):
     """prior-data for each split, the prior's training, and its table against the baseline."""
     prior_splits = {}
@@ -192,17 +192,8 @@ def _train_and_evaluate_prior(out: Path, clip_state, splits, config):
     train_config = default_prior_train_config()
     print(f"demo: prior 512/256/256, {PRIOR_EPOCHS} epochs", file=sys.stderr)
     prior_dir = out / "prior_run"
-    train_prior_run(
-        prior_dir,
-        prior_config,
-        objective,
-        train_config,
-        prior_splits["train"],
-        prior_splits["val"],
-        epochs=PRIOR_EPOCHS,
-        checkpoint_every=50,
-        resume=(prior_dir / "run.json").is_file(),
-    )
+    kind = PriorRun(prior_config, objective, train_config)
+    _train(kind, prior_dir, prior_splits, PRIOR_EPOCHS, checkpoint_every=50)
     _, _, best_params, record = load_prior_run(prior_dir)
     metrics = evaluate_prior(
         best_params, prior_splits["test"], prior_config, record["train_video_mean"]

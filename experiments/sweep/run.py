@@ -15,11 +15,9 @@ from pathlib import Path
 
 import jax
 
-from experiments.sweep.kinds import KINDS, load_kind_data
+from experiments.sweep.kinds import KINDS, load_kind_data, sweep_trial
 from experiments.sweep.plot import plot_sweep
 from experiments.sweep.spec import group_trials, load_spec, spec_record, with_base_setting
-from jaxclip.clip.run import check_clip_batch
-from jaxclip.clip.training import MIN_PARTIAL_CLIP_ROWS
 from jaxclip.data.pairs import fingerprint
 from jaxclip.errors import UserInputError
 from jaxclip.fileio import read_json, write_json_atomic, write_text_atomic
@@ -69,7 +67,8 @@ def run_sweep(args) -> int:
     train = load_kind_data(kind, _data_path(spec_path, spec["train"]))
     val = load_kind_data(kind, _data_path(spec_path, spec["val"])) if spec["val"] else None
     largest = max(settings["batch_size"] for settings in spec["trials"].values())
-    require_min_rows(train, largest, spec["train"], spec["base"]["recipe"], MIN_PARTIAL_CLIP_ROWS)
+    first = KINDS[kind](next(iter(spec["trials"].values())))
+    require_min_rows(train, largest, spec["train"], spec["base"]["recipe"], first.min_partial_rows)
     identity = {
         "spec": spec_record(spec),
         "train_fingerprint": fingerprint(train),
@@ -79,7 +78,7 @@ def run_sweep(args) -> int:
     groups = group_trials(spec)
     chunk_size = args.max_parallel or max(len(names) for names in groups)
     for names in groups:  # Every group is checked before anything is written.
-        check_group(kind, spec["trials"][names[0]], min(len(names), chunk_size))
+        check_group(KINDS[kind](spec["trials"][names[0]]), train, min(len(names), chunk_size))
     out = Path(args.out)
     prepare_sweep_dir(out, identity, spec_path.read_text(), args.resume)
     print(
@@ -88,11 +87,11 @@ def run_sweep(args) -> int:
         file=sys.stderr,
     )
     for number, names in enumerate(groups, start=1):
-        make_trial, make_body = KINDS[kind]["trial"], KINDS[kind]["body"]
         for start in range(0, len(names), chunk_size):
             chunk = names[start : start + chunk_size]
             trials = [
-                make_trial(
+                sweep_trial(
+                    kind,
                     name,
                     trial_dir(out, name),
                     spec["trials"][name],
@@ -112,12 +111,7 @@ def run_sweep(args) -> int:
             for trial in trials if args.tensorboard else ():
                 trial.spec.tensorboard_dir = Path(args.tensorboard) / trial.name
             train_trials(
-                trials,
-                make_body(spec["trials"][chunk[0]]),
-                train,
-                resume=args.resume,
-                label=f"sweep group {number}/{len(groups)}",
-                step_flops=KINDS[kind]["flops"](spec["trials"][chunk[0]]),
+                trials, train, resume=args.resume, label=f"sweep group {number}/{len(groups)}"
             )
     rows = collect_results(out, spec)
     write_results(out, rows)
@@ -132,15 +126,15 @@ def run_sweep(args) -> int:
     return 0
 
 
-def check_group(kind: str, settings: dict, trials: int) -> None:
-    """Refuses, before anything is built, a group whose ``trials`` trained at once cannot fit
-    its devices: each trial trains whole on one device (CPU devices share the host)."""
+def check_group(kind, train: dict, trials: int) -> None:
+    """Refuses, before anything is built, a group (its first trial's ``kind``) whose
+    ``trials`` trained at once cannot train or fit its devices: each trial trains whole on one
+    device (CPU devices share the host)."""
     devices = group_devices(jax.local_devices(), trials)
-    if kind == "clip":
-        check_clip_batch(settings["batch_size"], 1)
+    kind.check(train, 1)
     on_cpu = devices[0].platform == "cpu"
     check_fits(
-        KINDS[kind]["estimate"](settings),
+        kind.step_estimate(),
         devices[:1],
         copies=trials if on_cpu else math.ceil(trials / len(devices)),
         advice="shrink the trials' sizes, or train fewer at once with --max-parallel",

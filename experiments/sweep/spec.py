@@ -74,7 +74,7 @@ BASE_ONLY = {
 }
 SWEEPABLE = {"clip": CLIP_SETTINGS, "prior": PRIOR_SETTINGS}
 # Settings that change array shapes or the traced program (Adam's b1 and b2 are constants of
-# it, see jaxclip.clip.training.CLIP_TRACED): trials differing in them train as separate
+# it, see jaxclip.clip.run.CLIP_TRACED): trials differing in them train as separate
 # groups, one after another.
 GROUP_KEYS = {
     "clip": ("batch_size", "hidden_dim", "num_layers", "b1", "b2"),

@@ -34,15 +34,25 @@ def apply_clip(
     train,
     mask: jax.Array | None = None,
     precision: str = "float32",
+    mapping_inputs: dict | None = None,
 ) -> tuple[jax.Array, jax.Array, dict]:
     """(B, 527), (B, 512) -> audio (B, 512), video (B, 512) unnormalised, and the new state.
 
     ``mask`` (B,) marks the real rows of a padded batch for the BatchNorm statistics.
+    ``mapping_inputs``: ``lr_multiplier`` and ``leaky_slope`` of both towers as a program's
+    traced inputs (``jaxclip.nn.mapping.apply_mapping``); None reads each tower's config.
     """
     towers = {}
     for name, inputs, tower in (("audio", audio, config.audio), ("video", video, config.video)):
         towers[name] = apply_mapping(
-            params[name], state[name], inputs, tower, train=train, mask=mask, precision=precision
+            params[name],
+            state[name],
+            inputs,
+            tower,
+            train=train,
+            mask=mask,
+            precision=precision,
+            **(mapping_inputs or {}),
         )
     (audio_out, audio_state), (video_out, video_state) = towers["audio"], towers["video"]
     return audio_out, video_out, {"audio": audio_state, "video": video_state}

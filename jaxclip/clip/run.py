@@ -1,168 +1,122 @@
-"""Creating, resuming and loading Audio-Video CLIP run directories."""
+"""The Audio-Video CLIP as a kind of run (``jaxclip.train.kind.RunKind``), and its run
+directories: created, resumed and loaded by the engine's ``jaxclip.train.run``."""
 
 import dataclasses
-from pathlib import Path
 
-import jax
-
-from jaxclip import __version__
-from jaxclip.clip.config import (
-    ClipConfig,
-    clip_config_from_dict,
-)
+from jaxclip.clip.config import ClipConfig, clip_config_from_dict
 from jaxclip.clip.training import (
     MIN_PARTIAL_CLIP_ROWS,
+    clip_train_step,
     init_clip_train_state,
-    make_clip_epoch_fn,
     validation_metrics,
 )
-from jaxclip.data.pairs import fingerprint
 from jaxclip.errors import UserInputError, field
-from jaxclip.memory import FLOAT_BYTES, check_fits, step_estimate
-from jaxclip.train.config import (
-    TrainConfig,
-    config_to_dict,
-    train_config_from_dict,
-)
-from jaxclip.train.epoch import samples_per_epoch
-from jaxclip.train.placement import plan_placement
-from jaxclip.train.rundir import configs_of, load_finished_run, load_run_checkpoint
-from jaxclip.train.trainer import FitSpec, run_identity, train_run
+from jaxclip.memory import FLOAT_BYTES, step_estimate
+from jaxclip.train.config import TrainConfig, config_to_dict, train_config_from_dict
+from jaxclip.train.kind import bind_step
+from jaxclip.train.run import load_run, train_run
+from jaxclip.train.work import clip_step_flops
 
 KIND = "clip"
+# The settings a single run and a sweep's group program take as traced scalars (one value
+# per trial in a group); the others fix shapes or constants (they form a sweep's groups) or
+# set up the initial state. Adam's b1 and b2 stay constants: their bias corrections take
+# log(b) in double, as torch does, which a float32 traced b would round (1e-5 relative).
+CLIP_TRACED = ("lr", "weight_decay", "clamp_logit_scale", "lr_multiplier", "leaky_slope")
 
 
-def run_record(
-    config: ClipConfig, train_config: TrainConfig, train_data: dict, data_fingerprint=None
-) -> dict:
-    """The run's record; ``data_fingerprint``: ``fingerprint(train_data)`` when known."""
-    return {
-        "kind": KIND,
-        "version": __version__,
-        "config": {"model": config_to_dict(config), "train": config_to_dict(train_config)},
-        "data_fingerprint": data_fingerprint or fingerprint(train_data),
-        "num_train": int(train_data["audio"].shape[0]),
-        "finished": False,
-    }
+@dataclasses.dataclass(frozen=True)
+class ClipRun:
+    """An AV-CLIP run's configs, and what the training engine asks of them."""
 
+    config: ClipConfig
+    train_config: TrainConfig
+    name = KIND
+    min_partial_rows = MIN_PARTIAL_CLIP_ROWS
+    advice = f"lower {field('hidden_dim')}, {field('num_layers')} or {field('batch_size')}"
 
-def clip_fit_spec(
-    run_dir,
-    record: dict,
-    config,
-    train_config,
-    train_data,
-    val_data,
-    *,
-    epochs,
-    checkpoint_every,
-    on_epoch_end=None,
-) -> FitSpec:
-    """What the host loop needs for a CLIP run whose ``run_record`` is ``record`` (a sweep's
-    trials use the same)."""
-    batch_size = train_config.batch_size
-    num_rows = train_data["audio"].shape[0]
-    return FitSpec(
-        run_dir=Path(run_dir),
-        epochs=epochs,
-        checkpoint_every=checkpoint_every,
-        samples_per_epoch=samples_per_epoch(num_rows, train_config, MIN_PARTIAL_CLIP_ROWS),
-        learning_rate=train_config.optim.learning_rate,
-        evaluate=(
-            lambda s: validation_metrics(
-                s, val_data, config, batch_size, seed=(train_config.seed, int(s["epoch"]))
-            )
+    def init_state(self) -> dict:
+        return init_clip_train_state(self.config, self.train_config)
+
+    def hyper_of(self) -> dict:
+        """The ``CLIP_TRACED`` values (both towers share their mapping settings)."""
+        config, optim = self.config, self.train_config.optim
+        return {
+            "lr": optim.learning_rate,
+            "weight_decay": optim.weight_decay,
+            "clamp_logit_scale": config.clamp_logit_scale,
+            "lr_multiplier": config.audio.lr_multiplier,
+            "leaky_slope": config.audio.leaky_slope,
+        }
+
+    def make_step(self, hyper: dict, batch_sharding=None):
+        steps_per_batch = self.train_config.rules().clip_steps_per_batch
+        return bind_step(
+            clip_train_step,
+            self.train_config,
+            hyper,
+            config=self.config,
+            optimizer_steps=steps_per_batch,
         )
-        if val_data is not None
-        else None,
-        describe=lambda s: {"logit_scale": float(s["params"]["logit_scale"])},
-        on_epoch_end=on_epoch_end,
-        identity=run_identity(record),
-        progress_label="train-clip",
+
+    def evaluate(self, state: dict, val_data: dict) -> dict:
+        seed = (self.train_config.seed, int(state["epoch"]))
+        batch_size = self.train_config.batch_size
+        return validation_metrics(state, val_data, self.config, batch_size, seed=seed)
+
+    def describe(self, state: dict) -> dict:
+        return {"logit_scale": float(state["params"]["logit_scale"])}
+
+    def record(self, train_data: dict) -> dict:
+        return {
+            "config": {
+                "model": config_to_dict(self.config),
+                "train": config_to_dict(self.train_config),
+            }
+        }
+
+    def select_best(self, has_validation: bool) -> None:
+        return None
+
+    def check(self, train_data: dict, devices: int) -> tuple[str, ...]:
+        batch_size, num_rows = self.train_config.batch_size, train_data["audio"].shape[0]
+        check_clip_batch(batch_size, devices)
+        if self.train_config.rules().train_partial_batch and num_rows % batch_size == 1:
+            return (
+                "warning: the last batch of each epoch would hold 1 row; it is skipped, as "
+                "torch's BatchNorm1d cannot train on one row",
+            )
+        return ()
+
+    def step_estimate(self) -> dict[str, int]:
+        return clip_step_estimate(self.config, self.train_config.batch_size)
+
+    def step_flops(self) -> int:
+        return clip_step_flops(self.config.audio, self.config.video, self.train_config.batch_size)
+
+
+def clip_run_of(configs: dict) -> ClipRun:
+    """The kind of a run record's ``config``."""
+    return ClipRun(
+        clip_config_from_dict(configs["model"]), train_config_from_dict(configs["train"])
     )
 
 
 def train_clip_run(
-    run_dir,
-    config: ClipConfig,
-    train_config: TrainConfig,
-    train_data: dict,
-    val_data: dict | None,
-    *,
-    epochs: int,
-    checkpoint_every: int,
-    resume: bool,
-    on_epoch_end=None,
-    devices: int | None = None,
-    data_on: str = "auto",
-    device_data_budget: int | None = None,
-    data_fingerprint: str | None = None,
-    tensorboard_dir=None,
+    run_dir, config: ClipConfig, train_config: TrainConfig, train_data, val_data, **options
 ) -> dict:
-    """Trains (or resumes) a run in ``run_dir``; returns the final train state.
-
-    ``devices``: data parallel over that many local devices (default: all of them);
-    ``data_on``/``device_data_budget``: see ``jaxclip.train.host_epoch``. All inputs are validated
-    before anything is written, so a bad invocation leaves no half-made run directory behind.
-    """
-    placement = plan_placement(
-        train_config, train_data, devices=devices, data_on=data_on, budget=device_data_budget
-    )
-    devices_used = placement.mesh.devices.flatten()
-    check_clip_batch(train_config.batch_size, len(devices_used))
-    check_fits(
-        clip_step_estimate(config, train_config.batch_size), devices_used, advice=CLIP_ADVICE
-    )
-    record = run_record(config, train_config, train_data, data_fingerprint)
-    spec = clip_fit_spec(
-        run_dir,
-        record,
-        config,
-        train_config,
-        train_data,
-        val_data,
-        epochs=epochs,
-        checkpoint_every=checkpoint_every,
-        on_epoch_end=on_epoch_end,
-    )
-    spec.tensorboard_dir = tensorboard_dir
-    batch_size, num_rows = train_config.batch_size, train_data["audio"].shape[0]
-    one_row_tail = train_config.rules().train_partial_batch and num_rows % batch_size == 1
-    notes = (
-        (
-            "warning: the last batch of each epoch would hold 1 row; it is skipped, as torch's "
-            "BatchNorm1d cannot train on one row",
-        )
-        if one_row_tail
-        else ()
-    )
-    return train_run(
-        spec,
-        record,
-        lambda: init_clip_train_state(config, train_config),
-        make_clip_epoch_fn(config, train_config, **placement.epoch_options),
-        train_data,
-        resume=resume,
-        notes=notes + placement.notes,
-        mesh=placement.mesh,
-        host_data=placement.host_data,
-    )
+    """``jaxclip.train.run.train_run`` of an AV-CLIP run; returns the final train state."""
+    return train_run(ClipRun(config, train_config), run_dir, train_data, val_data, **options)
 
 
 def load_clip_run(run_dir) -> tuple[ClipConfig, TrainConfig, dict, dict]:
     """(config, train_config, final train state, run record) of a finished CLIP run."""
-    record = load_finished_run(run_dir, KIND)
-    with configs_of(run_dir):
-        config = clip_config_from_dict(record["config"]["model"])
-        train_config = train_config_from_dict(record["config"]["train"])
-    template = jax.eval_shape(lambda: init_clip_train_state(config, train_config))
-    state = load_run_checkpoint(run_dir, record, template)
-    return config, train_config, state, record
+    kind, state, record = load_run(run_dir, KIND, clip_run_of)
+    return kind.config, kind.train_config, state, record
 
 
 MIN_ROWS_PER_DEVICE = 2  # BatchNorm's training statistics need two rows.
 LOGIT_COPIES = 4  # The loss's logits, both softmaxes and their gradient, each batch x batch.
-CLIP_ADVICE = f"lower {field('hidden_dim')}, {field('num_layers')} or {field('batch_size')}"
 
 
 def clip_step_estimate(config: ClipConfig, batch_size: int) -> dict[str, int]:

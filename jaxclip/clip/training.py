@@ -1,6 +1,5 @@
 """The Audio-Video CLIP train step and evaluation, built on the generic epoch scan."""
 
-import dataclasses
 import functools
 
 import jax
@@ -15,7 +14,6 @@ from jaxclip.nn.optim import after_every_gradient, apply_updates, make_optimizer
 from jaxclip.nn.retrieval import bidirectional_retrieval
 from jaxclip.train.chunked import apply_in_chunks, mean_over_batches
 from jaxclip.train.config import TrainConfig
-from jaxclip.train.recipe import recipe_epoch_body, recipe_epoch_fn
 
 
 def init_clip_train_state(config: ClipConfig, train_config: TrainConfig) -> dict:
@@ -41,6 +39,7 @@ def clip_train_step(
     optimizer_steps: int = 1,
     mask=None,
     precision: str = "float32",
+    traced: dict | None = None,
 ) -> tuple:
     """AdamW on the symmetric InfoNCE loss; BatchNorm uses batch statistics.
 
@@ -49,9 +48,17 @@ def clip_train_step(
     rows of a padded partial batch; None (every full batch) leaves the step as it always was.
     ``precision`` is what the matmuls read (``TrainConfig.precision``); the loss, the logit
     scale, BatchNorm and the optimizer stay float32 either way.
+    ``traced``: ``lr_multiplier``, ``leaky_slope`` and ``clamp_logit_scale`` as a program's
+    traced inputs (``jaxclip.clip.run.CLIP_TRACED``), read in place of ``config``'s values
+    (other keys are the optimizer's); None reads the config.
     ``key`` is unused (the CLIP step is deterministic) but keeps the generic step signature.
     """
     del key
+    traced = traced or {}
+    mapping_inputs = {
+        name: traced[name] for name in ("lr_multiplier", "leaky_slope") if name in traced
+    }
+    clamp = traced.get("clamp_logit_scale", config.clamp_logit_scale)
 
     def loss_fn(params):
         audio, video, model_state = apply_clip(
@@ -63,6 +70,7 @@ def clip_train_step(
             train=True,
             mask=mask,
             precision=precision,
+            mapping_inputs=mapping_inputs,
         )
         loss, metrics = symmetric_infonce_loss(audio, video, params["logit_scale"], mask)
         return loss, (metrics, model_state)
@@ -81,94 +89,14 @@ def clip_train_step(
     clamped = jnp.minimum(params["logit_scale"], config.max_logit_scale)
     params = {
         **params,
-        "logit_scale": jnp.where(config.clamp_logit_scale, clamped, params["logit_scale"]),
+        "logit_scale": jnp.where(clamp, clamped, params["logit_scale"]),
     }
     new_state = {**state, "params": params, "model_state": model_state, "opt_state": opt_state}
     return new_state, metrics
 
 
-def bind_clip_step(config: ClipConfig, train_config: TrainConfig):
-    """The run's train step, with its config, optimizer and recipe bound."""
-    return functools.partial(
-        clip_train_step,
-        config=config,
-        optimizer=make_optimizer(train_config.optim),
-        optimizer_steps=train_config.rules().clip_steps_per_batch,
-        precision=train_config.precision,
-    )
-
-
 # torch's BatchNorm1d refuses to train on one row, so the original would stop on a 1-row tail.
 MIN_PARTIAL_CLIP_ROWS = 2
-
-
-# The settings a single run and a sweep's group program take as traced scalars (one value
-# per trial in a group); the others fix shapes or constants (they form a sweep's groups) or
-# set up the initial state. Adam's b1 and b2 stay constants: their bias corrections take
-# log(b) in double, as torch does, which a float32 traced b would round (1e-5 relative).
-CLIP_TRACED = ("lr", "weight_decay", "clamp_logit_scale", "lr_multiplier", "leaky_slope")
-
-
-def clip_hyper(config: ClipConfig, train_config: TrainConfig) -> dict:
-    """The ``CLIP_TRACED`` values of a run's configs."""
-    optim = train_config.optim
-    return {
-        "lr": optim.learning_rate,
-        "weight_decay": optim.weight_decay,
-        "clamp_logit_scale": config.clamp_logit_scale,
-        "lr_multiplier": config.audio.lr_multiplier,
-        "leaky_slope": config.audio.leaky_slope,
-    }
-
-
-def clip_step_with(config: ClipConfig, train_config: TrainConfig):
-    """``make_step(hyper)``: the run's train step with the ``CLIP_TRACED`` settings read from
-    the traced scalars ``hyper``; shapes and the recipe come from the configs."""
-
-    def make_step(hyper):
-        mapping = {"lr_multiplier": hyper["lr_multiplier"], "leaky_slope": hyper["leaky_slope"]}
-        traced = dataclasses.replace(
-            config,
-            audio=dataclasses.replace(config.audio, **mapping),
-            video=dataclasses.replace(config.video, **mapping),
-            clamp_logit_scale=hyper["clamp_logit_scale"],
-        )
-        optim = dataclasses.replace(
-            train_config.optim,
-            learning_rate=hyper["lr"],
-            weight_decay=hyper["weight_decay"],
-        )
-        return bind_clip_step(traced, dataclasses.replace(train_config, optim=optim))
-
-    return make_step
-
-
-def clip_epoch_body(config: ClipConfig, train_config: TrainConfig, batch_sharding=None):
-    """``make_body(hyper)``: the unjitted CLIP epoch from traced hyperparameters, what a
-    sweep's group writes out per trial (``jaxclip.train.recipe.recipe_epoch_body``)."""
-    return recipe_epoch_body(
-        clip_step_with(config, train_config),
-        train_config,
-        min_partial_rows=MIN_PARTIAL_CLIP_ROWS,
-        batch_sharding=batch_sharding,
-    )
-
-
-def make_clip_epoch_fn(
-    config: ClipConfig, train_config: TrainConfig, *, batch_sharding=None, host_chunk_steps=None
-):
-    """The epoch; under a recipe that trains the partial batch, a masked step ends it. Its
-    hyperparameters are traced inputs (``jaxclip.train.recipe.recipe_epoch_fn``), so on
-    device-resident data it equals the same sweep trial bitwise. ``batch_sharding`` and
-    ``host_chunk_steps``: see ``recipe_epoch_fn``."""
-    return recipe_epoch_fn(
-        clip_step_with(config, train_config),
-        clip_hyper(config, train_config),
-        train_config,
-        min_partial_rows=MIN_PARTIAL_CLIP_ROWS,
-        batch_sharding=batch_sharding,
-        host_chunk_steps=host_chunk_steps,
-    )
 
 
 @functools.partial(jax.jit, static_argnames="config")

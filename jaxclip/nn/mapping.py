@@ -65,6 +65,8 @@ def apply_mapping(
     train: bool,
     mask: jax.Array | None = None,
     precision: str = "float32",
+    lr_multiplier=None,
+    leaky_slope=None,
 ) -> tuple[jax.Array, dict]:
     """(B, in_dim) -> (B, out_dim), unnormalised.
 
@@ -72,7 +74,11 @@ def apply_mapping(
     activation flag into the bias slot, and the published checkpoints were trained that way.
     ``mask`` (B,) limits the training-mode BatchNorm statistics to the rows it marks.
     ``precision`` is what the layers' matmuls read (``jaxclip.nn.layers.PRECISIONS``).
+    ``lr_multiplier`` and ``leaky_slope``: a program's traced inputs, read in place of
+    ``config``'s values (a sweep trains trials of several values in one program).
     """
+    lr_multiplier = config.lr_multiplier if lr_multiplier is None else lr_multiplier
+    leaky_slope = config.leaky_slope if leaky_slope is None else leaky_slope
     h, bn_state = apply_batch_norm(
         params["bn"],
         state["bn"],
@@ -83,8 +89,8 @@ def apply_mapping(
         mask=mask,
     )
     for layer in params["layers"]:
-        h = apply_equalized_linear(layer, h, config.lr_multiplier, precision)
-        h = leaky_relu(h, config.leaky_slope)
+        h = apply_equalized_linear(layer, h, lr_multiplier, precision)
+        h = leaky_relu(h, leaky_slope)
     return h, {"bn": bn_state}
 
 

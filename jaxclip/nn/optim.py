@@ -181,5 +181,15 @@ class OptimConfig:
     weight_decay: float = 0.01  # Decoupled, applied to every parameter as torch does.
 
 
-def make_optimizer(optim: OptimConfig):
-    return adamw(optim.learning_rate, optim.b1, optim.b2, optim.eps, optim.weight_decay)
+def make_optimizer(optim: OptimConfig, hyper: dict | None = None):
+    """AdamW of ``optim``. ``hyper``: a program's inputs ``lr`` and ``weight_decay`` (traced
+    scalars, one per trial of a sweep), read in place of ``optim``'s values, so a config never
+    holds a traced value; b1, b2 and eps stay the config's constants (see ``scale_by_adam``)."""
+    hyper = hyper or {}
+    return adamw(
+        hyper.get("lr", optim.learning_rate),
+        optim.b1,
+        optim.b2,
+        optim.eps,
+        hyper.get("weight_decay", optim.weight_decay),
+    )

@@ -5,7 +5,7 @@ host by the epoch's global permutation (drawn on the device from the run's key, 
 the device-resident epoch draws it), sent over, and trained by one jitted ``lax.scan`` over
 the chunk's steps. The next chunk is gathered while the device works on the current one (JAX
 dispatches asynchronously), so at most two chunks are in flight. Steps, keys and batches are
-those of ``jaxclip.train.epoch.epoch_body``; on CPU the two paths train bitwise alike.
+those of ``jaxclip.train.recipe.epoch_body``; on CPU the two paths train bitwise alike.
 """
 
 import jax
@@ -69,15 +69,15 @@ def chunk_steps(data: dict, batch_size: int, budget: int | None, num_batches: in
     return int(min(steps, max(num_batches, 1)))
 
 
-class HostEpoch:
-    """``run_epoch`` for a host-resident dataset; ``fit`` compiles it with ``compile_for``.
+class _HostEpoch:
+    """``run_epoch`` for a host-resident dataset, made by ``jaxclip.train.recipe.make_epoch``;
+    ``fit`` compiles it with ``compile_for``.
 
-    ``make_steps(hyper)`` gives ``(step_fn, partial_step_fn)`` as ``epoch_body`` takes them,
-    built from the traced hyperparameters ``hyper`` (``jaxclip.train.recipe.place_hyper``), which
-    every chunk's program takes as inputs, as the device-resident epoch does; so the two
-    train bitwise alike. ``min_partial_rows`` is ``epoch_body``'s. A memory-mapped dataset's
-    rows are read from its files (``fileio.read_rows``), so only the chunks count in the
-    process's memory, never the pages of the map.
+    ``make_steps(hyper)`` gives ``(step_fn, partial_step_fn)`` of the kind's recipe, built from
+    the traced hyperparameters ``hyper``, which every chunk's program takes as inputs, as the
+    device-resident epoch does; so the two train bitwise alike. ``min_partial_rows`` is the
+    kind's. A memory-mapped dataset's rows are read from its files (``fileio.read_rows``), so
+    only the chunks count in the process's memory, never the pages of the map.
     """
 
     def __init__(

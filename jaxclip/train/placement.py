@@ -21,7 +21,7 @@ from jaxclip.train.host_epoch import (
 class Placement:
     mesh: Mesh
     host_data: bool  # Streamed from the host in chunks of steps, not held on the devices.
-    epoch_options: dict  # For make_clip_epoch_fn / make_prior_epoch_fn.
+    epoch_options: dict  # For jaxclip.train.recipe.make_epoch.
     notes: tuple[str, ...] = ()  # Shown once the run is open.
 
 

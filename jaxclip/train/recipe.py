@@ -1,5 +1,11 @@
-"""A run's recipe made into its epoch: the steps at the run's matmul precision, the partial
-batch where the recipe trains it, and the hyperparameters passed in as traced inputs."""
+"""A kind of run made into its epoch: the kind's step at the run's matmul precision, the partial
+batch where the recipe trains it, and the hyperparameters passed in as traced inputs.
+
+Two constructors: ``epoch_body(kind, hyper)``, the unjitted epoch of traced hyperparameters
+that a sweep's group writes out once per trial, and ``make_epoch(kind)``, what a single run
+compiles: the same body, jitted with the run's own values as the program's inputs (or, for a
+host-resident dataset, streamed in chunks by ``jaxclip.train.host_epoch``).
+"""
 
 import jax
 import jax.numpy as jnp
@@ -7,7 +13,14 @@ import numpy as np
 
 from jaxclip.errors import UserInputError, field
 from jaxclip.train.config import RECIPE_RULES
-from jaxclip.train.epoch import epoch_body, with_matmul_precision
+from jaxclip.train.epoch import (
+    MaskedStepFn,
+    StepFn,
+    epoch_order,
+    partial_batch_rows,
+    with_matmul_precision,
+)
+from jaxclip.train.kind import RunKind
 
 
 def require_min_rows(
@@ -35,10 +48,13 @@ def require_min_rows(
         )
 
 
-def recipe_steps(step_fn, train_config):
-    """``(step, partial_step)`` of a run's recipe: the step at the run's matmul precision, and
+def _recipe_steps(kind: RunKind, hyper: dict, batch_sharding=None):
+    """``(step, partial_step)`` of a kind's recipe: its step at the run's matmul precision, and
     the masked step that trains the partial batch where the recipe keeps it (else None)."""
-    step_fn = with_matmul_precision(step_fn, train_config.matmul_precision)
+    train_config = kind.train_config
+    step_fn = with_matmul_precision(
+        kind.make_step(hyper, batch_sharding), train_config.matmul_precision
+    )
     if not train_config.rules().train_partial_batch:
         return step_fn, None
 
@@ -48,56 +64,101 @@ def recipe_steps(step_fn, train_config):
     return step_fn, partial_step
 
 
-def recipe_epoch_body(make_step, train_config, *, min_partial_rows: int = 1, batch_sharding=None):
-    """``make_body(hyper)``: the unjitted epoch of the recipe whose step is ``make_step(hyper)``,
-    its hyperparameters the traced scalars ``hyper``. What a sweep's group writes out per
-    trial, and what a single run jits (``recipe_epoch_fn``)."""
+def epoch_body(kind: RunKind, hyper: dict, *, batch_sharding=None):
+    """``run_epoch(state, data) -> (state, metrics)``, unjitted: the epoch of ``kind`` whose
+    hyperparameters are the (traced) scalars ``hyper``. What a sweep's group writes out per
+    trial, and what a single run jits (``make_epoch``).
 
-    def make_body(hyper):
-        step_fn, partial_step = recipe_steps(make_step(hyper), train_config)
-        return epoch_body(
-            step_fn,
-            train_config.batch_size,
-            partial_step_fn=partial_step,
-            min_partial_rows=min_partial_rows,
-            batch_sharding=batch_sharding,
-        )
-
-    return make_body
-
-
-def recipe_epoch_fn(
-    make_step,
-    hyper: dict,
-    train_config,
-    *,
-    min_partial_rows: int = 1,
-    batch_sharding=None,
-    host_chunk_steps: int | None = None,
-):
-    """A run's epoch: the recipe's steps ``make_step(hyper)``, with the run's hyperparameter
-    values ``hyper`` passed to the program as inputs, never baked into it
-    (``TracedHyperEpoch``). ``host_chunk_steps`` streams a host-resident dataset in chunks of
-    that many steps (``jaxclip.train.host_epoch.HostEpoch``), with the same traced inputs."""
-    placed = place_hyper(hyper, batch_sharding)
-    if host_chunk_steps:
-        from jaxclip.train.host_epoch import HostEpoch
-
-        return HostEpoch(
-            lambda traced: recipe_steps(make_step(traced), train_config),
-            placed,
-            train_config.batch_size,
-            host_chunk_steps,
-            min_partial_rows=min_partial_rows,
-            batch_sharding=batch_sharding,
-        )
-    body = recipe_epoch_body(
-        make_step, train_config, min_partial_rows=min_partial_rows, batch_sharding=batch_sharding
+    ``state`` holds ``key`` (the run's PRNG key) and ``epoch`` (finished epochs, int32);
+    ``data`` is a dict of (N, ...) device arrays. Each epoch draws a fresh permutation on the
+    device and scans the step over its full batches, so the step compiles once for them. The
+    trailing partial batch is dropped, unless the recipe trains it: then it is zero-padded to
+    the batch size and trained last, with a mask of its real rows (when it has at least
+    ``kind.min_partial_rows``). ``metrics`` holds each step's metrics stacked: (steps, ...).
+    ``batch_sharding`` (``jaxclip.parallel.devices``) splits each gathered batch over a mesh.
+    """
+    step_fn, partial_step_fn = _recipe_steps(kind, hyper, batch_sharding)
+    return _scan_epoch(
+        step_fn,
+        kind.train_config.batch_size,
+        partial_step_fn,
+        kind.min_partial_rows,
+        batch_sharding,
     )
-    return TracedHyperEpoch(body, placed)
 
 
-def place_hyper(values: dict, batch_sharding=None) -> dict:
+def _scan_epoch(
+    step_fn: StepFn,
+    batch_size: int,
+    partial_step_fn: MaskedStepFn | None,
+    min_partial_rows: int,
+    batch_sharding,
+):
+    def gather(data, indices):
+        batch = jax.tree.map(lambda column: column[indices], data)
+        if batch_sharding is None:
+            return batch
+        return jax.lax.with_sharding_constraint(batch, batch_sharding)
+
+    def run_epoch(state: dict, data: dict) -> tuple[dict, dict]:
+        num_rows = jax.tree.leaves(data)[0].shape[0]
+        num_batches = num_rows // batch_size
+        order, step_key = epoch_order(state, num_rows)
+        batches = order[: num_batches * batch_size].reshape(num_batches, batch_size)
+
+        def body(carry, step_inputs):
+            indices, step = step_inputs
+            batch = gather(data, indices)
+            return step_fn(carry, batch, jax.random.fold_in(step_key, step))
+
+        state, metrics = jax.lax.scan(body, state, (batches, jnp.arange(num_batches)))
+        partial_rows = partial_batch_rows(num_rows, batch_size, min_partial_rows)
+        if partial_step_fn is not None and partial_rows:
+            # Padding repeats row order[0]; the mask keeps it out of every statistic.
+            tail = order[num_batches * batch_size :]
+            indices = jnp.concatenate([tail, jnp.full(batch_size - partial_rows, order[0])])
+            batch = gather(data, indices)
+            mask = jnp.arange(batch_size) < partial_rows
+            state, last = partial_step_fn(
+                state, batch, mask, jax.random.fold_in(step_key, num_batches)
+            )
+            metrics = jax.tree.map(
+                lambda stacked, one: jnp.concatenate([stacked, one[None]]), metrics, last
+            )
+        return {**state, "epoch": state["epoch"] + 1}, metrics
+
+    return run_epoch
+
+
+def make_epoch(kind: RunKind, *, batch_sharding=None, host_chunk_steps: int | None = None):
+    """A run's epoch: ``epoch_body`` jitted with the state donated, and the run's own
+    hyperparameter values (``kind.hyper_of()``) passed to the program as inputs, never baked
+    into it. So on device-resident data a run equals the same trial of a sweep bitwise: XLA
+    computes with inputs exactly as it computes each trial, where constants would be folded
+    and rounded otherwise. ``host_chunk_steps`` streams a host-resident dataset in chunks of
+    that many steps (``jaxclip.train.host_epoch``), with the same traced inputs.
+
+    The trainer compiles the result with ``compile_for(state, data)``; it is also callable as
+    ``run_epoch(state, data)``, and ``lower`` gives the program's text.
+    """
+    hyper = _place_hyper(kind.hyper_of(), batch_sharding)
+    if host_chunk_steps:
+        from jaxclip.train.host_epoch import _HostEpoch
+
+        return _HostEpoch(
+            lambda traced: _recipe_steps(kind, traced, batch_sharding),
+            hyper,
+            kind.train_config.batch_size,
+            host_chunk_steps,
+            min_partial_rows=kind.min_partial_rows,
+            batch_sharding=batch_sharding,
+        )
+    return _TracedHyperEpoch(
+        lambda traced: epoch_body(kind, traced, batch_sharding=batch_sharding), hyper
+    )
+
+
+def _place_hyper(values: dict, batch_sharding=None) -> dict:
     """Hyperparameter values as the program's inputs: strongly typed scalars, as a sweep's
     trial-stacked arrays give each trial (a weakly typed Python float would promote
     differently), replicated over the batch's mesh when there is one."""
@@ -110,16 +171,8 @@ def place_hyper(values: dict, batch_sharding=None) -> dict:
     return place_replicated(arrays, replicated)
 
 
-class TracedHyperEpoch:
-    """A jitted epoch whose hyperparameters are inputs of the program, not constants in it.
-
-    ``make_body(hyper)`` builds the unjitted epoch from traced scalars, as each trial of a
-    sweep's group program does (``jaxclip.train.trials``). With a run's own values passed as
-    arguments (``place_hyper``), XLA computes with them exactly as it computes each trial, so
-    a single run equals the same trial of a sweep bitwise; constants baked into the trace
-    would be folded and rounded otherwise. ``compile_for`` is the trainer's entry (as for
-    ``jaxclip.train.host_epoch.HostEpoch``); ``lower`` gives the program's text.
-    """
+class _TracedHyperEpoch:
+    """A jitted epoch whose hyperparameters are inputs of the program, not constants in it."""
 
     def __init__(self, make_body, hyper: dict):
         self.hyper = hyper

@@ -20,12 +20,10 @@ import numpy as np
 
 from jaxclip.crash_hook import crash_point
 from jaxclip.errors import TrainingDivergedError, UserInputError, field
-from jaxclip.parallel.devices import replicated
 from jaxclip.parallel.distributed import (
     host_copy,
     is_main_process,
     is_multi_process,
-    place_replicated,
 )
 from jaxclip.progress import progress
 from jaxclip.runlock import lock_run_dir
@@ -181,42 +179,6 @@ def finish_run(run_dir, record: dict, epochs: int) -> None:
     write_run_record(run_dir, {**record, "epochs": epochs, "finished": True})
 
 
-def train_run(
-    spec: FitSpec,
-    record: dict,
-    init_state: Callable[[], dict],
-    run_epoch,
-    train_data: dict,
-    *,
-    resume: bool,
-    notes: tuple[str, ...] = (),
-    mesh=None,
-    host_data: bool = False,
-) -> dict:
-    """Opens (or resumes) ``spec.run_dir``, trains it to ``spec.epochs`` and marks it finished,
-    under the run's lock; returns the final state. ``notes`` are lines (warnings, notes) shown
-    once the run is open (not before a refusal, so a refused command prints only its error). With a
-    ``mesh`` (``jaxclip.parallel.devices``), the state and the data are replicated over its devices;
-    ``host_data`` leaves the data on the host, for an epoch that streams it."""
-    with open_run(spec.run_dir, record, init_state, resume=resume, epochs=spec.epochs) as (
-        state,
-        records,
-        best,
-    ):
-        main = is_main_process()
-        for note in notes if main else ():
-            print(note, file=sys.stderr)
-        placement = replicated(mesh) if mesh is not None else None
-        arrays = {key: train_data[key] for key in ("audio", "video")}
-        if not host_data:  # A memory-mapped DS/ (RowShards) becomes one array only here.
-            arrays = jax.device_put({k: np.asarray(v) for k, v in arrays.items()}, placement)
-        state = place_replicated(state, placement) if mesh is not None else state
-        state = fit(spec, run_epoch, state, arrays, records, best)
-        if main:
-            finish_run(spec.run_dir, record, spec.epochs)
-    return state
-
-
 def epoch_record(spec: FitSpec, epoch: int, train: dict, state: dict, seconds: float) -> dict:
     """One line of ``metrics.jsonl``: training means, validation, extras, timing."""
     return {
@@ -288,6 +250,21 @@ def record_epoch(spec: FitSpec, epoch: int, record: dict, state: dict, best: Bes
         crash_point("checkpoint-renamed", epoch)
 
 
+def book_epoch(
+    spec: FitSpec, epoch: int, train: dict, state: dict, seconds: float, best: BestEpoch
+) -> dict | None:
+    """A trained epoch's bookkeeping, for a single run and for each trial of a group alike:
+    its metrics line and its checkpoints (``record_epoch``), and that line returned. A
+    non-finite training loss writes nothing of the epoch, only the best epoch held since the
+    last checkpoint (so the last good checkpoint and its best stay), and returns None."""
+    if not math.isfinite(train["loss"]):
+        best.write(spec)
+        return None
+    record = epoch_record(spec, epoch, train, state, seconds)
+    record_epoch(spec, epoch, record, state, best)
+    return record
+
+
 def is_checkpoint_epoch(spec: FitSpec, epoch: int) -> bool:
     return epoch % spec.checkpoint_every == 0 or epoch == spec.epochs
 
@@ -331,18 +308,17 @@ def fit(spec: FitSpec, run_epoch, state: dict, data: dict, records: list[dict], 
                     state, metrics = compiled(state, data)
                 train = epoch_means(metrics)  # Reading the means back waits for the epoch.
                 seconds = time.perf_counter() - started
-                if main and not math.isfinite(train["loss"]):
-                    best.write(spec)
-                check_finite_loss(train, epoch, checkpoint_path(spec.run_dir), saved_epoch)
-                if is_checkpoint_epoch(spec, epoch):
-                    saved_epoch = epoch
+                record = None
                 if main:
                     # With several processes the bookkeeping reads process 0's own replica, so
                     # validation and checkpoints involve no other process.
                     local = host_copy(state) if several else state
-                    record = epoch_record(spec, epoch, train, local, seconds)
+                    record = book_epoch(spec, epoch, train, local, seconds, best)
+                check_finite_loss(train, epoch, checkpoint_path(spec.run_dir), saved_epoch)
+                if is_checkpoint_epoch(spec, epoch):
+                    saved_epoch = epoch
+                if record is not None:
                     records.append(record)
-                    record_epoch(spec, epoch, record, local, best)
                     bar.set_postfix(_postfix(record, spec.select_best), refresh=False)
                     bar.update(1)
                 if spec.on_epoch_end:

@@ -28,6 +28,7 @@ its device count.
 
 import contextlib
 import dataclasses
+import functools
 import math
 import sys
 import time
@@ -42,30 +43,36 @@ from tqdm import tqdm
 
 from jaxclip.fileio import read_json
 from jaxclip.progress import progress
+from jaxclip.train.kind import RunKind
+from jaxclip.train.recipe import epoch_body
+from jaxclip.train.run import fit_spec, run_record
 from jaxclip.train.rundir import RUN_FILE, checkpoint_path
 from jaxclip.train.scalars import scalar_logs
-from jaxclip.train.trainer import (
-    BestEpoch,
-    FitSpec,
-    epoch_record,
-    finish_run,
-    open_run,
-    record_epoch,
-)
+from jaxclip.train.trainer import BestEpoch, FitSpec, book_epoch, finish_run, open_run
 
 
 @dataclasses.dataclass
 class Trial:
-    """One run of a group: where it lives, what its single run would record, its hyperparameters
-    (the same keys for every trial of a group) and its epoch count."""
+    """One run of a group: its kind (whose ``hyper_of`` gives its traced hyperparameters, the
+    same keys for every trial of a group), where it lives and what its single run would
+    record (``jaxclip.train.run.fit_spec`` and ``run_record``), and its epoch count."""
 
     name: str
+    kind: RunKind
     spec: FitSpec
     record: dict
-    init_state: Callable[[], dict]
-    hyper: dict
     epochs: int
     diverged: bool = False
+
+
+def make_trial(name: str, kind: RunKind, run_dir, train, val, *, epochs, checkpoint_every,
+               train_fingerprint=None) -> Trial:  # fmt: skip
+    """The trial that trains as the single run of ``kind`` in ``run_dir`` would."""
+    record = run_record(kind, train, train_fingerprint)
+    spec = fit_spec(
+        kind, run_dir, record, train, val, epochs=epochs, checkpoint_every=checkpoint_every
+    )
+    return Trial(name=name, kind=kind, spec=spec, record=record, epochs=epochs)
 
 
 def is_finished(trial: Trial) -> bool:
@@ -166,8 +173,10 @@ def trial_mesh(devices) -> Mesh | None:
     return Mesh(np.array(devices), (TRIAL_AXIS,)) if len(devices) > 1 else None
 
 
-def _hyper_arrays(trials: list[Trial]) -> dict:
-    return {key: jnp.asarray([trial.hyper[key] for trial in trials]) for key in trials[0].hyper}
+def hyper_arrays(kinds: list[RunKind]) -> dict:
+    """The kinds' traced hyperparameters, stacked on a leading trial axis."""
+    values = [kind.hyper_of() for kind in kinds]
+    return {key: jnp.asarray([value[key] for value in values]) for key in values[0]}
 
 
 def place_group(states, hyper, limits, data, mesh: Mesh | None):
@@ -208,11 +217,16 @@ class _AtOnce:
     def __init__(self, make_body, states, todo, data, devices):
         self.devices = devices
         mesh = trial_mesh(devices)
+        self.replicated = devices[0] if mesh is None else NamedSharding(mesh, PartitionSpec())
         padding = -len(todo) % len(devices)
         lanes = todo + [todo[0]] * padding  # Padded lanes never advance: their limit is 0.
         limits = jnp.asarray([t.epochs for t in todo] + [0] * padding, jnp.int32)
         self.stacked, self.hyper, self.limits, self.data = place_group(
-            stack_trials(states + [states[0]] * padding), _hyper_arrays(lanes), limits, data, mesh
+            stack_trials(states + [states[0]] * padding),
+            hyper_arrays([t.kind for t in lanes]),
+            limits,
+            data,
+            mesh,
         )
         side_by_side = side_by_side_for(devices, len(todo))
         self.layout = "side by side" if side_by_side else "vmapped"
@@ -228,10 +242,12 @@ class _AtOnce:
 
     def advance(self, epoch: int, active: list[bool]):
         """(the epoch's metrics on the host by trial, each trial's state after it); the
-        inactive trials' lanes compute and keep their state."""
+        inactive trials' lanes compute and keep their state. Every copy between host and
+        devices here is explicit: the epoch number in, the metrics out."""
         del active
+        epoch = jax.device_put(np.int32(epoch), self.replicated)
         self.stacked, metrics = self.compiled(
-            self.stacked, self.hyper, self.limits, jnp.int32(epoch), self.data
+            self.stacked, self.hyper, self.limits, epoch, self.data
         )
         return jax.device_get(metrics), self.split(self.stacked)
 
@@ -247,7 +263,7 @@ class _InTurn:
         self.data = jax.device_put(data, device)
         self.lanes = [
             jax.device_put(
-                (stack_trials([state]), _hyper_arrays([trial]), jnp.asarray([trial.epochs])),
+                (stack_trials([state]), hyper_arrays([trial.kind]), jnp.asarray([trial.epochs])),
                 device,
             )
             for state, trial in zip(states, todo, strict=True)
@@ -265,13 +281,12 @@ class _InTurn:
 
     def advance(self, epoch: int, active: list[bool]):
         """As ``_AtOnce.advance``; an inactive trial (finished, diverged or behind) is not run."""
+        epoch = jax.device_put(np.int32(epoch), self.devices[0])
         metrics = {}
         for index, (stacked, hyper, limits) in enumerate(self.lanes):
             if not active[index]:
                 continue
-            stacked, trial_metrics = self.compiled(
-                stacked, hyper, limits, jnp.int32(epoch), self.data
-            )
+            stacked, trial_metrics = self.compiled(stacked, hyper, limits, epoch, self.data)
             self.lanes[index] = (stacked, hyper, limits)
             metrics[index] = jax.device_get(trial_metrics)
         keys = next(iter(metrics.values()), {})
@@ -282,33 +297,35 @@ class _InTurn:
 
 def train_trials(
     trials: list[Trial],
-    make_body,
     train_data: dict,
     *,
     resume: bool,
     label: str,
     devices=None,
     on_epoch_end=None,
-    step_flops: int | None = None,
 ) -> list[Trial]:
-    """Trains one group (trials of equal shapes and batch size) to each trial's epochs.
+    """Trains one group (trials of one kind, of equal shapes and batch size) to each trial's
+    epochs, with the epoch of their kind (``jaxclip.train.recipe.epoch_body``).
 
-    ``step_flops``: one trial's training step's work, which picks the layout on a CPU (see
-    ``in_turn_for``). Finished trials are left alone on resume. Returns the trials that
-    trained here.
+    One trial's training step's work (``RunKind.step_flops``) picks the layout on a CPU (see
+    ``in_turn_for``). Each trained epoch runs under ``transfer_guard("disallow")``, as a
+    single run's does, and is booked per trial by the single run's ``book_epoch``. Finished
+    trials are left alone on resume. Returns the trials that trained here.
     """
     todo = [t for t in trials if not (resume and is_finished(t))]
     if not todo:
         return []
     devices = group_devices(devices or jax.local_devices(), len(todo))
-    in_turn = in_turn_for(devices, step_flops)
+    kind = todo[0].kind
+    make_body = functools.partial(epoch_body, kind)
+    in_turn = in_turn_for(devices, kind.step_flops())
     with contextlib.ExitStack() as stack:
         opened = [
             stack.enter_context(
                 open_run(
                     t.spec.run_dir,
                     t.record,
-                    t.init_state,
+                    t.kind.init_state,
                     resume=resume and (t.spec.run_dir / RUN_FILE).is_file(),
                     epochs=t.epochs,
                 )
@@ -340,24 +357,25 @@ def train_trials(
                     for lane, trial in enumerate(todo)
                 ]
                 started = time.perf_counter()
-                host, lane_states = group.advance(epoch, active)
+                # Any hidden host<->device copy inside the epoch would be a bug: make it raise.
+                with jax.transfer_guard("disallow"):
+                    host, lane_states = group.advance(epoch, active)
                 seconds = time.perf_counter() - started
                 for lane, trial in enumerate(todo):
                     if not active[lane]:
                         continue
                     train = {key: float(np.mean(value[lane])) for key, value in host.items()}
-                    if not math.isfinite(train["loss"]):
+                    record = book_epoch(
+                        trial.spec, epoch, train, lane_states[lane], seconds, bests[lane]
+                    )
+                    if record is None:
                         trial.diverged = True
-                        bests[lane].write(trial.spec)
                         tqdm.write(
                             f"warning: {trial.name}: training loss is {train['loss']} at epoch "
                             f"{epoch}; the trial stops, its last good checkpoint is kept",
                             file=sys.stderr,
                         )
                         continue
-                    state = lane_states[lane]
-                    record = epoch_record(trial.spec, epoch, train, state, seconds)
-                    record_epoch(trial.spec, epoch, record, state, bests[lane])
                     scores[lane] = min(scores[lane], record.get("val_loss", record["train_loss"]))
                     done[lane] = epoch
                     if epoch == trial.epochs:

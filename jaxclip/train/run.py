@@ -1,0 +1,135 @@
+"""A single run of any kind (``jaxclip.train.kind.RunKind``): its record, what the host loop
+needs of it, and training, resuming and loading its run directory."""
+
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from jaxclip import __version__
+from jaxclip.data.pairs import fingerprint
+from jaxclip.memory import check_fits
+from jaxclip.parallel.devices import replicated
+from jaxclip.parallel.distributed import is_main_process, place_replicated
+from jaxclip.train.epoch import samples_per_epoch
+from jaxclip.train.kind import RunKind
+from jaxclip.train.placement import plan_placement
+from jaxclip.train.recipe import make_epoch
+from jaxclip.train.rundir import configs_of, load_finished_run, load_run_checkpoint
+from jaxclip.train.trainer import FitSpec, finish_run, fit, open_run, run_identity
+
+
+def run_record(kind: RunKind, train_data: dict, data_fingerprint: str | None = None) -> dict:
+    """The run's ``run.json``; ``data_fingerprint``: ``fingerprint(train_data)`` when known."""
+    own = kind.record(train_data)
+    return {
+        "kind": kind.name,
+        "version": __version__,
+        "config": own.pop("config"),
+        "data_fingerprint": data_fingerprint or fingerprint(train_data),
+        "num_train": int(train_data["audio"].shape[0]),
+        **own,
+        "finished": False,
+    }
+
+
+def fit_spec(
+    kind: RunKind,
+    run_dir,
+    record: dict,
+    train_data: dict,
+    val_data: dict | None,
+    *,
+    epochs: int,
+    checkpoint_every: int,
+    on_epoch_end=None,
+) -> FitSpec:
+    """What the host loop needs for a run of ``kind`` whose ``run_record`` is ``record`` (a
+    sweep's trials use the same)."""
+    train_config = kind.train_config
+    num_rows = train_data["audio"].shape[0]
+    return FitSpec(
+        run_dir=Path(run_dir),
+        epochs=epochs,
+        checkpoint_every=checkpoint_every,
+        samples_per_epoch=samples_per_epoch(num_rows, train_config, kind.min_partial_rows),
+        learning_rate=train_config.optim.learning_rate,
+        evaluate=(lambda state: kind.evaluate(state, val_data)) if val_data is not None else None,
+        describe=kind.describe,
+        select_best=kind.select_best(val_data is not None),
+        on_epoch_end=on_epoch_end,
+        identity=run_identity(record),
+        progress_label=f"train-{kind.name}",
+    )
+
+
+def train_run(
+    kind: RunKind,
+    run_dir,
+    train_data: dict,
+    val_data: dict | None,
+    *,
+    epochs: int,
+    checkpoint_every: int,
+    resume: bool,
+    on_epoch_end=None,
+    devices: int | None = None,
+    data_on: str = "auto",
+    device_data_budget: int | None = None,
+    data_fingerprint: str | None = None,
+    tensorboard_dir=None,
+) -> dict:
+    """Trains (or resumes) a run of ``kind`` in ``run_dir`` to ``epochs`` and marks it
+    finished, under the run's lock; returns the final train state.
+
+    ``devices``: data parallel over that many local devices (default: all of them);
+    ``data_on``/``device_data_budget``: see ``jaxclip.train.host_epoch``. Every input is
+    checked before anything is written, so a refused invocation leaves no half-made run
+    directory; the kind's warnings and the placement's notes are shown once the run is open.
+    """
+    placement = plan_placement(
+        kind.train_config, train_data, devices=devices, data_on=data_on, budget=device_data_budget
+    )
+    devices_used = placement.mesh.devices.flatten()
+    warnings = kind.check(train_data, len(devices_used))
+    check_fits(kind.step_estimate(), devices_used, advice=kind.advice)
+    record = run_record(kind, train_data, data_fingerprint)
+    spec = fit_spec(
+        kind,
+        run_dir,
+        record,
+        train_data,
+        val_data,
+        epochs=epochs,
+        checkpoint_every=checkpoint_every,
+        on_epoch_end=on_epoch_end,
+    )
+    spec.tensorboard_dir = tensorboard_dir
+    run_epoch = make_epoch(kind, **placement.epoch_options)
+    with open_run(spec.run_dir, record, kind.init_state, resume=resume, epochs=epochs) as (
+        state,
+        records,
+        best,
+    ):
+        main = is_main_process()
+        for note in warnings + placement.notes if main else ():
+            print(note, file=sys.stderr)
+        arrays = {key: train_data[key] for key in ("audio", "video")}
+        where = replicated(placement.mesh)
+        if not placement.host_data:  # A memory-mapped DS/ (RowShards) becomes one array here.
+            arrays = jax.device_put({k: np.asarray(v) for k, v in arrays.items()}, where)
+        state = fit(spec, run_epoch, place_replicated(state, where), arrays, records, best)
+        if main:
+            finish_run(spec.run_dir, record, epochs)
+    return state
+
+
+def load_run(run_dir, name: str, kind_of, which: str = "last") -> tuple[RunKind, dict, dict]:
+    """``(kind, state, record)`` of a finished run of kind ``name``; ``kind_of(configs)``
+    builds the kind from its record's ``config``, and ``which`` names the checkpoint."""
+    record = load_finished_run(run_dir, name)
+    with configs_of(run_dir):
+        kind = kind_of(record["config"])
+    template = jax.eval_shape(kind.init_state)
+    return kind, load_run_checkpoint(run_dir, record, template, which), record

@@ -1,0 +1,281 @@
+"""The training engine's one interface (``jaxclip.train.kind.RunKind``): what each kind of run
+provides, what the engine makes of it (record, host-loop spec, epoch bookkeeping), that no
+config ever holds a traced value, and that a sweep group's epochs run under the transfer
+guard as a single run's do."""
+
+import contextlib
+import dataclasses
+import inspect
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxclip import __version__
+from jaxclip.clip.config import ClipConfig
+from jaxclip.clip.run import ClipRun, clip_run_of, small_variant
+from jaxclip.data.pairs import fingerprint
+from jaxclip.nn.mapping import MappingConfig
+from jaxclip.nn.optim import OptimConfig
+from jaxclip.train import trials as trials_module
+from jaxclip.train.config import TrainConfig, config_to_dict
+from jaxclip.train.kind import RunKind
+from jaxclip.train.recipe import epoch_body
+from jaxclip.train.run import fit_spec, run_record
+from jaxclip.train.rundir import checkpoint_path, read_metrics
+from jaxclip.train.trainer import BestEpoch, book_epoch
+from jaxclip.train.trials import make_trial, train_trials
+from prior.config import PriorConfig, PriorObjective
+from prior.training import PriorRun, prior_run_of
+
+CLIP = ClipRun(small_variant(ClipConfig(), hidden_dim=8, num_layers=2), TrainConfig(batch_size=4))
+PRIOR = PriorRun(
+    PriorConfig(input_dim=6, condition_dim=5, hidden_dim=8, latent_dim=3),
+    PriorObjective(beta=0.5),
+    TrainConfig(batch_size=4, optim=OptimConfig(learning_rate=2e-3, weight_decay=0.1)),
+)
+
+
+def rows(n: int, audio_dim: int, video_dim: int, seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    return {
+        "audio": rng.normal(size=(n, audio_dim)).astype(np.float32),
+        "video": rng.normal(size=(n, video_dim)).astype(np.float32),
+    }
+
+
+def interface_members() -> set[str]:
+    methods = {name for name, _ in inspect.getmembers(RunKind) if not name.startswith("_")}
+    return methods | set(RunKind.__annotations__)
+
+
+@pytest.mark.parametrize("kind", [CLIP, PRIOR], ids=["clip", "prior"])
+def test_each_kind_provides_every_member_of_the_interface(kind):
+    members = interface_members()
+    assert {"init_state", "make_step", "hyper_of", "evaluate", "record", "select_best"} <= members
+    assert {name for name in members if not hasattr(kind, name)} == set()
+    assert {
+        name for name in members if getattr(RunKind, name, None) is getattr(kind, name)
+    } == set()
+
+
+def test_each_kinds_settings_by_hand():
+    assert (CLIP.name, CLIP.min_partial_rows, PRIOR.name, PRIOR.min_partial_rows) == (
+        "clip",
+        2,
+        "prior",
+        1,
+    )
+    assert CLIP.hyper_of() == {
+        "lr": 1e-3,
+        "weight_decay": 0.01,
+        "clamp_logit_scale": False,
+        "lr_multiplier": 0.01,
+        "leaky_slope": 0.2,
+    }
+    assert PRIOR.hyper_of() == {"lr": 2e-3, "weight_decay": 0.1, "beta": 0.5}
+    assert (CLIP.select_best(True), CLIP.select_best(False)) == (None, None)
+    assert (PRIOR.select_best(True), PRIOR.select_best(False)) == ("val_loss", "train_loss")
+    assert CLIP.describe({"params": {"logit_scale": jnp.float32(2.5)}}) == {"logit_scale": 2.5}
+    assert PRIOR.describe({}) == {}
+    assert "\x1fhidden_dim\x1f" in CLIP.advice and "\x1flatent_dim\x1f" in PRIOR.advice
+
+
+def test_a_run_record_is_the_kinds_part_between_the_engines_fields():
+    data = rows(6, 527, 512)
+    record = run_record(CLIP, data)
+    assert list(record) == [
+        "kind",
+        "version",
+        "config",
+        "data_fingerprint",
+        "num_train",
+        "finished",
+    ]
+    assert record == {
+        "kind": "clip",
+        "version": __version__,
+        "config": {
+            "model": config_to_dict(CLIP.config),
+            "train": config_to_dict(CLIP.train_config),
+        },
+        "data_fingerprint": fingerprint(data),
+        "num_train": 6,
+        "finished": False,
+    }
+    assert run_record(CLIP, data, "given")["data_fingerprint"] == "given"
+    data = rows(5, 5, 6)
+    record = run_record(PRIOR, data)
+    assert list(record)[-2:] == ["train_video_mean", "finished"]
+    np.testing.assert_allclose(record["train_video_mean"], data["video"].mean(axis=0), rtol=1e-6)
+    assert list(record["config"]) == ["model", "objective", "train"]
+    # A record's config builds the kind again: what loading a finished run does.
+    stored = json.loads(json.dumps(run_record(CLIP, rows(6, 527, 512))["config"]))
+    assert clip_run_of(stored) == CLIP
+    assert prior_run_of(json.loads(json.dumps(record["config"]))) == PRIOR
+
+
+def test_the_host_loops_spec_reads_the_kind(tmp_path):
+    original = dataclasses.replace(CLIP.train_config, recipe="original")
+    data = rows(9, 527, 512)  # Two batches of 4 and a tail of 1.
+    clip = ClipRun(CLIP.config, original)
+    spec = fit_spec(
+        clip, tmp_path, run_record(clip, data), data, None, epochs=3, checkpoint_every=2
+    )
+    # BatchNorm needs two rows: the 1-row tail is not trained.
+    assert (spec.samples_per_epoch, spec.progress_label, spec.select_best) == (
+        8,
+        "train-clip",
+        None,
+    )
+    assert (spec.epochs, spec.checkpoint_every, spec.learning_rate, spec.evaluate) == (
+        3,
+        2,
+        1e-3,
+        None,
+    )
+    assert spec.identity == {
+        "kind": "clip",
+        "config": run_record(clip, data)["config"],
+        "data_fingerprint": fingerprint(data),
+    }
+    prior = PriorRun(PRIOR.config, PRIOR.objective, original)
+    data = rows(9, 5, 6)
+    spec = fit_spec(
+        prior, tmp_path, run_record(prior, data), data, data, epochs=1, checkpoint_every=1
+    )
+    assert (spec.samples_per_epoch, spec.progress_label, spec.select_best) == (
+        9,
+        "train-prior",
+        "val_loss",
+    )
+    state = prior.init_state()
+    assert set(spec.evaluate(state)) == {"val_loss", "val_kl", "val_mse", "val_kl_per_sample"}
+
+
+def record_tracers(monkeypatch) -> list:
+    """Every traced value any config dataclass is built with, from now on."""
+    seen = []
+    for config_class in (
+        ClipConfig,
+        MappingConfig,
+        OptimConfig,
+        TrainConfig,
+        PriorConfig,
+        PriorObjective,
+    ):
+        original = config_class.__init__
+
+        def checked(self, *args, _original=original, **kwargs):
+            values = list(args) + list(kwargs.values())
+            seen.extend(v for v in values if isinstance(v, jax.core.Tracer))
+            _original(self, *args, **kwargs)
+
+        monkeypatch.setattr(config_class, "__init__", checked)
+    return seen
+
+
+@pytest.mark.parametrize(
+    "kind, data", [(CLIP, rows(8, 527, 512)), (PRIOR, rows(8, 5, 6))], ids=["clip", "prior"]
+)
+def test_the_traced_hyperparameters_reach_the_step_without_a_config(monkeypatch, kind, data):
+    seen = record_tracers(monkeypatch)
+    jax.make_jaxpr(lambda x: MappingConfig(in_dim=x) and x)(1.0)
+    assert len(seen) == 1  # The recorder sees a config built from a traced value.
+    seen.clear()
+    state, hyper = kind.init_state(), kind.hyper_of()
+    data = jax.device_put(data)
+    jaxpr = jax.make_jaxpr(lambda h: epoch_body(kind, h)(state, data))(hyper)
+    assert seen == []
+    # Each hyperparameter is an input the program reads, not a constant folded into it.
+    assert len(jaxpr.jaxpr.invars) == len(jax.tree.leaves(hyper))
+    used = {var for eqn in jaxpr.jaxpr.eqns for var in eqn.invars if not hasattr(var, "val")}
+    assert set(jaxpr.jaxpr.invars) <= used
+
+
+def test_a_traced_learning_rate_moves_the_weights_as_the_same_constant_does():
+    data = jax.device_put(rows(8, 5, 6))
+    state = PRIOR.init_state()
+    constant, _ = jax.jit(epoch_body(PRIOR, PRIOR.hyper_of()))(state, data)
+    traced = jax.jit(lambda s, h: epoch_body(PRIOR, h)(s, data))
+    inputs, _ = traced(state, jax.tree.map(jnp.float32, PRIOR.hyper_of()))
+    doubled, _ = traced(
+        state, {**jax.tree.map(jnp.float32, PRIOR.hyper_of()), "lr": jnp.float32(4e-3)}
+    )
+    for a, b in zip(
+        jax.tree.leaves(constant["params"]), jax.tree.leaves(inputs["params"]), strict=True
+    ):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+    moved = [
+        float(jnp.max(jnp.abs(new - old)))
+        for new, old in zip(
+            jax.tree.leaves(doubled["params"]), jax.tree.leaves(state["params"]), strict=True
+        )
+    ]
+    once = [
+        float(jnp.max(jnp.abs(new - old)))
+        for new, old in zip(
+            jax.tree.leaves(inputs["params"]), jax.tree.leaves(state["params"]), strict=True
+        )
+    ]
+    # Two Adam steps of a larger lr move every weight further (decay included).
+    assert all(d > o for d, o in zip(moved, once, strict=True))
+
+
+def test_book_epoch_writes_a_finite_epoch_and_only_the_held_best_of_a_diverged_one(tmp_path):
+    data = rows(8, 5, 6)
+    record = run_record(PRIOR, data)
+    spec = fit_spec(PRIOR, tmp_path, record, data, None, epochs=4, checkpoint_every=3)
+    (tmp_path / "checkpoints").mkdir()
+    state, best = PRIOR.init_state(), BestEpoch()
+    line = book_epoch(spec, 1, {"loss": 2.0}, state, 0.5, best)
+    assert line == {
+        "epoch": 1,
+        "train_loss": 2.0,
+        "lr": 2e-3,
+        "samples_per_s": 16.0,
+        "epoch_seconds": 0.5,
+    }
+    assert read_metrics(tmp_path) == [line]
+    assert best.meta == {"value": 2.0, "epoch": 1, "metric": "train_loss"}
+    assert not checkpoint_path(tmp_path, "best").exists()  # Held until a checkpoint epoch.
+    assert book_epoch(spec, 2, {"loss": math.nan}, state, 0.5, best) is None
+    assert read_metrics(tmp_path) == [line]  # Nothing of the diverged epoch.
+    assert checkpoint_path(tmp_path, "best").is_file()  # The held best is kept.
+    assert not checkpoint_path(tmp_path).exists()
+
+
+def test_a_groups_epochs_run_under_the_transfer_guard(tmp_path, monkeypatch):
+    levels = []
+    real_guard = jax.transfer_guard
+
+    @contextlib.contextmanager
+    def recording_guard(level):
+        levels.append(level)
+        with real_guard(level):
+            yield
+
+    monkeypatch.setattr(trials_module.jax, "transfer_guard", recording_guard)
+    data = rows(8, 527, 512)
+    group = [
+        make_trial(
+            name,
+            dataclasses.replace(
+                CLIP, train_config=dataclasses.replace(CLIP.train_config, seed=seed)
+            ),
+            tmp_path / name,
+            data,
+            None,
+            epochs=epochs,
+            checkpoint_every=1,
+        )
+        for name, seed, epochs in (("a", 0, 3), ("b", 1, 2))
+    ]
+    trained = train_trials(group, data, resume=False, label="group")
+    assert [t.name for t in trained] == ["a", "b"]
+    assert levels == ["disallow"] * 3  # One guarded program run an epoch.
+    assert [len(read_metrics(tmp_path / n)) for n in ("a", "b")] == [3, 2]
+    assert json.loads((tmp_path / "b" / "run.json").read_text())["finished"] is True
