@@ -22,6 +22,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 WORK = ROOT / "mutants-runs"
 EQUIVALENT = ROOT / "tests" / "mutmut_equivalent.txt"
+# Mutants only a test in another process catches (several devices or processes): mutmut, which
+# runs a mutant against the tests that executed it in-process, never picks those tests.
+ELSEWHERE = ROOT / "tests" / "mutmut_caught_elsewhere.txt"
 CAUGHT = {"killed", "timeout", "segfault"}  # A mutant whose tests fail, hang or crash.
 RESULT_LINE = re.compile(r"^\s*(\S+): (.+)$")
 
@@ -31,12 +34,13 @@ def module_tests() -> dict[str, list[str]]:
     return config["tool"]["steve-audio"]["mutation-modules"]
 
 
-def equivalent_mutants() -> dict[str, str]:
-    """{mutant name: why it is equivalent} from the reviewed file: ``NAME  # WHY`` a line."""
-    if not EQUIVALENT.is_file():
+def equivalent_mutants(path: Path = EQUIVALENT) -> dict[str, str]:
+    """{mutant name: why} from a reviewed file (``EQUIVALENT``: why it is equivalent;
+    ``ELSEWHERE``: which test catches it), ``NAME  # WHY`` a line."""
+    if not path.is_file():
         return {}
     listed = {}
-    for line in EQUIVALENT.read_text().splitlines():
+    for line in path.read_text().splitlines():
         if line.strip() and not line.startswith("#"):
             name, _, why = line.partition("#")
             listed[name.strip()] = why.strip()
@@ -94,13 +98,15 @@ def run_module(module: str, tests: list[str], children: int) -> tuple[int, list[
     )
     seconds = time.perf_counter() - started
     statuses = results(folder)
-    equivalent = equivalent_mutants()
+    equivalent, elsewhere = equivalent_mutants(), equivalent_mutants(ELSEWHERE)
     caught = [name for name, status in statuses.items() if status in CAUGHT]
     listed = [name for name in statuses if name in equivalent and name not in caught]
-    surviving = sorted(set(statuses) - set(caught) - set(listed))
+    apart = [name for name in statuses if name in elsewhere and name not in caught]
+    surviving = sorted(set(statuses) - set(caught) - set(listed) - set(apart))
     print(
         f"{module}: {len(statuses)} mutants, {len(caught)} caught, {len(listed)} equivalent, "
-        f"{len(surviving)} surviving ({seconds / 60:.1f} min)",
+        f"{len(apart)} caught in other processes, {len(surviving)} surviving "
+        f"({seconds / 60:.1f} min)",
         flush=True,
     )
     for name in surviving:

@@ -153,8 +153,15 @@ state = init_clip_train_state(config, train_config)
 data = {"audio": jnp.ones((128, 527)), "video": jnp.ones((128, 512))}
 epoch = make_epoch(ClipRun(config, train_config), batch_sharding=batch_sharding(mesh))
 text = epoch.lower(state, data).compile().as_text()
+# Streamed from the host, each chunk's batch lands split over the devices too (white box: the
+# streamed epoch's own placement of a chunk of one step).
+import numpy as np
+streamed = make_epoch(ClipRun(config, train_config), batch_sharding=batch_sharding(mesh),
+                      host_chunk_steps=1)
+chunk = streamed._put({k: np.asarray(v) for k, v in data.items()}, np.zeros((1, 64), int))
+shards = sorted({s.data.shape for s in chunk["audio"].addressable_shards})
 print(json.dumps({"all_reduce": "all-reduce" in text, "quarter_batch": "f32[16,527]" in text,
-                  "whole_batch": "f32[64,527]" in text}))
+                  "whole_batch": "f32[64,527]" in text, "streamed_shards": shards}))
 """
 
 
@@ -162,7 +169,12 @@ def test_the_batch_is_split_over_the_devices():
     # The oracle above is the math; this checks that the work really is split: XLA's SPMD
     # program holds a quarter of the batch per device and all-reduces across them.
     found, _ = run_python(SHARDED_PROGRAM, **FOUR)
-    assert found == {"all_reduce": True, "quarter_batch": True, "whole_batch": False}, found
+    assert found == {
+        "all_reduce": True,
+        "quarter_batch": True,
+        "whole_batch": False,
+        "streamed_shards": [[1, 16, 527]],
+    }, found
 
 
 # Pins the process to its first core, then asks for the default split and for 3 devices in

@@ -18,13 +18,14 @@ from jaxclip import __version__
 from jaxclip.clip.config import ClipConfig
 from jaxclip.clip.run import ClipRun, clip_run_of, small_variant
 from jaxclip.data.pairs import fingerprint
+from jaxclip.errors import UserInputError
 from jaxclip.nn.mapping import MappingConfig
 from jaxclip.nn.optim import OptimConfig
 from jaxclip.train import trials as trials_module
 from jaxclip.train.config import TrainConfig, config_to_dict
-from jaxclip.train.kind import RunKind
+from jaxclip.train.kind import RunKind, bind_step
 from jaxclip.train.recipe import epoch_body
-from jaxclip.train.run import fit_spec, run_record
+from jaxclip.train.run import fit_spec, load_run, run_record, train_run
 from jaxclip.train.rundir import checkpoint_path, read_metrics
 from jaxclip.train.trainer import BestEpoch, book_epoch
 from jaxclip.train.trials import make_trial, train_trials
@@ -137,6 +138,7 @@ def test_the_host_loops_spec_reads_the_kind(tmp_path):
         1e-3,
         None,
     )
+    assert spec.describe({"params": {"logit_scale": jnp.float32(1.5)}}) == {"logit_scale": 1.5}
     assert spec.identity == {
         "kind": "clip",
         "config": run_record(clip, data)["config"],
@@ -279,3 +281,139 @@ def test_a_groups_epochs_run_under_the_transfer_guard(tmp_path, monkeypatch):
     assert levels == ["disallow"] * 3  # One guarded program run an epoch.
     assert [len(read_metrics(tmp_path / n)) for n in ("a", "b")] == [3, 2]
     assert json.loads((tmp_path / "b" / "run.json").read_text())["finished"] is True
+
+
+def test_bind_step_hands_the_traced_values_to_adamw_and_the_run_precision_to_the_step():
+    seen = {}
+
+    def step(state, batch, key, mask=None, **bound):
+        seen.update(bound, mask=mask)
+        return state, {}
+
+    train_config = TrainConfig(precision="bf16", optim=OptimConfig(learning_rate=9.0))
+    hyper = {"lr": jnp.float32(0.5), "weight_decay": jnp.float32(0.25), "beta": 3.0}
+    bound = bind_step(step, train_config, hyper, config="the model's")
+    bound("state", "batch", "key", mask="rows")
+    assert set(seen) == {"optimizer", "precision", "traced", "config", "mask"}
+    assert (seen["precision"], seen["traced"], seen["config"], seen["mask"]) == (
+        "bf16",
+        hyper,
+        "the model's",
+        "rows",
+    )
+    # AdamW's first step is lr * (sign(g) + wd * p): 0.5 * (1 + 0.25 * 2), not the config's lr.
+    params = {"w": jnp.float32(2.0)}
+    optimizer = seen["optimizer"]
+    updates, _ = optimizer.update({"w": jnp.float32(3.0)}, optimizer.init(params), params)
+    assert float(updates["w"]) == pytest.approx(-0.75, rel=1e-6)
+
+
+def small_prior_run(tmp_path, **options):
+    """A 2-epoch prior run with validation in ``tmp_path / "run"``; (final state, data)."""
+    data = rows(16, 5, 6)
+    options = {"epochs": 2, "checkpoint_every": 1, "resume": False, **options}
+    return train_run(PRIOR, tmp_path / "run", data, data, **options), data
+
+
+def test_a_run_is_written_as_its_record_says_and_loads_back(tmp_path):
+    state, data = small_prior_run(tmp_path, data_fingerprint="given")
+    stored = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert stored == {**run_record(PRIOR, data, "given"), "epochs": 2, "finished": True}
+    assert [set(r) >= {"val_loss", "train_loss"} for r in read_metrics(tmp_path / "run")] == [
+        True,
+        True,
+    ]
+    kind, last, record = load_run(tmp_path / "run", "prior", prior_run_of, "last")
+    assert (kind, record) == (PRIOR, stored)
+    for ours, final in zip(jax.tree.leaves(last), jax.tree.leaves(state), strict=True):
+        np.testing.assert_array_equal(ours, final)
+    _, best, _ = load_run(tmp_path / "run", "prior", prior_run_of, "best")
+    assert int(best["epoch"]) in (1, 2)
+    with pytest.raises(UserInputError, match="is a 'prior' run, expected a 'clip' run"):
+        load_run(tmp_path / "run", "clip", clip_run_of)
+    with pytest.raises(UserInputError, match=r"run\.json: its config is not this tool's"):
+        load_run(tmp_path / "run", "prior", lambda configs: PriorConfig(**configs["train"]))
+
+
+def test_train_run_takes_its_placement_and_shows_the_kinds_warnings(tmp_path, capsys):
+    with pytest.raises(UserInputError, match="only 1 cpu device"):
+        train_run(PRIOR, tmp_path / "two", rows(8, 5, 6), None, epochs=1, checkpoint_every=1,
+                  resume=False, devices=len(jax.devices()) + 1)  # fmt: skip
+    assert not (tmp_path / "two").exists()
+    # A budget below the dataset (704 B) streams it from the host, by default (auto)...
+    small_prior_run(tmp_path, device_data_budget=400)
+    err = capsys.readouterr().err
+    assert "stays on the host and is streamed to the device in chunks of 1 steps" in err
+    # ...and one below two batches (352 B) is refused, naming the field.
+    with pytest.raises(UserInputError) as refused:
+        small_prior_run(tmp_path / "b", device_data_budget=300, data_on="host")
+    assert refused.value.fields == ("device_data_budget",)
+    small_prior_run(tmp_path / "d", device_data_budget=400, data_on="device")
+    assert "streamed" not in capsys.readouterr().err
+    original = dataclasses.replace(CLIP.train_config, recipe="original")
+    train_run(ClipRun(CLIP.config, original), tmp_path / "tail", rows(9, 527, 512), None,
+              epochs=1, checkpoint_every=1, resume=False)  # fmt: skip
+    out, err = capsys.readouterr()
+    assert "warning: the last batch of each epoch would hold 1 row" in err
+    assert "warning" not in out
+
+
+def test_train_run_refuses_a_step_too_large_with_the_kinds_advice(tmp_path):
+    huge = ClipRun(small_variant(ClipConfig(), hidden_dim=10**6, num_layers=10), CLIP.train_config)
+    with pytest.raises(UserInputError) as refused:
+        train_run(huge, tmp_path / "run", rows(8, 527, 512), None, epochs=1, checkpoint_every=1,
+                  resume=False)  # fmt: skip
+    assert refused.value.fields == ("hidden_dim", "num_layers", "batch_size")
+    assert "more than the host's available memory" in str(refused.value)
+    assert not (tmp_path / "run").exists()
+
+
+def test_train_run_hands_the_loop_replicated_state_and_data_and_the_tensorboard(
+    tmp_path, monkeypatch
+):
+    import jaxclip.train.run as run_module
+
+    seen = {}
+
+    def recording_fit(spec, run_epoch, state, data, records, best):
+        seen.update(spec=spec, state=state, data=data, records=records, best=best)
+        return state
+
+    monkeypatch.setattr(run_module, "fit", recording_fit)
+    data = rows(8, 5, 6)
+    train_run(PRIOR, tmp_path / "run", data, None, epochs=3, checkpoint_every=2, resume=False,
+              tensorboard_dir=tmp_path / "tb")  # fmt: skip
+    everywhere = jax.sharding.PartitionSpec()
+    for leaf in jax.tree.leaves((seen["state"], seen["data"])):
+        assert isinstance(leaf.sharding, jax.sharding.NamedSharding)
+        assert leaf.sharding.spec == everywhere
+    np.testing.assert_array_equal(seen["data"]["video"], data["video"])
+    assert (seen["records"], seen["best"]) == ([], {})
+    assert (seen["spec"].tensorboard_dir, seen["spec"].epochs) == (tmp_path / "tb", 3)
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["epochs"] == 3
+
+
+def test_load_run_reads_the_checkpoint_it_is_asked_for_last_by_default(tmp_path, monkeypatch):
+    import jaxclip.train.run as run_module
+
+    small_prior_run(tmp_path)
+    asked = []
+    real = run_module.load_run_checkpoint
+
+    def recording(run_dir, record, template, which="last"):
+        asked.append(which)
+        return real(run_dir, record, template, which)
+
+    monkeypatch.setattr(run_module, "load_run_checkpoint", recording)
+    load_run(tmp_path / "run", "prior", prior_run_of)
+    load_run(tmp_path / "run", "prior", prior_run_of, "best")
+    assert asked == ["last", "best"]
+
+
+def test_only_the_main_process_shows_the_notes_and_finishes_the_run(tmp_path, monkeypatch, capsys):
+    import jaxclip.train.run as run_module
+
+    monkeypatch.setattr(run_module, "is_main_process", lambda: False)
+    small_prior_run(tmp_path, device_data_budget=400)  # A note: streamed from the host.
+    assert "streamed" not in capsys.readouterr().err
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["finished"] is False

@@ -180,6 +180,9 @@ class _HostEpoch:
         self._chunk.lower(state, template, step_indices, key, self.hyper).compile()
         return self.run
 
+    def __call__(self, state, data):
+        return self.run(state, data)
+
     def run(self, state, data):
         """One epoch; returns ``(state, metrics)`` with each step's metrics stacked."""
         num_rows, batch_size = data["audio"].shape[0], self.batch_size
