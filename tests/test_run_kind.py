@@ -58,9 +58,9 @@ def test_each_kind_provides_every_member_of_the_interface(kind):
     members = interface_members()
     assert {"init_state", "make_step", "hyper_of", "evaluate", "record", "select_best"} <= members
     assert {name for name in members if not hasattr(kind, name)} == set()
-    assert {
-        name for name in members if getattr(RunKind, name, None) is getattr(kind, name)
-    } == set()
+    # Each member is the kind's own (a field, or defined on its class), not the Protocol's stub.
+    own = set(vars(type(kind))) | set(type(kind).__dataclass_fields__)
+    assert members - own == set()
 
 
 def test_each_kinds_settings_by_hand():

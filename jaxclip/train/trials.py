@@ -65,8 +65,17 @@ class Trial:
     diverged: bool = False
 
 
-def make_trial(name: str, kind: RunKind, run_dir, train, val, *, epochs, checkpoint_every,
-               train_fingerprint=None) -> Trial:  # fmt: skip
+def make_trial(
+    name: str,
+    kind: RunKind,
+    run_dir,
+    train,
+    val,
+    *,
+    epochs,
+    checkpoint_every,
+    train_fingerprint=None,
+) -> Trial:
     """The trial that trains as the single run of ``kind`` in ``run_dir`` would."""
     record = run_record(kind, train, train_fingerprint)
     spec = fit_spec(
