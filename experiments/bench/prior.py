@@ -15,14 +15,16 @@ import warnings
 import jax
 import numpy as np
 
+from experiments.bench.breakdown import breakdown_lines, products_program, seconds_of
 from experiments.bench.profile import print_epoch_profile
 from experiments.bench.timing import spread, timed_run_epochs
 from experiments.bench.work import host_peak, peak_line, work_line
 from jaxclip.train.recipe import make_epoch
-from jaxclip.train.work import prior_step_flops
+from jaxclip.train.work import prior_layers, prior_step_flops
 from policy_bridge.peers import torch_description, torch_prior_epoch
 from prior.config import PriorConfig, PriorObjective, default_prior_train_config
-from prior.training import PriorRun
+from prior.loss import row_groups
+from prior.training import PriorRun, row_groups_for
 
 
 def _jax_epoch(data, train_config):
@@ -68,20 +70,26 @@ def run_bench_prior(args) -> int:
         f"{args.matmul_precision}; jax {jax.__version__}, "
         f"{torch_description()}, on {device}"
     )
+    kind = PriorRun(PriorConfig(), PriorObjective(), train_config)
     contenders = {
         f"jax {args.precision} (train-prior)": _jax_epoch(data, train_config),
         "torch DataLoader num_workers=2": torch_prior_epoch(data, batch_size, 2, device),
         "torch DataLoader num_workers=0": torch_prior_epoch(data, batch_size, 0, device),
     }
+    # The breakdown's two timings alternate with the contenders in the same rounds, so the
+    # host's state (another tenant's load, above all) is the same for all of them.
+    parts = dict(zip(("products", "epoch"), _breakdown_rounds(kind, data, args.steps), strict=True))
     # The original's DataLoader forks its workers; they only touch torch tensors, never JAX,
     # so JAX's warning about forking a multithreaded process does not apply here.
     warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
-    for one_epoch in contenders.values():
-        one_epoch()  # Warm-up: compilation, allocator, worker start-up paths.
-    seconds = {name: [] for name in contenders}
+    timed = {**contenders, **parts}
+    for one_round in timed.values():
+        one_round()  # Warm-up: compilation, allocator, worker start-up paths.
+    every = {name: [] for name in timed}
     for _ in range(args.rounds):
-        for name, one_epoch in contenders.items():
-            seconds[name].append(one_epoch())
+        for name, one_round in timed.items():
+            every[name].append(one_round())
+    seconds = {name: every[name] for name in contenders}
     rates = {name: rows / statistics.median(times) for name, times in seconds.items()}
     jax_rate = next(iter(rates.values()))
     for name, times in seconds.items():
@@ -103,13 +111,42 @@ def run_bench_prior(args) -> int:
     for name, rate in rates.items():
         peak = peaks[args.precision if name.startswith("jax") else "float32"]
         print(work_line(name, step_flops, rate / batch_size, peak))
+    products_s, epoch_s = (statistics.median(every[name]) / args.steps for name in parts)
+    loop_s = batch_size / jax_rate
+    for line in breakdown_lines(products_s, epoch_s, loop_s, step_flops, peaks[args.precision]):
+        print(line)
     if args.profile:
-        config, objective = PriorConfig(), PriorObjective()
         print_epoch_profile(
             f"jax {args.precision} epoch",
-            make_epoch(PriorRun(config, objective, train_config)),
-            PriorRun(config, objective, train_config).init_state(),
+            make_epoch(kind),
+            kind.init_state(),
             jax.device_put(data),
             args.steps,
         )
     return 0
+
+
+def _breakdown_rounds(kind, data, steps: int):
+    """Two rounds of a step's breakdown, each returning its seconds for ``steps`` steps: the
+    step's products alone, on the row slices the step runs side by side
+    (``prior.training.row_groups_for``), and the compiled epoch."""
+    train_config = kind.train_config
+    slices = [stop - start for start, stop in row_groups(train_config.batch_size, row_groups_for())]
+    run, operands = products_program(
+        prior_layers(kind.config),
+        slices,
+        train_config.precision,
+        train_config.matmul_precision,
+    )
+    device_data = jax.device_put(data)
+    held = {"state": kind.init_state()}
+    epoch = make_epoch(kind).compile_for(held["state"], device_data)
+
+    def one_epoch():
+        held["state"], metrics = epoch(held["state"], device_data)
+        return metrics
+
+    def products() -> float:
+        return sum(seconds_of(lambda: run(operands)) for _ in range(steps))
+
+    return products, lambda: seconds_of(one_epoch)

@@ -2,14 +2,37 @@
 FLOPs a multiply-add), forward and backward. The benches compare it with the rate a step
 reached; a sweep picks its layout by it (``jaxclip.train.trials.in_turn_for``)."""
 
+import dataclasses
+import itertools
+
+
+@dataclasses.dataclass(frozen=True)
+class DenseLayer:
+    """One dense layer's products for a sample: ``inputs -> outputs``, with a gradient reaching
+    the first ``gradient_inputs`` of its input columns (0 where the whole input is data)."""
+
+    inputs: int
+    outputs: int
+    gradient_inputs: int
+
+    def flops(self) -> int:
+        """Its forward product, its weight gradient (as large), and its input gradient for the
+        columns that need one."""
+        return 2 * self.outputs * (2 * self.inputs + self.gradient_inputs)
+
+
+def tower_layers(widths: list[int], input_needs_gradient: bool = False) -> list[DenseLayer]:
+    """The layers of a stack ``widths[0] -> ... -> widths[-1]``: each one's input needs a
+    gradient, except the first's when its input is data."""
+    return [
+        DenseLayer(a, b, a if index or input_needs_gradient else 0)
+        for index, (a, b) in enumerate(itertools.pairwise(widths))
+    ]
+
 
 def tower_products(widths: list[int], input_needs_gradient: bool = False) -> int:
-    """FLOPs per sample of a stack of dense layers ``widths[0] -> ... -> widths[-1]``,
-    forward and backward: each layer's forward product, its weight gradient (as large), and
-    its input gradient, which the first layer skips when its input is data."""
-    layers = [2 * a * b for a, b in zip(widths[:-1], widths[1:], strict=True)]
-    input_gradients = layers if input_needs_gradient else layers[1:]
-    return 2 * sum(layers) + sum(input_gradients)
+    """FLOPs per sample of ``tower_layers``, forward and backward."""
+    return sum(layer.flops() for layer in tower_layers(widths, input_needs_gradient))
 
 
 def clip_step_flops(audio, video, batch_size: int) -> int:
@@ -20,12 +43,17 @@ def clip_step_flops(audio, video, batch_size: int) -> int:
     return batch_size * towers + logits
 
 
-def prior_step_flops(config, batch_size: int) -> int:
-    """One CVAE step. Encoder [visual ‖ condition] -> hidden -> hidden -> (mu, logvar): its
+def prior_layers(config) -> list[DenseLayer]:
+    """The CVAE's layers. Encoder [visual ‖ condition] -> hidden -> hidden -> (mu, logvar): its
     input is data. Decoder [z ‖ condition] -> hidden -> hidden -> visual: the gradient reaches
     z through its first layer, never the condition."""
     hidden, latent = config.hidden_dim, config.latent_dim
-    encoder = tower_products([config.input_dim + config.condition_dim, hidden, hidden, 2 * latent])
-    decoder = tower_products([latent + config.condition_dim, hidden, hidden, config.input_dim])
-    z_gradient = 2 * latent * hidden
-    return batch_size * (encoder + decoder + z_gradient)
+    encoder = tower_layers([config.input_dim + config.condition_dim, hidden, hidden, 2 * latent])
+    first = DenseLayer(latent + config.condition_dim, hidden, latent)
+    rest = tower_layers([hidden, hidden, config.input_dim], input_needs_gradient=True)
+    return [*encoder, first, *rest]
+
+
+def prior_step_flops(config, batch_size: int) -> int:
+    """One CVAE step: ``prior_layers`` on the batch."""
+    return batch_size * sum(layer.flops() for layer in prior_layers(config))
