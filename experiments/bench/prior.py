@@ -127,8 +127,8 @@ def run_bench_prior(args) -> int:
 
 
 def _breakdown_rounds(kind, data, steps: int):
-    """Two rounds of a step's breakdown, each returning its seconds for ``steps`` steps: the
-    step's products alone, on the row slices the step runs side by side
+    """The breakdown's two timings, each a function that runs ``steps`` steps and returns
+    their seconds: the step's products alone, on the row slices the step runs side by side
     (``prior.training.row_groups_for``), and the compiled epoch."""
     train_config = kind.train_config
     slices = [stop - start for start, stop in row_groups(train_config.batch_size, row_groups_for())]
