@@ -16,7 +16,7 @@ import pytest
 
 from experiments.synthetic_video import decode_index, write_video
 from jaxclip.data.dataset_dir import shard_path
-from jaxclip.fileio import save_npz_atomic
+from jaxclip.fileio import file_digest, save_npz_atomic
 from policy_bridge.inspect.figures import STRIP_GAP
 from tests.test_inspect_numbers import DIM, at_angle, basis, planted_goals
 
@@ -76,28 +76,61 @@ def test_neighbours_are_the_rows_nearest_by_construction(cli, tmp_path):
     assert first["neighbours"][0]["strip_problem"] == "no frames: the rows name no source video"
 
 
-def test_the_report_shows_the_task_confusion_and_every_goal(cli, tmp_path):
+ROW_TASKS = ["B", "A", "A", "A", "C", "B", "B", "A"]
+
+
+def test_the_report_shows_what_tasks_each_goal_reaches(cli, tmp_path):
     goals, tasks = planted_goals()
     files = [f"/prompts/{t}/{n}.wav" for n, t in enumerate(tasks)]
     path = write_goals(tmp_path / "goals.npz", goals, tasks, files)
-    np.savez(tmp_path / "rows.npz", video=angle_rows())
-    result = report(cli, path, tmp_path / "rows.npz", tmp_path / "r")
+    np.savez(tmp_path / "rows.npz", video=angle_rows(), task=np.array(ROW_TASKS))
+    result = report(cli, path, tmp_path / "rows.npz", tmp_path / "r", "--top-k", "3")
     assert result.code == 0, result.err
     summary = summary_of(tmp_path / "r")
-    assert summary["task_confusion"] == [
-        {"task": "A", "goals": 3, "confused": 1, "confused_with": "B", "share": 1 / 3},
-        {"task": "B", "goals": 2, "confused": 2, "confused_with": "A", "share": 1.0},
-        {"task": "C", "goals": 1, "confused": 1, "confused_with": "B", "share": 1.0},
+    # By hand, from the angles: A0 -> rows 2, 1, 5 (0, 10, 10 deg); A30 -> 7, 3, 1; A40 ->
+    # 3, 7, 1; B5 -> 1, 2, 5 (5 deg each: rounding orders them); B90 -> 0, 6, 3; C180 ->
+    # 4, 6, 0.
+    neighbours = [[n["row"] for n in goal["neighbours"]] for goal in summary["goals"]]
+    neighbours[3].sort()
+    assert neighbours == [[2, 1, 5], [7, 3, 1], [3, 7, 1], [1, 2, 5], [0, 6, 3], [4, 6, 0]]
+    reach = [goal["reach"] for goal in summary["goals"]]
+    assert [r["top_task"] for r in reach] == ["A", "A", "A", "A", "B", "B"]
+    assert [r["own_task_share"] for r in reach] == [0.666667, 1.0, 1.0, 0.333333, 0.666667,
+                                                    0.333333]  # fmt: skip
+    assert [r["flagged"] for r in reach] == [False, False, False, True, False, True]
+    assert [r["margin"] for r in reach] == [0.333333, 1.0, 1.0, 0.333333, 0.333333, 0.333333]
+    # The top 1 % of 8 rows is one row: each goal's nearest.
+    assert [r["top_share_shares"] for r in reach] == [{"A": 1.0}] * 4 + [{"B": 1.0}, {"C": 1.0}]
+    assert summary["task_reach"] == [
+        {"task": "A", "goals": 3, "own_share": round(8 / 9, 6), "flagged": 0},
+        {"task": "B", "goals": 2, "own_share": 0.5, "flagged": 1},
+        {"task": "C", "goals": 1, "own_share": round(1 / 3, 6), "flagged": 1},
     ]
+    # The table agrees with a count from the neighbour rows the summary lists.
+    for goal in summary["goals"]:
+        own = sum(n["task"] == goal["task"] for n in goal["neighbours"])
+        assert goal["reach"]["own_task_share"] == round(own / len(goal["neighbours"]), 6)
+    # A0 and B5 are 5 degrees apart (cosine 0.9962): one goal in all but name.
+    (group,) = summary["collapsed"]
+    assert (group["goals"], group["labels"], group["tasks"]) == ([0, 3], ["A/0", "B/3"], ["A", "B"])
+    assert group["min_cosine"] == pytest.approx(math.cos(math.radians(5)), abs=1e-6)
+    assert "2 goals collapse into one" in result.err and "A/0, B/3" in result.err
     assert [g["label"] for g in summary["goals"]] == ["A/0", "A/1", "A/2", "B/3", "B/4", "C/5"]
     np.testing.assert_allclose(summary["goal_cosines"][0][3], math.cos(math.radians(5)), atol=1e-6)
     page = PageParts.of(tmp_path / "r" / "index.html")
     for label in ["A/0", "B/4", "C/5"]:
         assert label in page.text
-    assert "33 %" in page.text and "100 %" in page.text
-    for source in page.images:
-        assert (tmp_path / "r" / source).is_file(), source
-    assert {"goal_cosines.png", "map.png", "histograms/goal5.png"} <= set(page.images)
+    assert "89 %" in page.text and "50 %" in page.text and "33 %" in page.text
+    assert page.text.count("mostly another task") == 2
+    assert "Goals that collapse into one" in page.text
+    for number in range(6):
+        assert f"goals/goal{number}.html" in page.links
+        assert (tmp_path / "r" / "goals" / f"goal{number}.html").is_file()
+    assert (tmp_path / "r" / "map.png").is_file() and page.images == ["map.png"]
+    by_margin = PageParts.of(tmp_path / "r" / "by_margin.html")
+    first = [link for link in by_margin.links if link.startswith("goals/")][-6:]  # The table.
+    # Least certain first: margins 1/3 (goals 0, 3, 4, 5, by number), then 1.0 (1, 2).
+    assert first == [f"goals/goal{n}.html" for n in (0, 3, 4, 5, 1, 2)]
 
 
 class PageParts(HTMLParser):
@@ -105,12 +138,17 @@ class PageParts(HTMLParser):
 
     def __init__(self):
         super().__init__()
-        self.images, self.chunks, self.tags = [], [], set()
+        self.images, self.chunks, self.tags, self.links, self.media = [], [], set(), [], []
 
     def handle_starttag(self, tag, attributes):
         self.tags.add(tag)
+        attributes = dict(attributes)
         if tag == "img":
-            self.images.append(dict(attributes)["src"])
+            self.images.append(attributes["src"])
+        if tag == "a":
+            self.links.append(attributes["href"])
+        if tag in ("audio", "video"):
+            self.media.append(attributes["src"])
 
     def handle_data(self, data):
         self.chunks.append(data)
@@ -157,8 +195,17 @@ def indexed_videos(tmp_path_factory) -> Path:
     return root
 
 
+@pytest.fixture(scope="module")
+def other_video(tmp_path_factory) -> Path:
+    """A third video, kept apart from the root so that its search still finds two."""
+    path = tmp_path_factory.mktemp("other") / "c_other.mkv"
+    write_video(path, 4.0, seed=3, audio_codec="pcm_s16le")
+    return path
+
+
 def write_ds(folder: Path, videos: list[Path], starts: list[list[float]], sampling="floor"):
-    """A DS/ by hand: one shard per video with rows at ``starts``; each row's video
+    """A DS/ by hand: one shard per video with rows at ``starts``, its manifest recording
+    each video's size and content hash (the builder's ``file_digest``); each row's video
     embedding is a basis vector, so goal i's nearest row is known."""
     sources, row = [], 0
     for episode, (video, times) in enumerate(zip(videos, starts, strict=True)):
@@ -183,7 +230,8 @@ def write_ds(folder: Path, videos: list[Path], starts: list[list[float]], sampli
                 "episode": episode,
                 "status": "done",
                 "rows": n,
-                "hash": f"h{episode}",
+                "size": video.stat().st_size if video.is_file() else None,
+                "hash": file_digest(video) if video.is_file() else f"h{episode}",
             }
         )
     manifest = {
@@ -268,10 +316,113 @@ def test_a_video_no_longer_there_is_said_and_the_rest_is_written(cli, indexed_vi
     first, second = summary_of(tmp_path / "r")["goals"]
     assert first["neighbours"][0]["strip"] is None
     assert first["neighbours"][0]["strip_problem"] == f"{moved} is no longer there"
-    assert second["neighbours"][0]["strip"] == "strips/goal1_0.jpg"
-    page = PageParts.of(tmp_path / "r" / "index.html")
-    assert f"{moved} is no longer there" in page.text
-    assert "strips/goal1_0.jpg" in page.images and "strips/goal0_0.jpg" not in page.images
+    assert second["neighbours"][0]["strip"] == "strips/row1.jpg"
+    assert f"warning: episode 0: {moved} is no longer there" in result.err
+    assert "1 of 2 windows have no strip" in result.err and "give --videos-root" in result.err
+    page = PageParts.of(tmp_path / "r" / "goals" / "goal0.html")
+    assert f"{moved} is no longer there" in page.text and page.images == []
+    assert PageParts.of(tmp_path / "r" / "goals" / "goal1.html").images == ["../strips/row1.jpg"]
+    assert (
+        f"episode 0: {moved} is no longer there" in PageParts.of(tmp_path / "r" / "index.html").text
+    )
+
+
+def write_video_copy(path: Path, source: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copy(source, path)
+    return path
+
+
+def test_moved_videos_are_found_by_content_never_by_name(
+    cli, indexed_videos, other_video, tmp_path
+):
+    """Two task folders each hold a clip1.mkv; after a move into another layout, with a
+    video that sorts first and a same-named decoy, every strip is still of its own video."""
+    built = tmp_path / "built"
+    plain = write_video_copy(built / "dig" / "clip1.mkv", indexed_videos / "a_plain.mkv")
+    late = write_video_copy(built / "swim" / "clip1.mkv", indexed_videos / "b_late.mkv")
+    ds = write_ds(tmp_path / "ds", [plain, late], [[1.0], [2.0]])
+    moved = tmp_path / "moved"
+    write_video_copy(moved / "a_first" / "extra.mkv", other_video)
+    write_video_copy(moved / "b" / "dig" / "clip1.mkv", other_video)  # Decoy.
+    write_video_copy(moved / "c" / "x" / "clip1.mkv", indexed_videos / "b_late.mkv")
+    write_video_copy(moved / "d" / "renamed.mkv", indexed_videos / "a_plain.mkv")
+    shutil.rmtree(built)
+    goals = write_goals(tmp_path / "goals.npz", [basis(1), basis(0, 1)])
+    result = report(cli, goals, ds, tmp_path / "r", "--top-k", "1", "--videos-root", moved)
+    assert result.code == 0, result.err
+    first, second = (goal["neighbours"][0] for goal in summary_of(tmp_path / "r")["goals"])
+    assert (first["video"], first["video_shown"]) == (
+        str(moved / "d" / "renamed.mkv"),
+        "d/renamed.mkv",
+    )
+    assert (second["video"], second["video_shown"]) == (
+        str(moved / "c" / "x" / "clip1.mkv"),
+        "c/x/clip1.mkv",
+    )
+    assert strip_indices(tmp_path / "r" / first["strip"], 4)[0] == expected_frame(32)
+    assert strip_indices(tmp_path / "r" / second["strip"], 4)[0] == expected_frame(64, LATE_FRAMES)
+    page = PageParts.of(tmp_path / "r" / "goals" / "goal1.html")
+    assert "c/x/clip1.mkv" in page.text
+    # Without the moved one, only the decoy and the extra are there: no strip, and why.
+    shutil.rmtree(moved / "d")
+    shutil.rmtree(moved / "c")
+    result = report(cli, goals, ds, tmp_path / "r", "--top-k", "1", "--videos-root", moved)
+    assert result.code == 0, result.err
+    first = summary_of(tmp_path / "r")["goals"][0]["neighbours"][0]
+    assert first["strip"] is None and first["video"] is None
+    assert (
+        first["strip_problem"]
+        == f"{plain} is no longer there, and no video under {moved} has its content"
+    )
+    assert f"warning: episode 0: {plain} is no longer there, and no video" in result.err
+
+
+def test_a_video_whose_content_changed_in_place_is_not_shown(cli, indexed_videos, tmp_path):
+    video = write_video_copy(tmp_path / "v" / "clip.mkv", indexed_videos / "a_plain.mkv")
+    ds = write_ds(tmp_path / "ds", [video], [[1.0]])
+    shutil.copy(indexed_videos / "b_late.mkv", video)  # Replaced under the same name.
+    goals = write_goals(tmp_path / "goals.npz", [basis(1)])
+    result = report(cli, goals, ds, tmp_path / "r", "--top-k", "1")
+    assert result.code == 0, result.err
+    (neighbour,) = summary_of(tmp_path / "r")["goals"][0]["neighbours"]
+    assert neighbour["strip"] is None
+    assert neighbour["strip_problem"] == f"{video} holds other content than the build read"
+
+
+def test_videos_are_sized_before_they_are_hashed_and_hashed_once(tmp_path):
+    from policy_bridge.inspect.videos import RecordedVideo, find_recorded_videos
+
+    files = {}
+    for name, content in {
+        "a/one.mkv": b"x" * 10,
+        "b/two.mkv": b"y" * 10,
+        "c/big.mkv": b"z" * 99,
+    }.items():
+        files[name] = tmp_path / "root" / name
+        files[name].parent.mkdir(parents=True)
+        files[name].write_bytes(content)
+    hashed = []
+
+    def counting_hash(path):
+        hashed.append(Path(path).name)
+        return file_digest(path)
+
+    recorded = {
+        0: RecordedVideo(tmp_path / "gone" / "one.mkv", 10, file_digest(files["a/one.mkv"])),
+        1: RecordedVideo(tmp_path / "gone" / "two.mkv", 10, file_digest(files["b/two.mkv"])),
+        2: RecordedVideo(tmp_path / "gone" / "three.mkv", 5, "0" * 32),
+        3: RecordedVideo(tmp_path / "gone" / "four.mkv", 10, None),
+    }
+    found = find_recorded_videos(recorded, [0, 1, 2, 3, 9], tmp_path / "root", counting_hash)
+    assert found[0].path == files["a/one.mkv"] and found[1].path == files["b/two.mkv"]
+    assert found[2].path is None and found[3].path is None
+    assert (
+        found[3].problem
+        == f"the build recorded no content hash of {tmp_path / 'gone' / 'four.mkv'}"
+    )
+    assert found[9].problem == "episode 9 names no video"
+    assert sorted(hashed) == ["one.mkv", "two.mkv"]  # big.mkv's size never matched.
 
 
 def test_bad_input_is_one_line_and_exit_2(cli, tmp_path):
@@ -349,14 +500,14 @@ def test_an_earlier_report_is_replaced_whole(cli, tmp_path):
     three = write_goals(tmp_path / "three.npz", [basis(1), basis(0, 1), basis(1, 1)])
     one = write_goals(tmp_path / "one.npz", [basis(1)])
     assert report(cli, three, tmp_path / "rows.npz", tmp_path / "r").code == 0
-    assert (tmp_path / "r" / "histograms" / "goal2.png").is_file()
+    assert (tmp_path / "r" / "goals" / "goal2.html").is_file()
     umask = os.umask(0)
     os.umask(umask)
     assert (tmp_path / "r").stat().st_mode & 0o777 == 0o777 & ~umask  # As mkdir makes it.
     assert report(cli, one, tmp_path / "rows.npz", tmp_path / "r").code == 0
     assert len(summary_of(tmp_path / "r")["goals"]) == 1
-    assert sorted(p.name for p in (tmp_path / "r" / "histograms").iterdir()) == ["goal0.png"]
-    assert summary_of(tmp_path / "r")["task_confusion"] is None  # One task: nothing to compare.
+    assert sorted(p.name for p in (tmp_path / "r" / "goals").iterdir()) == ["goal0.html"]
+    assert summary_of(tmp_path / "r")["task_reach"] is None  # The rows name no task.
     assert sorted(p.name for p in tmp_path.iterdir()) == ["one.npz", "r", "rows.npz", "three.npz"]
 
 
@@ -505,13 +656,15 @@ def test_the_rows_a_report_reads(indexed_videos, tmp_path):
         rows = load_window_rows(
             tmp_path / "part.npz", indexed_videos if "episode" in columns else None
         )
-        assert rows.videos is None and rows.source(0) == (None, None)
+        assert not rows.has_frames and rows.recorded is None and rows.numbered is None
     np.savez(tmp_path / "timed.npz", video=np.zeros((1, 512)), episode=[0], start_s=[1.5])
-    assert load_window_rows(tmp_path / "timed.npz", indexed_videos, frames=False).videos is None
-    assert WindowRows(np.zeros((1, 512)), None, np.zeros(1), None, {0: Path("v")}).source(0) == (
-        None,
-        None,
-    )
+    assert not load_window_rows(tmp_path / "timed.npz", indexed_videos, frames=False).has_frames
+    numbered = load_window_rows(tmp_path / "timed.npz", indexed_videos)
+    assert numbered.has_frames and numbered.place(0) == (0, 1.5)
+    assert numbered.root == indexed_videos
+    (only,) = numbered.find_videos([0]).values()
+    assert (only.path, only.verified) == (indexed_videos / "a_plain.mkv", False)
+    assert WindowRows(np.zeros((1, 512)), None, np.zeros(1), None).place(0) == (None, 0.0)
     # A DS/: its rows mapped, its build's settings, each default where the manifest has none.
     ds = write_ds(tmp_path / "ds", [indexed_videos / "a_plain.mkv"], [[1.0]], "stride")
     manifest = json.loads((ds / "manifest.json").read_text())
@@ -520,7 +673,176 @@ def test_the_rows_a_report_reads(indexed_videos, tmp_path):
     rows = load_window_rows(ds)
     assert isinstance(rows.video, RowShards)
     assert (rows.sampling, rows.resize) == ("stride", "area")
-    assert rows.source(0) == (indexed_videos / "a_plain.mkv", 1.0)
+    assert rows.place(0) == (0, 1.0) and rows.root == indexed_videos
+    assert rows.find_videos([0])[0].path == indexed_videos / "a_plain.mkv"
     manifest["settings"] = {}
     (ds / "manifest.json").write_text(json.dumps(manifest))
     assert (load_window_rows(ds).sampling, load_window_rows(ds).resize) == ("floor", "linear")
+
+
+def clip_frames_and_audio(path: Path):
+    import av
+
+    with av.open(str(path)) as container:
+        frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
+    with av.open(str(path)) as container:
+        rate = container.streams.audio[0].rate
+        audio = np.concatenate([f.to_ndarray().reshape(-1) for f in container.decode(audio=0)])
+    return frames, audio, rate
+
+
+def test_each_window_plays_its_second_from_the_strips_clock(cli, indexed_videos, tmp_path):
+    from policy_bridge.media.audio_io import decode_audio
+
+    videos = [indexed_videos / "a_plain.mkv", indexed_videos / "b_late.mkv"]
+    ds = write_ds(tmp_path / "ds", videos, [[1.0], [1.75]])
+    wav = tmp_path / "prompts" / "dig" / "knock.wav"
+    wav.parent.mkdir(parents=True)
+    import soundfile
+
+    soundfile.write(wav, np.zeros(1600, np.float32), 16000)
+    goals = write_goals(tmp_path / "goals.npz", [basis(0, 1), basis(1)], ["dig", "dig"],
+                        [str(wav), ""])  # fmt: skip
+    result = report(cli, goals, ds, tmp_path / "r", "--top-k", "1")
+    assert result.code == 0, result.err
+    summary = summary_of(tmp_path / "r")
+    (late,) = summary["goals"][0]["neighbours"]
+    assert late["clip"] == "clips/row1.webm"
+    frames, audio, rate = clip_frames_and_audio(tmp_path / "r" / late["clip"])
+    # 32 frames, one a tick from the window's start: the first is the strip's first.
+    assert len(frames) == 32
+    shown = [decode_index(f) for f in frames]
+    assert shown == [expected_frame(56 + t, LATE_FRAMES) for t in range(32)]
+    assert shown[0] == strip_indices(tmp_path / "r" / late["strip"], 4)[0]
+    # The audio: the window's second of the build's 16 kHz mono track, Opus-coded (48 kHz).
+    built = decode_audio(videos[1]).waveform[28_000:44_000]
+    heard = audio[:: rate // 16000][: len(built)]
+    assert rate == 48000 and abs(len(audio) / rate - 1.0) < 0.05
+    lag = np.argmax(np.correlate(heard[:4000], built[:4000], "full")) - 3999
+    assert abs(lag) < 400  # Opus' delay is a few ms.
+    # The prompt's own file plays beside the page, byte for byte.
+    first, second = summary["goals"]
+    assert first["prompt_audio"] == "prompts/goal0.wav" and second["prompt_audio"] is None
+    assert (tmp_path / "r" / first["prompt_audio"]).read_bytes() == wav.read_bytes()
+    page = PageParts.of(tmp_path / "r" / "goals" / "goal0.html")
+    assert page.media == ["../prompts/goal0.wav", "../clips/row1.webm"]
+    assert "../strips/row1.jpg" in page.links  # The strip links to its full-size image.
+    # --no-clips: no clip, the strips stay.
+    result = report(cli, goals, ds, tmp_path / "r2", "--top-k", "1", "--no-clips")
+    assert result.code == 0, result.err
+    (late,) = summary_of(tmp_path / "r2")["goals"][0]["neighbours"]
+    assert late["clip"] is None and late["strip"] == "strips/row1.jpg"
+    assert not (tmp_path / "r2" / "clips").exists()
+
+
+def test_the_top_k_shows_one_window_a_moment(cli, indexed_videos, tmp_path):
+    # Five windows of one video, 0.25 s apart, nearest the goal in order; a second video's.
+    video = indexed_videos / "a_plain.mkv"
+    ds = write_ds(tmp_path / "ds", [video, indexed_videos / "b_late.mkv"],
+                  [[0.5, 0.75, 1.0, 1.25, 1.5], [0.5]])  # fmt: skip
+    goal = basis(1.0, 0.9, 0.8, 0.7, 0.6, 0.5)
+    goals = write_goals(tmp_path / "goals.npz", [goal])
+    result = report(cli, goals, ds, tmp_path / "r", "--top-k", "3", "--no-clips")
+    assert result.code == 0, result.err
+    (entry,) = summary_of(tmp_path / "r")["goals"]
+    # 0.5 s kept; 0.75, 1.0 and 1.25 within a second of it; the other video's; then 1.5.
+    assert [n["row"] for n in entry["neighbours"]] == [0, 4, 5]
+    assert [n["row"] for n in entry["neighbours_moments"]] == [0, 4, 5]
+    assert [n["row"] for n in entry["neighbours_raw"]] == [0, 1, 2]
+    assert summary_of(tmp_path / "r")["shown"] == "moments"
+    result = report(cli, goals, ds, tmp_path / "raw", "--top-k", "3", "--raw-ranking",
+                    "--no-clips")  # fmt: skip
+    assert result.code == 0, result.err
+    raw = summary_of(tmp_path / "raw")
+    assert raw["shown"] == "ranking"
+    assert [n["row"] for n in raw["goals"][0]["neighbours"]] == [0, 1, 2]
+    assert [n["row"] for n in raw["goals"][0]["neighbours_moments"]] == [0, 4, 5]
+    assert [n["strip"] for n in raw["goals"][0]["neighbours"]] == [
+        f"strips/row{r}.jpg" for r in (0, 1, 2)
+    ]
+
+
+def test_bad_goals_and_rows_are_one_line_and_exit_2(cli, tmp_path):
+    rows = tmp_path / "rows.npz"
+    np.savez(rows, video=angle_rows())
+    nan_rows = tmp_path / "nan_rows.npz"
+    broken = angle_rows()
+    broken[5, 0] = np.nan
+    np.savez(nan_rows, video=broken)
+    inf_rows = tmp_path / "inf_rows.npz"
+    broken[5, 0] = np.inf
+    np.savez(inf_rows, video=broken)
+    good = write_goals(tmp_path / "good.npz", [basis(1)])
+    empty = tmp_path / "empty.npz"
+    np.savez(empty, goal=np.zeros((0, 512), np.float32))
+    integer = tmp_path / "int.npz"
+    np.savez(integer, goal=np.ones((1, 512), np.int64))
+    zero = write_goals(tmp_path / "zero.npz", [basis(1), basis(0)])
+    nan_goal = tmp_path / "nan_goal.npz"
+    np.savez(nan_goal, goal=np.full((1, 512), np.nan, np.float32))
+    odd = tmp_path / "odd.npz"
+    np.savez(odd, goal=np.ones((1, 512), np.float32), modality=np.array(["smell"]))
+    cases = [
+        (empty, rows, "goal has shape (0, 512), expected (M, 512), M > 0"),
+        (integer, rows, "goal is int64, not a float array"),
+        (zero, rows, "goal 1 is all zeros"),
+        (nan_goal, rows, "goal holds NaN or Inf"),
+        (odd, rows, "modality 'smell' is not one of audio, text, visual"),
+        (good, nan_rows, f"{nan_rows}: video row 5 holds NaN or Inf"),
+        (good, inf_rows, f"{inf_rows}: video row 5 holds NaN or Inf"),
+    ]
+    for goals, data, message in cases:
+        result = report(cli, goals, data, tmp_path / "report")
+        assert result.code == 2, (goals, result.err)
+        assert message in result.err, (goals, result.err)
+        assert len(result.err.strip().splitlines()) == 1, result.err
+    assert not (tmp_path / "report").exists()
+    # A goal file that names no modality is not called an audio prompt.
+    result = report(cli, good, rows, tmp_path / "report")
+    assert result.code == 0, result.err
+    assert summary_of(tmp_path / "report")["goals"][0]["modality"] == "unknown"
+
+
+def test_zero_rows_are_flagged_and_an_unfinished_build_is_said(cli, indexed_videos, tmp_path):
+    rows = angle_rows()
+    rows[[3, 6]] = 0.0
+    np.savez(tmp_path / "rows.npz", video=rows)
+    goals = write_goals(tmp_path / "goals.npz", [basis(1)])
+    result = report(cli, goals, tmp_path / "rows.npz", tmp_path / "r")
+    assert result.code == 0, result.err
+    summary = summary_of(tmp_path / "r")
+    assert (summary["zero_row_count"], summary["zero_rows"]) == (2, [3, 6])
+    assert "2 rows are all zeros (rows 3, 6)" in PageParts.of(tmp_path / "r" / "index.html").text
+    ds = write_ds(tmp_path / "ds", [indexed_videos / "a_plain.mkv"], [[1.0]])
+    manifest = json.loads((ds / "manifest.json").read_text())
+    manifest["sources"].append(
+        {"path": str(indexed_videos / "b_late.mkv"), "episode": 1, "status": "pending",
+         "size": 1, "hash": "h1"}
+    )  # fmt: skip
+    (ds / "manifest.json").write_text(json.dumps(manifest))
+    result = report(cli, goals, ds, tmp_path / "r2", "--top-k", "1", "--no-clips")
+    assert result.code == 0, result.err
+    warning = f"warning: {ds}: its build has not finished (1 videos pending)"
+    assert result.err.count(warning) == 1
+
+
+def test_shards_still_building_are_not_sent_to_the_merge(cli, tmp_path):
+    folder = tmp_path / "DS"
+    folder.mkdir()
+    source = {"path": "/v/a.mkv", "episode": 0, "status": "pending", "hash": "h", "size": 1}
+    (folder / "manifest.shard-0-of-3.json").write_text(json.dumps({"sources": [source, source]}))
+    done = {**source, "status": "done", "rows": 4}
+    (folder / "manifest.shard-1-of-3.json").write_text(json.dumps({"sources": [done]}))
+    goals = write_goals(tmp_path / "goals.npz", [basis(1)])
+    result = report(cli, goals, folder, tmp_path / "r")
+    assert result.code == 2
+    assert result.err.strip() == (
+        f"error: {folder}: holds the shards of a split build that has not finished (shard 0 "
+        "of 3: 2 videos pending; shard 2 of 3 not started); once every shard has finished, "
+        f"join them with steve-audio build-dataset --merge {folder} --out {folder}"
+    )
+    (folder / "manifest.shard-0-of-3.json").write_text(json.dumps({"sources": [done]}))
+    (folder / "manifest.shard-2-of-3.json").write_text(json.dumps({"sources": [done]}))
+    result = report(cli, goals, folder, tmp_path / "r")
+    assert result.code == 2 and "has not finished" not in result.err
+    assert f"build-dataset --merge {folder} --out {folder}" in result.err

@@ -1,24 +1,40 @@
 """The numbers of ``steve-audio inspect``, without a report: neighbours of hand-built
-embeddings against brute force, the task confusion worked out by hand, the map against an
-eigendecomposition, and the strips' and figures' arithmetic. Milliseconds each."""
+embeddings against brute force, distinct moments, the tasks a goal reaches and the collapsed
+groups worked out by hand, the map against an eigendecomposition, and the strips' and
+figures' arithmetic. Milliseconds each."""
 
 import math
 
 import numpy as np
 import pytest
 
-from policy_bridge.inspect.figures import STRIP_GAP, label_offsets, shown_range, strip_image
+from policy_bridge.inspect.figures import (
+    STRIP_GAP,
+    group_label,
+    label_groups,
+    strip_image,
+    task_style,
+)
+from policy_bridge.inspect.histogram_svg import histogram_svg, shown_range
 from policy_bridge.inspect.neighbours import (
     HISTOGRAM_BINS,
+    NonFiniteRowError,
+    distinct_moments,
     goal_cosines,
-    nearest_other_goal,
     nearest_rows,
     row_map,
-    task_confusion,
     unit_rows,
 )
+from policy_bridge.inspect.page import goal_orders, heat_colour
+from policy_bridge.inspect.reach import (
+    collapsed_groups,
+    goal_reach,
+    task_reach,
+    task_shares,
+    top_share_count,
+)
 from policy_bridge.inspect.report import goal_labels
-from policy_bridge.inspect.strips import strip_offsets, strip_ticks
+from policy_bridge.inspect.strips import clip_ticks, strip_offsets, strip_ticks, window_audio
 
 DIM = 512
 
@@ -86,39 +102,93 @@ def test_k_outside_the_rows_and_zero_rows():
     assert unit_rows(np.zeros((1, 3))).tolist() == [[0.0, 0.0, 0.0]]
 
 
-def test_task_confusion_by_hand():
-    goals, tasks = planted_goals()
-    cosines = goal_cosines(goals)
-    # Nearest other goal: A0 -> B5 (5 deg), A30 -> A40, A40 -> A30, B5 -> A0, B90 -> A40
-    # (50 deg), C180 -> B90 (90 deg).
-    assert nearest_other_goal(cosines).tolist() == [3, 2, 1, 0, 2, 4]
-    confusion = {entry.task: entry for entry in task_confusion(cosines, tasks)}
-    assert [(e.goals, e.confused, e.confused_with) for e in confusion.values()] == [
-        (3, 1, "B"),
-        (2, 2, "A"),
-        (1, 1, "B"),
-    ]
-    assert confusion["A"].share == pytest.approx(1 / 3)
-    assert confusion["A"].record() == {
-        "task": "A",
-        "goals": 3,
-        "confused": 1,
-        "confused_with": "B",
-        "share": 1 / 3,
+def test_rows_with_nan_or_inf_are_refused_and_zero_rows_counted():
+    rows = np.stack([basis(1), basis(0), basis(0, 1), basis(0), basis(1, 1)])
+    found = nearest_rows(basis(1)[None], rows, k=2, chunk=2)
+    assert found.zero_rows.tolist() == [1, 3]
+    for bad in (np.nan, np.inf, -np.inf):
+        broken = rows.copy()
+        broken[3, 5] = bad
+        with pytest.raises(NonFiniteRowError) as error:
+            nearest_rows(basis(1)[None], broken, k=2, chunk=2)
+        assert error.value.row == 3 and str(error.value) == "row 3 holds NaN or Inf"
+
+
+def test_distinct_moments_by_hand():
+    # Episode 0 windows at 0, 0.25, 0.5, 1.0, 1.75 s; episode 1 at 0.25 s.
+    episode = np.array([0, 0, 0, 0, 0, 1])
+    start = np.array([0.0, 0.25, 0.5, 1.0, 1.75, 0.25])
+    ranked = np.array([1, 0, 2, 5, 3, 4])
+    # Row 1 (0.25) kept; 0 and 2 are within a second of it; 5 is another video; 3 (1.0) is
+    # 0.75 s from 0.25: the same moment; 4 (1.75) is 1.5 s away: kept.
+    assert distinct_moments(ranked, episode, start, k=5).tolist() == [1, 5, 4]
+    assert distinct_moments(ranked, episode, start, k=2).tolist() == [1, 5]
+    # Exactly a window apart: two moments.
+    assert distinct_moments(np.array([0, 3]), episode, start, k=2).tolist() == [0, 3]
+    assert distinct_moments(np.array([3, 0]), episode, start, k=2).tolist() == [3, 0]
+    # Rows that name no episode or time: every row a moment of its own.
+    assert distinct_moments(ranked, None, start, k=4).tolist() == [1, 0, 2, 5]
+    assert distinct_moments(ranked, episode, None, k=4).tolist() == [1, 0, 2, 5]
+    assert distinct_moments(ranked, episode, start, k=3, window_seconds=0.2).tolist() == [1, 0, 2]
+
+
+def test_task_shares_and_the_top_share_count_by_hand():
+    assert task_shares(["b", "a", "b", "c", "a", "b"]) == {"b": 0.5, "a": 1 / 3, "c": 1 / 6}
+    assert list(task_shares(["z", "y"])) == ["y", "z"]  # A tie: by name.
+    assert [top_share_count(n) for n in (1, 99, 100, 101, 100_000)] == [1, 1, 1, 2, 1000]
+
+
+def test_a_goals_reach_by_hand():
+    # Goal of task A whose 8 windows are 5 of B and 3 of A: flagged (3/8 < 1/2), top B.
+    reach = goal_reach("A", ["B"] * 5 + ["A"] * 3, ["B", "C", "C"], {"A", "B", "C"})
+    assert (reach.top_task, reach.margin, reach.own_share, reach.flagged) == (
+        "B",
+        0.25,
+        0.375,
+        True,
+    )
+    assert reach.record() == {
+        "top_k_shares": {"B": 0.625, "A": 0.375},
+        "top_share_shares": {"C": 0.666667, "B": 0.333333},
+        "top_task": "B",
+        "margin": 0.25,
+        "own_task_share": 0.375,
+        "flagged": True,
     }
+    half = goal_reach("A", ["A", "B"], ["A"], {"A", "B"})
+    assert (half.own_share, half.flagged, half.margin) == (0.5, False, 0.0)
+    alone = goal_reach("A", ["A"] * 4, ["A"], {"A"})
+    assert (alone.margin, alone.flagged) == (1.0, False)
+    # A goal whose task no row has: never flagged, its own share unknown.
+    stranger = goal_reach("swim", ["A", "B"], ["A"], {"A", "B"})
+    assert stranger.flagged is False and stranger.record()["own_task_share"] is None
 
 
-def test_the_task_that_takes_most_of_a_tasks_goals_is_named():
-    # D's three goals: two nearest E's, one nearest F's; ties between tasks go by name.
-    goals = np.stack([at_angle(a) for a in (0, 100, 200, 2, 102, 204)])
-    tasks = ["D", "D", "D", "E", "E", "F"]
-    confusion = {e.task: e for e in task_confusion(goal_cosines(goals), tasks)}
-    assert (confusion["D"].confused, confusion["D"].confused_with) == (3, "E")
-    goals = np.stack([at_angle(a) for a in (0, 100, 2, 102)])
-    tie = {e.task: e for e in task_confusion(goal_cosines(goals), ["G", "G", "I", "H"])}
-    assert (tie["G"].confused, tie["G"].confused_with) == (2, "H")
-    with pytest.raises(ValueError):
-        task_confusion(goal_cosines(goals[:1]), ["G"])
+def test_the_tasks_reach_by_hand():
+    rows = {"A", "B"}
+    reaches = [
+        goal_reach("A", ["A", "A", "B", "B"], ["A"], rows),  # 2 of 4 own.
+        goal_reach("A", ["B", "B"], ["B"], rows),  # 0 of 2 own: flagged.
+        goal_reach("B", ["B"], ["B"], rows),
+        goal_reach("swim", ["A"], ["A"], rows),
+    ]
+    table = task_reach(reaches, [4, 2, 1, 1])
+    assert [entry.record() for entry in table] == [
+        {"task": "A", "goals": 2, "own_share": round(2 / 6, 6), "flagged": 1},
+        {"task": "B", "goals": 1, "own_share": 1.0, "flagged": 0},
+        {"task": "swim", "goals": 1, "own_share": None, "flagged": 0},
+    ]
+
+
+def test_collapsed_groups_by_hand():
+    # Goals at 0, 5, 9 and 50 degrees, and one at 180: cos 5 deg = 0.9962, cos 4 = 0.9976
+    # join 0-5-9 (0 and 9: 0.9877, joined through 5); the rest stand alone.
+    goals = np.stack([at_angle(a) for a in (0, 5, 9, 50, 180)])
+    assert collapsed_groups(goal_cosines(goals)) == [[0, 1, 2]]
+    assert collapsed_groups(goal_cosines(goals), threshold=0.999) == []
+    far = np.stack([at_angle(a) for a in (0, 100, 2, 101, 200)])
+    assert collapsed_groups(goal_cosines(far)) == [[0, 2], [1, 3]]
+    assert collapsed_groups(goal_cosines(far[:1])) == []
 
 
 def test_goal_labels_are_short_and_unique():
@@ -178,8 +248,11 @@ def test_strip_image_and_figure_helpers():
     assert shown_range(counts, np.array([0.3])) == pytest.approx((-0.05, 0.35))
     assert shown_range(counts, np.array([0.01]), margin=0.0) == pytest.approx((0.0, 0.055))
     assert shown_range(np.zeros_like(counts), np.array([0.99, 0.5])) == pytest.approx((0.45, 1.0))
-    points = np.array([[0.0, 0.0], [0.001, 0.0], [1.0, 1.0], [0.0, 0.002]])
-    assert label_offsets(points, near=0.01) == [(4.0, 4.0), (4.0, 13.0), (4.0, 4.0), (4.0, 22.0)]
+    points = np.array([[0.0, 0.0], [0.001, 0.0], [1.0, 1.0], [0.0, 0.002], [1.0, 1.005]])
+    assert label_groups(points, near=0.01) == [[0, 1, 3], [2, 4]]
+    assert label_groups(points, near=0.0001) == [[0], [1], [2], [3], [4]]
+    assert group_label([0, 3, 5]) == "0, 3, 5"
+    assert group_label(list(range(9))) == "0, 1, 2, 3, 4, 5 … (+3)"
 
 
 def overshooting_rows() -> np.ndarray:
@@ -242,17 +315,45 @@ def test_the_map_draws_its_sample_without_repeats_from_seed_zero():
     assert drawn.sample.tolist() != row_map(rows, max_rows=10, seed=1).sample.tolist()
 
 
-def test_two_goals_compare_and_the_most_frequent_other_task_is_named():
-    pair = task_confusion(goal_cosines(np.stack([at_angle(0), at_angle(10)])), ["x", "y"])
-    assert [(e.task, e.confused, e.confused_with) for e in pair] == [("x", 1, "y"), ("y", 1, "x")]
-    # A's goals sit nearest Z, Z and B: Z is named though B comes first by name. Q's two
-    # goals are each other's nearest: no confusion, no task named.
-    goals = np.stack([at_angle(a) for a in (0, 100, 200, 3, 103, 205, 208, 300, 301)])
-    tasks = ["A", "A", "A", "Z", "Z", "B", "Z", "Q", "Q"]
-    confusion = {e.task: e for e in task_confusion(goal_cosines(goals), tasks)}
-    assert (confusion["A"].confused, confusion["A"].confused_with) == (3, "Z")
-    assert confusion["A"].share == 1.0
-    assert (confusion["Q"].confused, confusion["Q"].confused_with) == (0, None)
-    with pytest.raises(ValueError) as error:
-        task_confusion(goal_cosines(goals[:1]), ["A"])
-    assert str(error.value) == "comparing prompts needs at least two goals"
+def test_clip_ticks_and_window_audio_by_hand():
+    assert clip_ticks(1.0).tolist() == list(range(32, 64))
+    assert clip_ticks(np.float32(2.75)).tolist() == list(range(88, 120))
+    waveform = np.arange(40_000, dtype=np.float32)
+    audio = window_audio(waveform, 1.25)
+    assert audio.dtype == np.float32 and audio.tolist() == list(range(20_000, 36_000))
+    # Past the stream's end: silence, as the builder's features pad it.
+    tail = window_audio(waveform, 2.0)
+    assert tail[:8000].tolist() == list(range(32_000, 40_000)) and not tail[8000:].any()
+
+
+def test_goal_orders_heat_colours_and_task_styles():
+    summary = {
+        "goals": [
+            {"task": "b", "label": "b/1", "reach": {"margin": 0.5}},
+            {"task": "a", "label": "a/2", "reach": {"margin": 0.5}},
+            {"task": "a", "label": "a/1"},
+            {"task": "c", "label": "c/1", "reach": {"margin": 0.25}},
+        ]
+    }
+    assert goal_orders(summary) == {"task": [2, 1, 0, 3], "margin": [3, 0, 1, 2]}
+    assert heat_colour(1.0) == "rgb(255,0,0)" and heat_colour(-1.0) == "rgb(0,0,255)"
+    assert heat_colour(0.0) == "rgb(255,255,255)" and heat_colour(0.5) == "rgb(255,128,128)"
+    assert heat_colour(-0.5) == "rgb(128,128,255)" and heat_colour(7) == "rgb(255,0,0)"
+    styles = [task_style(n) for n in range(80)]
+    assert len({(s["color"], s["marker"]) for s in styles}) == 80
+    assert task_style(20)["color"] == task_style(0)["color"]
+    assert task_style(20)["marker"] != task_style(0)["marker"]
+
+
+def test_the_histogram_svg_draws_each_bin_and_mark():
+    counts = np.zeros(len(HISTOGRAM_BINS) - 1, int)
+    counts[[200, 210, 399]] = [1000, 1, 3]
+    svg = histogram_svg(counts, [0.999, 0.05], "dig <x>")
+    assert svg.count("<rect") == 3 and svg.count('stroke="#c00"') == 2
+    assert "0.000 to 0.005: 1000 windows" in svg and "0.995 to 1.000: 3 windows" in svg
+    assert "dig &lt;x&gt;" in svg and "<x>" not in svg
+    # log(1 + count) heights: 1000 fills the plot (76 px), 1 takes log 2 / log 1001 of it.
+    heights = [float(h) for h in __import__("re").findall(r'height="([0-9.]+)" fill', svg)]
+    assert heights == pytest.approx(
+        [76.0, 76 * math.log(2) / math.log(1001), 76 * math.log(4) / math.log(1001)], abs=0.05
+    )

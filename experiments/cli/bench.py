@@ -8,13 +8,13 @@ from experiments.cli.arguments import (
 )
 from jaxclip.errors import UserInputError
 
-TARGETS = ("clip", "prior", "dataset", "sweep", "stream", "checksum", "gpu")
+TARGETS = ("clip", "prior", "dataset", "sweep", "stream", "checksum", "gpu", "inspect")
 DEVICE_REPORT = "clip --device"  # bench clip --device is a report of its own, with other options.
 # Option -> the benches that read it. Options default to None in the parser, so one typed for a
 # bench that would ignore it is refused, even when typed with its default value.
 APPLIES = {
     "batch_size": {"clip", DEVICE_REPORT, "sweep", "stream"},
-    "rounds": {"clip", DEVICE_REPORT, "prior", "sweep", "checksum", "dataset"},
+    "rounds": {"clip", DEVICE_REPORT, "prior", "sweep", "checksum", "dataset", "inspect"},
     "steps": {"clip", DEVICE_REPORT, "prior", "sweep"},
     "seconds": {"dataset"},
     "size": {"dataset", "sweep"},
@@ -182,6 +182,10 @@ def _bench(args) -> int:
         from experiments.bench.stream import run_bench_stream
 
         return run_bench_stream(args)
+    if args.target == "inspect":
+        from experiments.bench.inspect import run_bench_inspect
+
+        return run_bench_inspect(args)
     if args.target == "dataset":
         from experiments.bench.dataset import run_bench_dataset
 

@@ -37,6 +37,17 @@ def register(subparsers) -> None:
     inspect.add_argument(
         "--strip-frames", type=_strip_frames, default=4, help="frames shown of each window's 16"
     )
+    inspect.add_argument(
+        "--raw-ranking",
+        action="store_true",
+        help="show each goal's top windows as ranked, neighbours of one moment included "
+        "(default: one window a moment)",
+    )
+    inspect.add_argument(
+        "--no-clips",
+        action="store_true",
+        help="no playable clip (frames and audio) of each window: a smaller report",
+    )
     inspect.set_defaults(handler=run_inspect)
 
 
@@ -49,7 +60,35 @@ def run_inspect(args) -> int:
     rows = load_window_rows(args.data, args.videos_root, frames=not args.no_frames)
     check_inputs(goals, rows, args.top_k, args.goals, args.data)
     sources = {"goals_file": str(args.goals), "data": str(args.data)}
-    write_report(goals, rows, args.out, args.top_k, sources, args.strip_frames)
+    summary = write_report(
+        goals,
+        rows,
+        args.out,
+        args.top_k,
+        sources,
+        args.strip_frames,
+        raw=args.raw_ranking,
+        clips=not args.no_clips,
+    )
+    for warning in summary["warnings"]:
+        print(f"warning: {warning}", file=sys.stderr)
+    shown = [n for goal in summary["goals"] for n in goal["neighbours"]]
+    missing = [n for n in shown if n.get("video") is None and n["episode"] is not None]
+    if missing and args.videos_root is None and rows.has_frames:
+        print(
+            f"warning: {len(missing)} of {len(shown)} windows have no strip because their "
+            "videos are not where the build found them: give --videos-root, the folder or "
+            "list of the videos as they are now (they are matched by content)",
+            file=sys.stderr,
+        )
+    for group in summary["collapsed"]:
+        print(
+            f"warning: {len(group['goals'])} goals collapse into one (cosines of "
+            f"{group['min_cosine']:.4f} or more between them: {', '.join(group['labels'][:6])}"
+            f"{' …' if len(group['labels']) > 6 else ''}): the policy is asked for the same "
+            "thing by each",
+            file=sys.stderr,
+        )
     print(
         f"wrote {args.out}: index.html, summary.json ({len(goals['goal'])} goals, top "
         f"{args.top_k} of {len(rows)} windows)",

@@ -1,6 +1,8 @@
 """Paired embedding datasets: loading, validation and fingerprints."""
 
 import hashlib
+import json
+import re
 import sys
 from pathlib import Path
 
@@ -159,6 +161,26 @@ def fingerprint(data: dict[str, np.ndarray]) -> str:
     return digest.hexdigest()
 
 
+def unfinished_shards(folder: Path) -> str:
+    """What is left of a split build in ``folder``, from its shard manifests' names and
+    statuses ("shard 1 of 2: 3 videos pending; shard 2 of 3 not started"), or ""."""
+    from jaxclip.data.dataset_dir import PENDING, SHARD_MANIFEST_GLOB
+
+    left, seen, count = [], set(), 0
+    for manifest in sorted(folder.glob(SHARD_MANIFEST_GLOB)):
+        index, count = map(int, re.findall(r"\d+", manifest.name)[:2])
+        seen.add(index)
+        try:
+            sources = json.loads(manifest.read_text()).get("sources", [])
+        except (OSError, ValueError, AttributeError):
+            continue  # A damaged manifest: the merge names it.
+        pending = sum(isinstance(s, dict) and s.get("status") == PENDING for s in sources)
+        if pending:
+            left.append(f"shard {index} of {count}: {pending} videos pending")
+    left += [f"shard {i} of {count} not started" for i in range(count) if i not in seen]
+    return "; ".join(left)
+
+
 def load_arrays(path, mapped: bool = False) -> dict[str, np.ndarray]:
     """Arrays from an .npz, a torch ``.pt``/``.pth`` dict of tensors, a built ``DS/``, or a
     directory of ``.npy`` files (memory-mapped). ``mapped``: a ``DS/``'s shards stay
@@ -171,9 +193,16 @@ def load_arrays(path, mapped: bool = False) -> dict[str, np.ndarray]:
     if is_npy_dir(path):
         return load_npy_dir(path)
     if path.is_dir() and any(path.glob(SHARD_MANIFEST_GLOB)):
+        merge = f"steve-audio build-dataset {field('merge')} {path} {field('out')} {path}"
+        unfinished = unfinished_shards(path)
+        if unfinished:
+            raise UserInputError(
+                f"{path}: holds the shards of a split build that has not finished "
+                f"({unfinished}); once every shard has finished, join them with {merge}"
+            )
         raise UserInputError(
             f"{path}: holds the shards of a split build but no manifest.json; join them with "
-            f"steve-audio build-dataset {field('merge')} {path} {field('out')} {path}"
+            f"{merge}"
         )
     if path.is_dir():
         raise UserInputError(

@@ -8,6 +8,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from policy_bridge.media.windows import WINDOW_SECONDS
+
 HISTOGRAM_BINS = np.linspace(-1.0, 1.0, 401)  # Cosines fall in [-1, 1]; 0.005 a bin.
 ROW_CHUNK = 65_536  # Rows whose cosines are in memory at once: 64k x M floats.
 MAP_ROWS = 20_000  # At most this many rows fit the map's PCA and are drawn on it.
@@ -28,6 +30,15 @@ class Neighbours:
     rows: np.ndarray  # (M, k) int64 row indices.
     cosines: np.ndarray  # (M, k) float64.
     histogram: np.ndarray  # (M, len(HISTOGRAM_BINS) - 1) int64.
+    zero_rows: np.ndarray  # Indices of rows of length 0 (cosine 0 to every goal).
+
+
+class NonFiniteRowError(ValueError):
+    """A row holds NaN or Inf: no cosine to it means anything."""
+
+    def __init__(self, row: int):
+        super().__init__(f"row {row} holds NaN or Inf")
+        self.row = row
 
 
 def nearest_rows(
@@ -46,8 +57,14 @@ def nearest_rows(
     best_rows = np.zeros((len(goals), 0), np.int64)
     best_cosines = np.zeros((len(goals), 0))
     counts = np.zeros((len(goals), len(HISTOGRAM_BINS) - 1), np.int64)
+    zero_rows = []
     for start in range(0, total, chunk):
-        block = unit_rows(rows[start : start + chunk])
+        raw = np.asarray(rows[start : start + chunk], np.float64)
+        finite = np.isfinite(raw).all(axis=1)
+        if not finite.all():
+            raise NonFiniteRowError(start + int(np.argmin(finite)))
+        zero_rows.append(start + np.flatnonzero(~raw.any(axis=1)))
+        block = unit_rows(raw)
         cosines = np.clip(goals @ block.T, -1.0, 1.0)
         for goal, values in enumerate(cosines):
             counts[goal] += np.histogram(values, HISTOGRAM_BINS)[0]
@@ -60,7 +77,7 @@ def nearest_rows(
         best_cosines = np.take_along_axis(best_cosines, order, axis=1)
         if on_chunk:
             on_chunk(len(block))
-    return Neighbours(best_rows, best_cosines, counts)
+    return Neighbours(best_rows, best_cosines, counts, np.concatenate(zero_rows))
 
 
 def goal_cosines(goals: np.ndarray) -> np.ndarray:
@@ -69,44 +86,32 @@ def goal_cosines(goals: np.ndarray) -> np.ndarray:
     return np.clip(unit @ unit.T, -1.0, 1.0)
 
 
-@dataclasses.dataclass(frozen=True)
-class TaskConfusion:
-    """One task's goals against the goals of every task: how many there are, how many have
-    their nearest other goal in another task, and which other task takes most of them."""
-
-    task: str
-    goals: int
-    confused: int
-    confused_with: str | None  # The other task most often nearest (ties: first by name).
-
-    @property
-    def share(self) -> float:
-        return self.confused / self.goals
-
-    def record(self) -> dict:
-        return {**dataclasses.asdict(self), "share": self.share}
-
-
-def nearest_other_goal(cosines: np.ndarray) -> np.ndarray:
-    """For each goal, the index of the most similar other goal (a tie: the lower index)."""
-    masked = np.array(cosines, np.float64)
-    np.fill_diagonal(masked, -np.inf)
-    return np.argmax(masked, axis=1)
-
-
-def task_confusion(cosines: np.ndarray, tasks: list[str]) -> list[TaskConfusion]:
-    """Per task, in name order, the share of its goals whose nearest other goal belongs to
-    another task: the paper's ambiguity of prompts, for these prompts. Needs two goals."""
-    if len(tasks) < 2:
-        raise ValueError("comparing prompts needs at least two goals")
-    nearest = nearest_other_goal(cosines)
-    result = []
-    for task in sorted(set(tasks)):
-        members = [i for i, name in enumerate(tasks) if name == task]
-        others = [tasks[nearest[i]] for i in members if tasks[nearest[i]] != task]
-        named = sorted(set(others), key=lambda name: (-others.count(name), name))
-        result.append(TaskConfusion(task, len(members), len(others), named[0] if named else None))
-    return result
+def distinct_moments(
+    ranked: np.ndarray,
+    episode: np.ndarray | None,
+    start_s: np.ndarray | None,
+    k: int,
+    window_seconds: float = WINDOW_SECONDS,
+) -> np.ndarray:
+    """The first ``k`` of ``ranked`` (row indices, best first) that are distinct moments: a
+    row whose window starts less than ``window_seconds`` from a kept row's of the same
+    episode shows the same moment and is passed over (the kept one ranks higher). Rows
+    that name no episode or start are each a moment of their own. Fewer than ``k`` come
+    back when ``ranked`` runs out."""
+    if episode is None or start_s is None:
+        return np.asarray(ranked[:k], np.int64)
+    kept: list[int] = []
+    starts_by_episode: dict[int, list[float]] = {}
+    for row in np.asarray(ranked).tolist():
+        if len(kept) == k:
+            break
+        taken = starts_by_episode.setdefault(int(episode[row]), [])
+        start = float(start_s[row])
+        if any(abs(start - other) < window_seconds - 1e-9 for other in taken):
+            continue
+        taken.append(start)
+        kept.append(row)
+    return np.array(kept, np.int64)
 
 
 @dataclasses.dataclass(frozen=True)

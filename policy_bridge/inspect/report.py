@@ -17,21 +17,38 @@ from pathlib import Path
 import numpy as np
 
 from jaxclip import __version__
-from jaxclip.errors import UserInputError
-from jaxclip.fileio import current_umask, read_json, write_json_atomic, write_text_atomic
+from jaxclip.errors import UserInputError, field
+from jaxclip.fileio import (
+    atomic_path,
+    current_umask,
+    read_json,
+    write_json_atomic,
+    write_text_atomic,
+)
 from jaxclip.progress import progress
 from policy_bridge.inspect import figures
+from policy_bridge.inspect.clips import CLIP_SUFFIX, write_clip
 from policy_bridge.inspect.neighbours import (
     HISTOGRAM_BINS,
     ROW_CHUNK,
+    NonFiniteRowError,
+    distinct_moments,
     goal_cosines,
     nearest_rows,
     row_map,
-    task_confusion,
 )
-from policy_bridge.inspect.page import render_page
+from policy_bridge.inspect.page import render_pages
+from policy_bridge.inspect.reach import (
+    COLLAPSE_COSINE,
+    OWN_TASK_SHARE,
+    TOP_SHARE,
+    collapsed_groups,
+    goal_reach,
+    task_reach,
+    top_share_count,
+)
 from policy_bridge.inspect.rows import WindowRows
-from policy_bridge.inspect.strips import STRIP_FRAMES, read_strips
+from policy_bridge.inspect.strips import STRIP_FRAMES, each_strip
 
 REPORT_KIND = "inspect"  # summary.json's "report": what marks a folder as a report to replace.
 DEFAULT_TOP_K = 8
@@ -55,22 +72,26 @@ def check_inputs(goals: dict, rows: WindowRows, k: int, goals_path, data_path) -
             "goals live in MineCLIP's 512-d visual space"
         )
     if k > len(rows):
-        raise UserInputError(f"--top-k {k} is more than the {len(rows)} rows of {data_path}")
+        raise UserInputError(
+            f"{field('top_k')} {k} is more than the {len(rows)} rows of {data_path}"
+        )
+    zero = np.flatnonzero(~goals["goal"].any(axis=1))
+    if zero.size:
+        raise UserInputError(
+            f"{goals_path}: goal {int(zero[0])} is all zeros: it has no direction, so it is "
+            "equally near every window"
+        )
 
 
-def build_summary(goals: dict, rows: WindowRows, k: int, sources: dict):
+def build_summary(goals: dict, rows: WindowRows, k: int, sources: dict, raw: bool = False):
     """(everything the report shows, as JSON: per goal its neighbours, with where each row
-    comes from, and its cosine histogram; the goals' cosines; the task confusion; the map's
-    figures) and the map itself, whose points the picture draws."""
+    comes from, its reach over the rows' tasks and its cosine histogram; the goals' cosines,
+    the collapsed groups and the tasks' reach; the map's figures) and the map itself, whose
+    points the picture draws. ``raw``: the page shows the plain ranking, not one window a
+    moment."""
     labels = goal_labels(goals)
-    bar = progress(total=len(rows), desc="inspect: cosines", unit="row", file=sys.stderr)
-    with bar:
-        found = nearest_rows(goals["goal"], rows.video, k, ROW_CHUNK, bar.update)
+    found, moments = _neighbourhoods(goals["goal"], rows, k, data=sources.get("data"))
     cosines = goal_cosines(goals["goal"])
-    tasks = list(goals["task"])
-    confusion = None
-    if len(set(tasks)) > 1:
-        confusion = [entry.record() for entry in task_confusion(cosines, tasks)]
     mapped = row_map(rows.video)
     summary = {
         "tool": "steve-audio",
@@ -80,41 +101,117 @@ def build_summary(goals: dict, rows: WindowRows, k: int, sources: dict):
         "rows": len(rows),
         "dim": rows.dim,
         "top_k": k,
+        "shown": "ranking" if raw else "moments",
+        "top_share": TOP_SHARE,
+        "top_share_rows": top_share_count(len(rows)),
+        "collapse_cosine": COLLAPSE_COSINE,
+        "own_task_share": OWN_TASK_SHARE,
+        "zero_rows": found.zero_rows[:ZERO_ROWS_LISTED].tolist(),
+        "zero_row_count": int(found.zero_rows.size),
+        "rows_have_tasks": rows.task is not None,
         "histogram_edges": HISTOGRAM_BINS.tolist(),
         "goals": [],
         "goal_cosines": np.round(cosines, 6).tolist(),
-        "task_confusion": confusion,
+        "collapsed": [],
+        "task_reach": None,
         "map": {
             "explained_variance": mapped.explained.tolist(),
             "rows_drawn": len(mapped.sample),
             "goals": np.round(mapped.place(goals["goal"]), 6).tolist(),
         },
+        "warnings": [],
     }
     for number, label in enumerate(labels):
-        neighbours = []
-        for row, cosine in zip(found.rows[number], found.cosines[number], strict=True):
-            video, start = rows.source(int(row))
-            neighbours.append(
-                {
-                    "row": int(row),
-                    "cosine": round(float(cosine), 6),
-                    "episode": None if rows.episode is None else int(rows.episode[row]),
-                    "start_s": None if start is None else round(start, 6),
-                    "video": None if video is None else str(video),
-                    "task": None if rows.task is None else rows.task[row],
-                }
-            )
+        ranking = [_neighbour(rows, row, cos) for row, cos in _ranked(found, number, k)]
+        distinct = [_neighbour(rows, row, found_cosine) for row, found_cosine in moments[number]]
         summary["goals"].append(
             {
                 "label": label,
                 "file": goals["file"][number],
                 "task": goals["task"][number],
                 "modality": goals["modality"][number],
-                "neighbours": neighbours,
+                "neighbours": ranking if raw else distinct,
+                "neighbours_raw": ranking,
+                "neighbours_moments": distinct,
                 "histogram": found.histogram[number].tolist(),
             }
         )
+    if rows.task is not None:
+        _add_reach(summary, found, rows)
+    summary["collapsed"] = [
+        {
+            "goals": group,
+            "labels": [labels[i] for i in group],
+            "tasks": sorted({goals["task"][i] for i in group}),
+            "min_cosine": round(float(min(cosines[i, j] for i in group for j in group)), 6),
+        }
+        for group in collapsed_groups(cosines)
+    ]
+    if rows.unfinished:
+        summary["warnings"].append(
+            f"{sources.get('data')}: its build has not finished ({rows.unfinished} videos "
+            "pending): the report covers the rows written so far"
+        )
     return summary, mapped
+
+
+ZERO_ROWS_LISTED = 20  # Zero-length rows named in summary.json; all are counted.
+POOL_MOMENTS = 16  # Ranked rows read per wanted moment: a moment spans 7 windows at 75 %.
+
+
+def _neighbourhoods(goal: np.ndarray, rows: WindowRows, k: int, data):
+    """(the ranked neighbours of every goal, deep enough for its top 1 % and its ``k``
+    distinct moments, and those moments as (row, cosine) lists). The ranking is read again,
+    deeper, while a goal has fewer than ``k`` moments and rows are left."""
+    depth = min(len(rows), max(top_share_count(len(rows)), POOL_MOMENTS * k))
+    while True:
+        bar = progress(total=len(rows), desc="inspect: cosines", unit="row", file=sys.stderr)
+        with bar:
+            try:
+                found = nearest_rows(goal, rows.video, depth, ROW_CHUNK, bar.update)
+            except NonFiniteRowError as error:
+                raise UserInputError(f"{data}: video {error}") from None
+        moments = []
+        for number in range(len(goal)):
+            kept = distinct_moments(found.rows[number], rows.episode, rows.start_s, k)
+            cosine_of = dict(
+                zip(found.rows[number].tolist(), found.cosines[number].tolist(), strict=True)
+            )
+            moments.append([(int(row), cosine_of[int(row)]) for row in kept])
+        if depth == len(rows) or all(len(m) == k for m in moments):
+            return found, moments
+        depth = min(len(rows), depth * 4)
+
+
+def _ranked(found, number: int, k: int):
+    return zip(found.rows[number][:k].tolist(), found.cosines[number][:k].tolist(), strict=True)
+
+
+def _neighbour(rows: WindowRows, row: int, cosine: float) -> dict:
+    episode, start = rows.place(row)
+    return {
+        "row": int(row),
+        "cosine": round(float(cosine), 6),
+        "episode": episode,
+        "start_s": None if start is None else round(start, 6),
+        "task": None if rows.task is None else rows.task[row],
+    }
+
+
+def _add_reach(summary: dict, found, rows: WindowRows) -> None:
+    """Each goal's ``reach`` over the tasks of its shown neighbours and of its top 1 % of
+    rows, and the reach of each task of the goals."""
+    row_tasks = set(rows.task)
+    wide = summary["top_share_rows"]
+    reaches = []
+    for number, goal in enumerate(summary["goals"]):
+        near = [n["task"] for n in goal["neighbours"]]
+        widest = [rows.task[row] for row in found.rows[number][:wide].tolist()]
+        reach = goal_reach(goal["task"], near, widest, row_tasks)
+        goal["reach"] = reach.record()
+        reaches.append(reach)
+    counts = [len(goal["neighbours"]) for goal in summary["goals"]]
+    summary["task_reach"] = [entry.record() for entry in task_reach(reaches, counts)]
 
 
 def write_report(
@@ -124,17 +221,22 @@ def write_report(
     k: int = DEFAULT_TOP_K,
     sources: dict | None = None,
     strip_frames: int = STRIP_FRAMES,
+    raw: bool = False,
+    clips: bool = True,
 ) -> dict:
-    """Writes the report of ``goals`` against ``rows`` to ``out``; returns its summary."""
+    """Writes the report of ``goals`` against ``rows`` to ``out``; returns its summary,
+    whose ``warnings`` say what the report could not show."""
     out = Path(out)
     _check_out(out)
-    summary, mapped = build_summary(goals, rows, k, sources or {})
+    summary, mapped = build_summary(goals, rows, k, sources or {}, raw)
     out.parent.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
-        _write_pictures(work, summary, rows, mapped, strip_frames)
+        _write_media(work, summary, rows, mapped, strip_frames, clips)
         write_json_atomic(work / "summary.json", summary)
-        write_text_atomic(work / "index.html", render_page(summary))
+        for name, text in render_pages(summary).items():
+            (work / name).parent.mkdir(parents=True, exist_ok=True)
+            write_text_atomic(work / name, text)
         os.chmod(work, 0o777 & ~current_umask())  # mkdtemp's 0700 would surprise readers.
         _replace(work, out)
     finally:
@@ -171,56 +273,109 @@ def _replace(work: Path, out: Path) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
-def _write_pictures(work: Path, summary: dict, rows: WindowRows, mapped, strip_frames) -> None:
+def _write_media(work: Path, summary: dict, rows: WindowRows, mapped, strip_frames, clips):
     goals = summary["goals"]
-    labels = [goal["label"] for goal in goals]
-    figures.write_heat_map(work / "goal_cosines.png", np.array(summary["goal_cosines"]), labels)
-    goal_points = np.array(summary["map"]["goals"])
     figures.write_map(
         work / "map.png",
         mapped.points,
-        goal_points,
-        labels,
+        np.array(summary["map"]["goals"]),
         [goal["task"] for goal in goals],
+        None if rows.task is None else [rows.task[i] for i in mapped.sample.tolist()],
         mapped.explained,
     )
-    for number, goal in enumerate(goals):
-        goal["histogram_image"] = f"histograms/goal{number}.png"
-        top = np.array([n["cosine"] for n in goal["neighbours"]])
-        figures.write_histogram(
-            work / goal["histogram_image"], np.array(goal["histogram"]), top, goal["label"]
-        )
-    _write_strips(work, goals, rows, strip_frames)
+    _copy_prompts(work, summary)
+    _write_strips(work, summary, rows, strip_frames, clips)
 
 
-def _write_strips(work: Path, goals: list[dict], rows: WindowRows, strip_frames: int) -> None:
-    """Each neighbour's strip, or why it has none (``strip_problem``)."""
-    windows, places = [], []
-    for number, goal in enumerate(goals):
-        for rank, neighbour in enumerate(goal["neighbours"]):
-            neighbour["strip"] = None
-            if rows.videos is None or neighbour["start_s"] is None:
-                neighbour["strip_problem"] = "no frames: the rows name no source video"
-                continue
-            if neighbour["video"] is None:
-                neighbour["strip_problem"] = f"episode {neighbour['episode']} names no video"
-                continue
-            windows.append((Path(neighbour["video"]), neighbour["start_s"]))
-            places.append((number, rank))
-    videos = len({path for path, _ in windows})
+def _copy_prompts(work: Path, summary: dict) -> None:
+    """Each ``.wav`` prompt's own file beside the page, for its player."""
+    for number, goal in enumerate(summary["goals"]):
+        goal["prompt_audio"] = None
+        source = Path(goal["file"]) if goal["file"] else None
+        if source is None or source.suffix.lower() != ".wav" or not source.is_file():
+            continue
+        goal["prompt_audio"] = f"prompts/goal{number}.wav"
+        (work / "prompts").mkdir(exist_ok=True)
+        with atomic_path(work / goal["prompt_audio"], suffix=".wav") as tmp:
+            shutil.copyfile(source, tmp)
+
+
+def _write_strips(work: Path, summary: dict, rows: WindowRows, strip_frames: int, clips) -> None:
+    """Each shown neighbour's strip and clip (one per row, shared by the goals that show
+    it), or why it has none (``strip_problem``), and each neighbour's video path."""
+    goals = summary["goals"]
+    shown = [n for goal in goals for n in goal["neighbours"]]
+    every = [n for goal in goals for key in NEIGHBOUR_LISTS for n in goal[key]]
+    found = {}
+    if rows.has_frames:
+        found = rows.find_videos({n["episode"] for n in shown})
+    root = rows.root
+    for neighbour in every:
+        video = found.get(neighbour["episode"])
+        neighbour["video"] = None if video is None or video.path is None else str(video.path)
+        neighbour["video_shown"] = _relative(video.path, root) if video and video.path else None
+        neighbour["video_verified"] = None if video is None else video.verified
+    for episode, video in sorted(found.items()):
+        if video.problem:
+            summary["warnings"].append(f"episode {episode}: {video.problem}")
+    windows, places = {}, []
+    for neighbour in shown:
+        neighbour.update(strip=None, clip=None, strip_ticks=None)
+        video = found.get(neighbour["episode"])
+        if not rows.has_frames or neighbour["start_s"] is None:
+            neighbour["strip_problem"] = "no frames: the rows name no source video"
+            continue
+        if video.problem:
+            neighbour["strip_problem"] = video.problem
+            continue
+        windows.setdefault(neighbour["row"], (video.path, neighbour["start_s"]))
+        places.append(neighbour)
+    order = list(windows)
+    videos = len({path for path, _ in windows.values()})
     bar = progress(
         total=videos, desc="inspect: frames", unit="video", file=sys.stderr, disable=not videos
     )
+    made = {}
     with bar:
-        strips = read_strips(
-            windows, rows.sampling, rows.resize, strip_frames, lambda: bar.update(1)
-        )
-    for (number, rank), strip in zip(places, strips, strict=True):
-        neighbour = goals[number]["neighbours"][rank]
-        neighbour["strip_ticks"] = strip.ticks.tolist()
-        if strip.problem:
-            neighbour["strip_problem"] = strip.problem
-            continue
-        neighbour["strip"] = f"strips/goal{number}_{rank}.jpg"
-        neighbour["strip_problem"] = None
-        figures.write_strip(work / neighbour["strip"], strip.frames)
+        for number, strip in each_strip(
+            [windows[row] for row in order],
+            rows.sampling,
+            rows.resize,
+            strip_frames,
+            clips=clips,
+            audio_stream=rows.audio_stream,
+            on_video=lambda: bar.update(1),
+        ):
+            made[order[number]] = _write_window(work, order[number], strip, clips)
+    for neighbour in places:
+        neighbour.update(made[neighbour["row"]])
+    if shown and places and not any(n["strip"] for n in shown):
+        summary["warnings"].append("no strip could be read: none of the videos is readable")
+
+
+NEIGHBOUR_LISTS = ("neighbours_raw", "neighbours_moments")
+
+
+def _write_window(work: Path, row: int, strip, clips: bool) -> dict:
+    """The files of one window: its strip and, with ``clips``, its clip; their names."""
+    written = {"strip_ticks": strip.ticks.tolist(), "strip_problem": strip.problem}
+    if strip.problem:
+        return written
+    written["strip"] = f"strips/row{row}.jpg"
+    figures.write_strip(work / written["strip"], strip.frames)
+    if clips:
+        written["clip"] = f"clips/row{row}{CLIP_SUFFIX}"
+        written["clip_audio_problem"] = strip.audio_problem
+        (work / "clips").mkdir(exist_ok=True)
+        write_clip(work / written["clip"], strip.clip_frames, strip.audio)
+    return written
+
+
+def _relative(path: Path, root: Path | None) -> str:
+    """``path`` from ``root`` where it is under it, else whole."""
+    if root is not None:
+        try:
+            return str(Path(path).relative_to(root))
+        except ValueError:
+            pass
+    return str(path)

@@ -49,8 +49,14 @@ CSV_FIELDS = [
 ]
 
 
+MODALITIES = ("audio", "text", "visual")  # What a goal's prompt was.
+UNKNOWN_MODALITY = "unknown"  # A goals file that does not say.
+
+
 def load_goals(path) -> dict:
-    """``goal`` (M, 512) plus ``task``/``file``/``modality`` (M,) if present, with defaults."""
+    """``goal`` (M, 512) float plus ``task``/``file``/``modality`` (M,) if present, with
+    defaults; a ``modality`` must be one of ``MODALITIES`` (a file without one gives
+    ``UNKNOWN_MODALITY``)."""
     arrays = load_arrays(path)
     goal = arrays.get("goal")
     if goal is None:
@@ -58,17 +64,26 @@ def load_goals(path) -> dict:
         raise UserInputError(
             f"{path}: no 'goal' array (found: {found}); write one with `steve-audio goal`"
         )
-    if goal.ndim != 2 or goal.shape[1] != 512:
-        raise UserInputError(f"{path}: goal has shape {goal.shape}, expected (M, 512)")
+    if goal.ndim != 2 or goal.shape[1] != 512 or goal.shape[0] == 0:
+        raise UserInputError(f"{path}: goal has shape {goal.shape}, expected (M, 512), M > 0")
+    if not np.issubdtype(goal.dtype, np.floating):
+        raise UserInputError(
+            f"{path}: goal is {goal.dtype}, not a float array: goals are embeddings"
+        )
     if not np.isfinite(goal).all():
         raise UserInputError(f"{path}: goal holds NaN or Inf")
     count = goal.shape[0]
     goals = {"goal": goal.astype(np.float32)}
-    for key, default in (("task", "goal"), ("file", ""), ("modality", "audio")):
+    for key, default in (("task", "goal"), ("file", ""), ("modality", UNKNOWN_MODALITY)):
         values = arrays.get(key)
         if values is not None and values.shape != (count,):
             raise UserInputError(f"{path}: {key} has shape {values.shape}, expected ({count},)")
         goals[key] = [str(v) for v in values] if values is not None else [default] * count
+    unknown = sorted(set(goals["modality"]) - set(MODALITIES) - {UNKNOWN_MODALITY})
+    if unknown:
+        raise UserInputError(
+            f"{path}: modality {unknown[0]!r} is not one of {', '.join(MODALITIES)}"
+        )
     return goals
 
 
