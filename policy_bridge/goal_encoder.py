@@ -93,12 +93,20 @@ class AudioGoalEncoder:
         """(samples,) 16 kHz -> (1, 527) AST logits."""
         return ast_logits(self.ast, ast_features(waveform, self.num_frames)[None])
 
+    def embed(self, waveform: np.ndarray) -> np.ndarray:
+        """(samples,) 16 kHz mono -> (1, 512) float32 audio-CLIP embedding: the prior's
+        condition."""
+        import torch
+
+        with torch.no_grad():
+            return self.projection(torch.from_numpy(self.logits(waveform))).numpy()
+
     def encode_waveform(self, waveform: np.ndarray) -> np.ndarray:
         """(samples,) 16 kHz mono -> (1, 512) float32 goal."""
         import torch
 
         with torch.no_grad():
-            condition = self.projection(torch.from_numpy(self.logits(waveform)))
+            condition = torch.from_numpy(self.embed(waveform))
             if self.mode == "deterministic":
                 z = torch.zeros(1, self.prior.latent_dim)
             else:

@@ -813,6 +813,13 @@ def test_zero_rows_are_flagged_and_an_unfinished_build_is_said(cli, indexed_vide
     summary = summary_of(tmp_path / "r")
     assert (summary["zero_row_count"], summary["zero_rows"]) == (2, [3, 6])
     assert "2 rows are all zeros (rows 3, 6)" in PageParts.of(tmp_path / "r" / "index.html").text
+    assert not any("far from every window" in w for w in summary["warnings"])
+    # A goal out of the rows' plane: its nearest window is at cosine 0, and the page says so.
+    apart = write_goals(tmp_path / "apart.npz", [basis(0, 0, 1), basis(0.2, 0, 1)])
+    result = report(cli, apart, tmp_path / "rows.npz", tmp_path / "far")
+    assert result.code == 0, result.err
+    far = f"the highest is {0.2 / math.sqrt(1.04):.3f}): the goals are far from every window"
+    assert f"every goal's nearest window is at a cosine below 0.5 ({far}" in result.err
     ds = write_ds(tmp_path / "ds", [indexed_videos / "a_plain.mkv"], [[1.0]])
     manifest = json.loads((ds / "manifest.json").read_text())
     manifest["sources"].append(

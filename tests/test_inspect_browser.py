@@ -153,3 +153,22 @@ def test_planted_faults_fail_the_check(written_report, page, tmp_path):
     )
     problems = page_problems(page, goal_page)
     assert sum("image not visible" in p for p in problems) == 2
+
+
+def test_thirty_goals_read_without_scrolling_sideways(cli, page, tmp_path):
+    rng = np.random.default_rng(0)
+    rows = rng.normal(size=(300, 512)).astype(np.float32)
+    tasks = [f"a_rather_long_task_name_{n % 12}" for n in range(300)]
+    np.savez(tmp_path / "rows.npz", video=rows, task=np.array(tasks))
+    goal_tasks = [tasks[n] for n in range(30)]
+    files = [f"/prompts/{t}/prompt_with_a_long_name_{n}.wav" for n, t in enumerate(goal_tasks)]
+    goals = write_goals(tmp_path / "goals.npz", rows[:30] + 0.1, goal_tasks, files)
+    result = cli("inspect", "--goals", goals, "--data", tmp_path / "rows.npz", "--out",
+                 tmp_path / "r")  # fmt: skip
+    assert result.code == 0, result.err
+    for path in pages_of(tmp_path / "r"):
+        assert page_problems(page, path) == [], path
+        assert page.evaluate("document.documentElement.scrollWidth") <= 1280, path
+    page.goto((tmp_path / "r" / "index.html").as_uri())
+    assert page.locator("table.heat td").count() == 900
+    assert page.locator("table.heat td").first.get_attribute("title").endswith(": 1.0000")

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxclip.fileio import read_json
 from policy_bridge.models.ast_model import save_random_ast
 from policy_bridge.models.fbank import SAMPLE_RATE
 
@@ -61,7 +62,65 @@ def run_bridge_demo(out: Path, clip_dir: Path, prior_dir: Path, run_command) -> 
     report = out / "inspect"
     inspect = ["inspect", "--goals", goals_path, "--data", out / "dataset", "--out", report]
     run_command(inspect)
-    print(
-        f"\nwhat the goals ask for, before any rollout: {report / 'index.html'} (the random "
-        "encoders' goals collapse to one, and the report shows it)"
+    print(f"\nwhat the goals ask for, before any rollout: {report / 'index.html'}")
+    summary = read_json(report / "summary.json")
+    stages = (
+        stage_cosines(bridge, ast, sorted(prompts.glob("*/*.wav")))
+        if summary["collapsed"]
+        else None
     )
+    for line in collapse_lines(summary, stages):
+        print(f"  {line}")
+
+
+def stage_cosines(bridge: Path, ast: Path, wavs: list[Path]) -> dict[str, float]:
+    """{stage: the lowest cosine between the prompts there}: AST's logits, the audio
+    mapping's embeddings and the prior's goals (z = 0), so a collapse is placed where it
+    happens."""
+    from policy_bridge.goal_encoder import AudioGoalEncoder
+    from policy_bridge.inspect.neighbours import goal_cosines
+    from policy_bridge.media.audio_io import read_wav_16k_mono
+
+    encoder = AudioGoalEncoder(bridge, ast, mode="deterministic")
+    waves = [read_wav_16k_mono(wav)[0] for wav in wavs]
+    logits = np.concatenate([encoder.logits(wave) for wave in waves])
+    embedded = np.concatenate([encoder.embed(wave) for wave in waves])
+    goals = np.concatenate([encoder.encode_waveform(wave) for wave in waves])
+    return {
+        name: float(goal_cosines(values).min())
+        for name, values in (("AST logits", logits), ("audio-CLIP", embedded), ("goals", goals))
+    }
+
+
+def collapse_lines(summary: dict, stages: dict[str, float] | None = None) -> list[str]:
+    """What the demo's report found of its goals, measured: the goals that collapsed into
+    one (with the prompts' lowest cosine at each stage, ``stages``) and how near their
+    nearest windows are, or how far apart the goals are."""
+    goals = summary["goals"]
+    nearest = [goal["neighbours"][0]["cosine"] for goal in goals]
+    reach = ", ".join(
+        f"{goal['task']} -> {goal['reach']['top_task']}" for goal in goals if goal.get("reach")
+    )
+    lines = [
+        f"nearest window's cosine per goal: {', '.join(f'{c:.3f}' for c in nearest)}"
+        + (f"; top task of each goal's windows: {reach}" if reach else "")
+    ]
+    for group in summary["collapsed"]:
+        lines.append(
+            f"the goals collapsed: {len(group['goals'])} goals ({', '.join(group['labels'])}) "
+            f"are at cosine {group['min_cosine']:.4f} or more to each other, so they ask the "
+            "policy for one thing"
+        )
+    if summary["collapsed"] and stages:
+        measured = ", ".join(f"{name} {value:.4f}" for name, value in stages.items())
+        lines.append(
+            f"why: the prompts' lowest cosine at each stage is {measured}. The AST is "
+            "random-init (its real weights cannot be fetched here), so its logits barely tell "
+            "the prompts apart, and the AV-CLIP and the prior were trained on synthetic pairs, "
+            "not on a random AST's logits; the dataset's windows come from a random-init "
+            "MineCLIP, so no goal is near them either"
+        )
+    if not summary["collapsed"]:
+        lowest = min(min(row) for row in summary["goal_cosines"])
+        lines.append(f"the goals differ: their lowest cosine to each other is {lowest:.4f}")
+    return lines

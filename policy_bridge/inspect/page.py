@@ -29,6 +29,10 @@ img.map { max-width: 100%; }
 .note { color: #555; font-size: 0.9em; }
 .path { font-family: ui-monospace, monospace; font-size: 0.85em; overflow-wrap: anywhere; }
 nav.goals { display: flex; flex-wrap: wrap; gap: 4px 12px; }
+table.goals { width: 100%; table-layout: fixed; }
+table.goals td, table.goals th { overflow-wrap: anywhere; }
+table.goals th:first-child { width: 2.5em; }
+table.goals th:nth-child(2) { width: 22%; }
 table.heat { border-collapse: collapse; table-layout: fixed; }
 table.heat td, table.heat th { padding: 0; border: none; text-align: center; font-size: 9px; }
 table.heat th.row { text-align: right; padding-right: 4px; white-space: nowrap; }
@@ -72,7 +76,9 @@ def _collapsed(summary: dict) -> list[str]:
         f'<p class="note">These goals have cosines of {summary["collapse_cosine"]} or more '
         "with each other (through a chain of such pairs): the policy is asked for the same "
         "thing by each of them, whatever their prompts meant. Goals of different tasks in one "
-        "group cannot tell those tasks apart.</p><ul>",
+        "group cannot tell those tasks apart. Goals collapse when the encoders do not tell the "
+        "prompts apart: random-init weights do, and so do prompts that the AST hears alike."
+        "</p><ul>",
     ]
     for group in groups:
         names = ", ".join(
@@ -124,7 +130,8 @@ def _goal_table(summary: dict, order: list[int], sorted_by: str) -> list[str]:
         f'<p class="note">Sorted by {sorted_by}; <a href="{other[0]}">sort by {other[1]}</a>. '
         f"Top task: the task most of a goal's {summary['top_k']} shown windows belong to; "
         "margin: its share less the next task's.</p>",
-        "<table><tr><th>#</th><th>goal</th><th>task</th><th>modality</th><th>top task</th>"
+        '<table class="goals"><tr><th>#</th><th>goal</th><th>task</th><th>modality</th>'
+        "<th>top task</th>"
         "<th>share</th><th>margin</th><th>own task</th><th>top 1 %</th><th>group</th>"
         "<th></th></tr>",
     ]

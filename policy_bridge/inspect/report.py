@@ -52,6 +52,10 @@ from policy_bridge.inspect.strips import STRIP_FRAMES, each_strip
 
 REPORT_KIND = "inspect"  # summary.json's "report": what marks a folder as a report to replace.
 DEFAULT_TOP_K = 8
+# Below this cosine even the nearest window is far from a goal (60 degrees apart).
+FAR_COSINE = 0.5
+ZERO_ROWS_LISTED = 20  # Zero-length rows named in summary.json; all are counted.
+POOL_MOMENTS = 16  # Ranked rows read per wanted moment: a moment spans 7 windows at 75 %.
 
 
 def goal_labels(goals: dict) -> list[str]:
@@ -147,16 +151,19 @@ def build_summary(goals: dict, rows: WindowRows, k: int, sources: dict, raw: boo
         }
         for group in collapsed_groups(cosines)
     ]
+    nearest = max(goal["neighbours"][0]["cosine"] for goal in summary["goals"])
+    if nearest < FAR_COSINE:
+        summary["warnings"].append(
+            f"every goal's nearest window is at a cosine below {FAR_COSINE} (the highest is "
+            f"{nearest:.3f}): the goals are far from every window, so their neighbours say "
+            "little of what they ask for"
+        )
     if rows.unfinished:
         summary["warnings"].append(
             f"{sources.get('data')}: its build has not finished ({rows.unfinished} videos "
             "pending): the report covers the rows written so far"
         )
     return summary, mapped
-
-
-ZERO_ROWS_LISTED = 20  # Zero-length rows named in summary.json; all are counted.
-POOL_MOMENTS = 16  # Ranked rows read per wanted moment: a moment spans 7 windows at 75 %.
 
 
 def _neighbourhoods(goal: np.ndarray, rows: WindowRows, k: int, data):

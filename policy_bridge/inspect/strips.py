@@ -1,7 +1,8 @@
 """The frames a dataset row was made from: a strip of a window's frames, read with the
 builder's own decoder and clock (``timeline_frames`` on the 32 fps timeline, ticks from the
 container's start, the build's frame sampling and resize), so a strip shows the moment the
-row's video embedding saw."""
+row's video embedding saw; and, for a clip, the window's whole second of frames from the same
+decode and its second of audio cut from the build's 16 kHz track as the builder cuts it."""
 
 import dataclasses
 from collections.abc import Callable, Iterator
