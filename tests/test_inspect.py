@@ -18,6 +18,7 @@ from experiments.synthetic_video import decode_index, write_video
 from jaxclip.data.dataset_dir import shard_path
 from jaxclip.fileio import file_digest, save_npz_atomic
 from policy_bridge.inspect.figures import STRIP_GAP
+from policy_bridge.media.windows import frame_offsets
 from tests.test_inspect_numbers import DIM, at_angle, basis, planted_goals
 
 
@@ -709,10 +710,10 @@ def test_each_window_plays_its_second_from_the_strips_clock(cli, indexed_videos,
     (late,) = summary["goals"][0]["neighbours"]
     assert late["clip"] == "clips/row1.webm"
     frames, audio, rate = clip_frames_and_audio(tmp_path / "r" / late["clip"])
-    # 32 frames, one a tick from the window's start: the first is the strip's first.
-    assert len(frames) == 32
+    # The window's 16 frames, as its embedding saw them: the first is the strip's first.
+    assert len(frames) == 16
     shown = [decode_index(f) for f in frames]
-    assert shown == [expected_frame(56 + t, LATE_FRAMES) for t in range(32)]
+    assert shown == [expected_frame(56 + t, LATE_FRAMES) for t in frame_offsets("floor")]
     assert shown[0] == strip_indices(tmp_path / "r" / late["strip"], 4)[0]
     # The audio: the window's second of the build's 16 kHz mono track, Opus-coded (48 kHz).
     built = decode_audio(videos[1]).waveform[28_000:44_000]

@@ -316,8 +316,9 @@ def test_the_map_draws_its_sample_without_repeats_from_seed_zero():
 
 
 def test_clip_ticks_and_window_audio_by_hand():
-    assert clip_ticks(1.0).tolist() == list(range(32, 64))
-    assert clip_ticks(np.float32(2.75)).tolist() == list(range(88, 120))
+    floor = [0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 31]  # The authors' linspace.
+    assert clip_ticks(1.0, "floor").tolist() == [32 + t for t in floor]
+    assert clip_ticks(np.float32(2.75), "stride").tolist() == list(range(88, 120, 2))
     waveform = np.arange(40_000, dtype=np.float32)
     audio = window_audio(waveform, 1.25)
     assert audio.dtype == np.float32 and audio.tolist() == list(range(20_000, 36_000))

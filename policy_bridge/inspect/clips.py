@@ -1,28 +1,36 @@
-"""A window as a clip the page plays without a server or a script: its second of frames at
-32 fps and its second of audio, in a WebM (VP8 video, Opus audio), which every browser's
-plain ``<video>`` element plays from disk."""
+"""A window as a clip the page plays without a server or a script: its 16 frames over its
+second (16 fps) and its second of audio, in a WebM (VP8 video, Opus audio), which every
+browser's plain ``<video>`` element plays from disk."""
 
 import numpy as np
 
 from jaxclip.fileio import atomic_path
-from policy_bridge.media.windows import TIMELINE_FPS
+from policy_bridge.media.windows import FRAMES_PER_WINDOW, WINDOW_SECONDS
 from policy_bridge.models.fbank import SAMPLE_RATE
 
 CLIP_SUFFIX = ".webm"
-# VP8 at these settings keeps a 256x160 second near 40-100 kB and encodes in milliseconds.
-VIDEO_OPTIONS = {"deadline": "realtime", "cpu-used": "8", "crf": "10", "b": "600k"}
+# VP8's fastest real-time settings: a report draws hundreds of clips, and at 300 kbit/s a
+# 256x160 second stays clear. No look-ahead frames: a one-second clip has nothing to gain.
+VIDEO_OPTIONS = {
+    "deadline": "realtime",
+    "cpu-used": "16",
+    "b": "300k",
+    "lag-in-frames": "0",
+    "auto-alt-ref": "0",
+}
+CLIP_FPS = round(FRAMES_PER_WINDOW / WINDOW_SECONDS)
 AUDIO_BIT_RATE = 32_000
 
 
 def write_clip(path, frames: list[np.ndarray], audio: np.ndarray | None) -> None:
-    """Writes ``frames`` ((H, W, 3) uint8 RGB, shown at 32 fps) and ``audio`` ((samples,)
+    """Writes ``frames`` ((H, W, 3) uint8 RGB, shown at ``CLIP_FPS``) and ``audio`` ((samples,)
     float32, 16 kHz mono; None: a clip without sound) to ``path``, atomically."""
     import av
 
     height, width = frames[0].shape[:2]
     with atomic_path(path, suffix=CLIP_SUFFIX) as tmp:
         with av.open(str(tmp), "w", format="webm") as container:
-            video = container.add_stream("libvpx", rate=TIMELINE_FPS, options=VIDEO_OPTIONS)
+            video = container.add_stream("libvpx", rate=CLIP_FPS, options=VIDEO_OPTIONS)
             video.width, video.height, video.pix_fmt = width, height, "yuv420p"
             sound = None
             if audio is not None:

@@ -1,7 +1,7 @@
 """The frames a dataset row was made from: a strip of a window's frames, read with the
 builder's own decoder and clock (``timeline_frames`` on the 32 fps timeline, ticks from the
 container's start, the build's frame sampling and resize), so a strip shows the moment the
-row's video embedding saw; and, for a clip, the window's whole second of frames from the same
+row's video embedding saw; and, for a clip, all 16 of the window's frames from the same
 decode and its second of audio cut from the build's 16 kHz track as the builder cuts it."""
 
 import dataclasses
@@ -13,13 +13,7 @@ import numpy as np
 from policy_bridge.media.audio_io import decode_audio
 from policy_bridge.media.timeline import MediaError
 from policy_bridge.media.video import timeline_frames
-from policy_bridge.media.windows import (
-    FRAMES_PER_WINDOW,
-    WINDOW_SECONDS,
-    WINDOW_TICKS,
-    start_ticks,
-    window_ticks,
-)
+from policy_bridge.media.windows import FRAMES_PER_WINDOW, WINDOW_SECONDS, window_ticks
 from policy_bridge.models.fbank import SAMPLE_RATE
 
 STRIP_FRAMES = 4  # Of a window's 16: its first, its last and two evenly between.
@@ -38,16 +32,16 @@ def strip_ticks(start_s: float, sampling: str, count: int = STRIP_FRAMES) -> np.
     return window_ticks(np.array([start_s]), sampling)[0][strip_offsets(count)]
 
 
-def clip_ticks(start_s: float) -> np.ndarray:
-    """The 32 ticks of the second the window at ``start_s`` spans: its clip's frames."""
-    return start_ticks(np.array([start_s]))[0] + np.arange(WINDOW_TICKS)
+def clip_ticks(start_s: float, sampling: str) -> np.ndarray:
+    """The ticks of a clip's frames: the window's 16, the frames its video embedding saw."""
+    return window_ticks(np.array([start_s]), sampling)[0]
 
 
 @dataclasses.dataclass(frozen=True)
 class Strip:
     """A window's frames ((160, 256, 3) uint8 each) with their ticks, or why there are none;
-    with clips asked for, the frames of its whole second (``clip_frames``, on ticks
-    ``clip_ticks``) and its second of 16 kHz mono audio (None where the video has no
+    with clips asked for, all 16 of its frames (``clip_frames``, on ``clip_ticks``) and its
+    second of 16 kHz mono audio (None where the video has no
     readable audio: ``audio_problem`` says why)."""
 
     ticks: np.ndarray
@@ -89,7 +83,7 @@ def each_strip(
     as the build reads it); a video that is missing or cannot be decoded gives strips that
     say why, and the others are still read. ``on_video()`` is called as each video is done."""
     ticks = [strip_ticks(start, sampling, count) for _, start in windows]
-    seconds = [clip_ticks(start) for _, start in windows] if clips else None
+    seconds = [clip_ticks(start, sampling) for _, start in windows] if clips else None
     by_video: dict[Path, list[int]] = {}
     for number, (path, _) in enumerate(windows):
         by_video.setdefault(Path(path), []).append(number)
