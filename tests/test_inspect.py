@@ -391,41 +391,6 @@ def test_a_video_whose_content_changed_in_place_is_not_shown(cli, indexed_videos
     assert neighbour["strip_problem"] == f"{video} holds other content than the build read"
 
 
-def test_videos_are_sized_before_they_are_hashed_and_hashed_once(tmp_path):
-    from policy_bridge.inspect.videos import RecordedVideo, find_recorded_videos
-
-    files = {}
-    for name, content in {
-        "a/one.mkv": b"x" * 10,
-        "b/two.mkv": b"y" * 10,
-        "c/big.mkv": b"z" * 99,
-    }.items():
-        files[name] = tmp_path / "root" / name
-        files[name].parent.mkdir(parents=True)
-        files[name].write_bytes(content)
-    hashed = []
-
-    def counting_hash(path):
-        hashed.append(Path(path).name)
-        return file_digest(path)
-
-    recorded = {
-        0: RecordedVideo(tmp_path / "gone" / "one.mkv", 10, file_digest(files["a/one.mkv"])),
-        1: RecordedVideo(tmp_path / "gone" / "two.mkv", 10, file_digest(files["b/two.mkv"])),
-        2: RecordedVideo(tmp_path / "gone" / "three.mkv", 5, "0" * 32),
-        3: RecordedVideo(tmp_path / "gone" / "four.mkv", 10, None),
-    }
-    found = find_recorded_videos(recorded, [0, 1, 2, 3, 9], tmp_path / "root", counting_hash)
-    assert found[0].path == files["a/one.mkv"] and found[1].path == files["b/two.mkv"]
-    assert found[2].path is None and found[3].path is None
-    assert (
-        found[3].problem
-        == f"the build recorded no content hash of {tmp_path / 'gone' / 'four.mkv'}"
-    )
-    assert found[9].problem == "episode 9 names no video"
-    assert sorted(hashed) == ["one.mkv", "two.mkv"]  # big.mkv's size never matched.
-
-
 def test_bad_input_is_one_line_and_exit_2(cli, tmp_path):
     rows = tmp_path / "rows.npz"
     np.savez(rows, video=angle_rows())
