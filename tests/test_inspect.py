@@ -1,7 +1,8 @@
 """``steve-audio inspect`` through the CLI: the reported neighbours of hand-built embeddings,
-strips of frame-index videos checked frame by frame, the task confusion of planted goals, the
-HTML parsed, refusals, replacing a report, and a real browser's screenshot where one is
-installed. The numbers alone are in tests/test_inspect_numbers.py."""
+strips and clips of frame-index videos checked frame by frame, what planted goals reach, the
+HTML parsed, refusals, replacing a report. The numbers alone are in
+tests/test_inspect_numbers.py, the videos' matching in tests/test_inspect_videos.py, what a
+browser shows in tests/test_inspect_browser.py."""
 
 import json
 import math
@@ -576,74 +577,6 @@ def test_strips_are_resized_as_the_build_resized(indexed_videos):
     ((_, built),) = list(timeline_frames(video, [32], resize="area"))
     np.testing.assert_array_equal(area.frames[0], built)
     assert not np.array_equal(area.frames[0], linear.frames[0])
-
-
-def test_the_rows_a_report_reads(indexed_videos, tmp_path):
-    from jaxclip.data.row_shards import RowShards
-    from jaxclip.errors import UserInputError
-    from policy_bridge.inspect.rows import WindowRows, load_window_rows
-
-    def refusal(data, *args):
-        with pytest.raises(UserInputError) as error:
-            load_window_rows(data, *args)
-        return str(error.value)
-
-    expected = "expected (N, D) with N > 0"
-    cases = {
-        "audio_only.npz": (
-            {"task": np.zeros(2), "audio": np.zeros((2, 3))},
-            "no 'video' rows (found: audio, task)",
-        ),
-        "no_rows.npz": ({"video": np.zeros((0, 512))}, f"video has shape (0, 512), {expected}"),
-        "flat.npz": ({"video": np.zeros(512)}, f"video has shape (512,), {expected}"),
-        "short.npz": (
-            {"video": np.zeros((3, 512)), "episode": np.zeros(2)},
-            "episode has shape (2,), expected (3,)",
-        ),
-    }
-    for name, (arrays, message) in cases.items():
-        np.savez(tmp_path / name, **arrays)
-        assert refusal(tmp_path / name) == f"{tmp_path / name}: {message}"
-    import torch
-
-    torch.save({}, tmp_path / "empty.pt")  # A dict of no tensors at all.
-    assert (
-        refusal(tmp_path / "empty.pt")
-        == f"{tmp_path / 'empty.pt'}: no 'video' rows (found: nothing)"
-    )
-    np.savez(tmp_path / "late.npz", video=np.zeros((1, 512)), episode=np.array([4]), start_s=[0.0])
-    assert refusal(tmp_path / "late.npz", indexed_videos) == (
-        f"{indexed_videos}: holds 2 videos, but {tmp_path / 'late.npz'} has rows of episode 4; "
-        "give the --videos that built it"
-    )
-    # Frames need an episode and a start: with either alone, or told not to, there are none.
-    for columns in ({"episode": np.zeros(1, int)}, {"start_s": np.zeros(1)}):
-        np.savez(tmp_path / "part.npz", video=np.zeros((1, 512)), **columns)
-        rows = load_window_rows(
-            tmp_path / "part.npz", indexed_videos if "episode" in columns else None
-        )
-        assert not rows.has_frames and rows.recorded is None and rows.numbered is None
-    np.savez(tmp_path / "timed.npz", video=np.zeros((1, 512)), episode=[0], start_s=[1.5])
-    assert not load_window_rows(tmp_path / "timed.npz", indexed_videos, frames=False).has_frames
-    numbered = load_window_rows(tmp_path / "timed.npz", indexed_videos)
-    assert numbered.has_frames and numbered.place(0) == (0, 1.5)
-    assert numbered.root == indexed_videos
-    (only,) = numbered.find_videos([0]).values()
-    assert (only.path, only.verified) == (indexed_videos / "a_plain.mkv", False)
-    assert WindowRows(np.zeros((1, 512)), None, np.zeros(1), None).place(0) == (None, 0.0)
-    # A DS/: its rows mapped, its build's settings, each default where the manifest has none.
-    ds = write_ds(tmp_path / "ds", [indexed_videos / "a_plain.mkv"], [[1.0]], "stride")
-    manifest = json.loads((ds / "manifest.json").read_text())
-    manifest["settings"]["resize"] = "area"
-    (ds / "manifest.json").write_text(json.dumps(manifest))
-    rows = load_window_rows(ds)
-    assert isinstance(rows.video, RowShards)
-    assert (rows.sampling, rows.resize) == ("stride", "area")
-    assert rows.place(0) == (0, 1.0) and rows.root == indexed_videos
-    assert rows.find_videos([0])[0].path == indexed_videos / "a_plain.mkv"
-    manifest["settings"] = {}
-    (ds / "manifest.json").write_text(json.dumps(manifest))
-    assert (load_window_rows(ds).sampling, load_window_rows(ds).resize) == ("floor", "linear")
 
 
 def clip_frames_and_audio(path: Path):
