@@ -155,6 +155,8 @@ def test_a_goals_reach_by_hand():
         "own_task_share": 0.375,
         "flagged": True,
     }
+    third = goal_reach("A", ["A", "B", "B"], ["A"], {"A", "B"}).record()
+    assert (third["margin"], third["own_task_share"]) == (0.333333, 0.333333)
     half = goal_reach("A", ["A", "B"], ["A"], {"A", "B"})
     assert (half.own_share, half.flagged, half.margin) == (0.5, False, 0.0)
     alone = goal_reach("A", ["A"] * 4, ["A"], {"A"})
@@ -189,6 +191,11 @@ def test_collapsed_groups_by_hand():
     far = np.stack([at_angle(a) for a in (0, 100, 2, 101, 200)])
     assert collapsed_groups(goal_cosines(far)) == [[0, 2], [1, 3]]
     assert collapsed_groups(goal_cosines(far[:1])) == []
+    # At the threshold exactly: joined. Groups by their first goal: [0, 5] before [1, 2].
+    edge = np.eye(6)
+    edge[0, 5] = edge[5, 0] = 0.99
+    edge[1, 2] = edge[2, 1] = 0.995
+    assert collapsed_groups(edge) == [[0, 5], [1, 2]]
 
 
 def test_goal_labels_are_short_and_unique():
