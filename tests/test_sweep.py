@@ -292,6 +292,10 @@ BAD_SPECS = {
         'kind = "clip"\ntrain = "train.npz"\n[grid]\nlr = [1e-3]\n[zip]\nlr = [1e-3]',
         "in both [grid] and [zip]",
     ),
+    "base and axis": (
+        'kind = "clip"\ntrain = "train.npz"\nlr = 1e-2\n[grid]\nlr = [1e-3, 2e-3]',
+        "lr is both a base setting (lr = 0.01) and an axis of [grid]; keep one",
+    ),
     "zip lengths": (
         'kind = "clip"\ntrain = "train.npz"\n[zip]\nlr = [1e-3, 2e-3]\nseed = [0]',
         "different lengths",

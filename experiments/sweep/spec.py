@@ -163,6 +163,11 @@ def load_spec(path, max_trials: int = DEFAULT_MAX_TRIALS) -> dict:
                 raise UserInputError(f"{path}: [{table}] {name} is not sweepable ({why})")
             if name in axes:
                 raise UserInputError(f"{path}: {name} is in both [grid] and [zip]")
+            if name in raw:
+                raise UserInputError(
+                    f"{path}: {name} is both a base setting ({name} = {raw[name]!r}) and an "
+                    f"axis of [{table}]; keep one"
+                )
             if not isinstance(values, list) or not values:
                 raise UserInputError(f"{path}: [{table}] {name} must be a non-empty list")
             where = f"{path}: [{table}] {name}"
