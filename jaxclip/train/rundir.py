@@ -8,6 +8,7 @@ crash the two agree, and a resumed run's metrics equal an uninterrupted run's.
 
 import contextlib
 import json
+import math
 import shutil
 import sys
 from pathlib import Path
@@ -170,13 +171,24 @@ def read_metrics(run_dir) -> list[dict]:
             raise UserInputError(f"{path}: line {number} is not valid JSON") from None
         if not isinstance(record, dict) or not isinstance(record.get("epoch"), int):
             raise UserInputError(f"{path}: line {number} has no integer 'epoch'")
-        records.append(record)
+        records.append({key: math.nan if v is None else v for key, v in record.items()})
     return records
+
+
+def metrics_line(record: dict) -> str:
+    """One strict JSON line: a NaN or infinite value is written as ``null`` (JSON has no NaN,
+    and strict readers refuse Python's bare ``NaN``), which ``read_metrics`` reads back as
+    NaN. Files written before, with bare ``NaN``, still read."""
+    finite = {
+        key: None if isinstance(value, float) and not math.isfinite(value) else value
+        for key, value in record.items()
+    }
+    return json.dumps(finite, sort_keys=True, allow_nan=False) + "\n"
 
 
 def write_metrics(run_dir, records: list[dict]) -> None:
     """Rewrites the whole file atomically (run start, and truncation on resume)."""
-    text = "".join(json.dumps(record, sort_keys=True) + "\n" for record in records)
+    text = "".join(metrics_line(record) for record in records)
     write_text_atomic(Path(run_dir) / METRICS_FILE, text)
 
 
@@ -184,7 +196,7 @@ def append_metrics(run_dir, record: dict) -> None:
     """Appends one epoch's line; O(1) per epoch, and flushed before its checkpoint is written."""
     path = Path(run_dir) / METRICS_FILE
     with open(path, "a") as handle:
-        handle.write(json.dumps(record, sort_keys=True) + "\n")
+        handle.write(metrics_line(record))
 
 
 @contextlib.contextmanager
