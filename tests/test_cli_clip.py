@@ -265,3 +265,24 @@ def test_a_side_asked_for_but_empty_is_refused():
 
     with pytest.raises(UserInputError, match="val would be empty"):
         check_shares({"train": 9, "val": 0, "test": 1}, {"train": 0.8, "val": 0.1, "test": 0.1}, 1)
+
+
+def test_resume_with_another_validation_set_is_refused(
+    cli, finished_run, synthetic_files, tmp_path
+):
+    import shutil
+
+    run = tmp_path / "copy"
+    shutil.copytree(finished_run, run)
+    before = {p.name: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    train = synthetic_files["train"]
+    result = cli(*train_args(train, run, "--resume", "--epochs", "3", "--val", train))
+    assert_clean_failure(result, "--resume validation data differs from the run's", "--val")
+    assert "its curve and best epoch would mix two sets" in result.err
+    result = cli(*train_args(train, run, "--resume", "--epochs", "3"))
+    assert_clean_failure(result, "then, no validation set now")
+    assert {p.name: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
+    result = cli(
+        *train_args(train, run, "--resume", "--epochs", "3", "--val", synthetic_files["val"])
+    )
+    assert result.code == 0, result.err

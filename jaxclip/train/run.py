@@ -16,18 +16,32 @@ from jaxclip.train.epoch import samples_per_epoch
 from jaxclip.train.kind import RunKind
 from jaxclip.train.placement import plan_placement
 from jaxclip.train.recipe import make_epoch
-from jaxclip.train.rundir import configs_of, load_finished_run, load_run_checkpoint
+from jaxclip.train.rundir import (
+    NO_VALIDATION,
+    configs_of,
+    load_finished_run,
+    load_run_checkpoint,
+)
 from jaxclip.train.trainer import FitSpec, finish_run, fit, open_run, run_identity
 
 
-def run_record(kind: RunKind, train_data: dict, data_fingerprint: str | None = None) -> dict:
-    """The run's ``run.json``; ``data_fingerprint``: ``fingerprint(train_data)`` when known."""
+def run_record(
+    kind: RunKind,
+    train_data: dict,
+    data_fingerprint: str | None = None,
+    val_fingerprint: str | None = None,
+) -> dict:
+    """The run's ``run.json``; ``data_fingerprint``: ``fingerprint(train_data)`` when known;
+    ``val_fingerprint``: the validation data's (``NO_VALIDATION`` for none), which a resume
+    must match, so that one run's validation curve and best epoch are of one set."""
     own = kind.record(train_data)
+    validation = {} if val_fingerprint is None else {"val_fingerprint": val_fingerprint}
     return {
         "kind": kind.name,
         "version": __version__,
         "config": own.pop("config"),
         "data_fingerprint": data_fingerprint or fingerprint(train_data),
+        **validation,
         "num_train": int(train_data["audio"].shape[0]),
         **own,
         "finished": False,
@@ -94,7 +108,8 @@ def train_run(
     devices_used = placement.mesh.devices.flatten()
     warnings = kind.check(train_data, len(devices_used))
     check_fits(kind.step_estimate(), devices_used, advice=kind.advice)
-    record = run_record(kind, train_data, data_fingerprint)
+    val_fingerprint = NO_VALIDATION if val_data is None else fingerprint(val_data)
+    record = run_record(kind, train_data, data_fingerprint, val_fingerprint)
     spec = fit_spec(
         kind,
         run_dir,

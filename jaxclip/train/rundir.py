@@ -20,6 +20,7 @@ from jaxclip.train.checkpoint import load_checkpoint
 
 RUN_FILE = "run.json"
 METRICS_FILE = "metrics.jsonl"
+NO_VALIDATION = "none"  # A run's val_fingerprint when it has no validation data.
 STAGING_MARK = ".new-"  # A new run is built in ``.RUN.new-PID`` and renamed into place.
 
 
@@ -87,8 +88,8 @@ def read_run_record(run_dir) -> dict:
 def prepare_resume(run_dir, record: dict) -> dict:
     """Validates ``run_dir`` for resuming; returns its stored record.
 
-    The run must be of the same kind, and its ``config`` and ``data_fingerprint`` must equal
-    this invocation's.
+    The run must be of the same kind, and its ``config``, ``data_fingerprint`` and (where it
+    records one) ``val_fingerprint`` must equal this invocation's.
     """
     run_dir = Path(run_dir)
     if run_dir.exists() and not run_dir.is_dir():
@@ -110,7 +111,21 @@ def prepare_resume(run_dir, record: dict) -> dict:
             f"{run_dir}: {field('resume')} training data differs from the checkpoint's "
             "(data fingerprint mismatch)"
         )
+    # Runs written before validation was fingerprinted have no val_fingerprint: not checked.
+    stored_val, val = stored.get("val_fingerprint"), record.get("val_fingerprint")
+    if stored_val is not None and val is not None and stored_val != val:
+        raise UserInputError(
+            f"{run_dir}: {field('resume')} validation data differs from the run's "
+            f"({_validation_name(stored_val)} then, {_validation_name(val)} now); its curve "
+            f"and best epoch would mix two sets: resume with the same {field('val')}"
+        )
     return stored
+
+
+def _validation_name(fingerprint: str) -> str:
+    return (
+        "no validation set" if fingerprint == NO_VALIDATION else f"fingerprint {fingerprint[:12]}"
+    )
 
 
 def check_checkpoint_identity(meta: dict, record: dict, path) -> None:
