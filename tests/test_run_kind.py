@@ -318,7 +318,10 @@ def small_prior_run(tmp_path, **options):
 def test_a_run_is_written_as_its_record_says_and_loads_back(tmp_path):
     state, data = small_prior_run(tmp_path, data_fingerprint="given")
     stored = json.loads((tmp_path / "run" / "run.json").read_text())
-    assert stored == {**run_record(PRIOR, data, "given"), "epochs": 2, "finished": True}
+    # The validation set (here the training rows) is fingerprinted as the training set is.
+    expected = run_record(PRIOR, data, "given", fingerprint(data))
+    assert stored == {**expected, "epochs": 2, "finished": True}
+    assert stored["val_fingerprint"] == fingerprint(data)
     assert [set(r) >= {"val_loss", "train_loss"} for r in read_metrics(tmp_path / "run")] == [
         True,
         True,
