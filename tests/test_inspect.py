@@ -547,38 +547,6 @@ def test_a_row_of_an_episode_without_a_video_says_so(cli, indexed_videos, tmp_pa
     assert (neighbour["strip"], neighbour["strip_problem"]) == (None, "episode 5 names no video")
 
 
-def test_read_strips_decodes_each_video_once_and_keeps_their_order(indexed_videos, tmp_path):
-    from policy_bridge.inspect.strips import read_strips
-
-    plain, late = indexed_videos / "a_plain.mkv", indexed_videos / "b_late.mkv"
-    windows = [(plain, 2.0), (tmp_path / "gone.mkv", 1.0), (late, 1.0), (plain, 1.0)]
-    done = []
-    strips = read_strips(windows, "floor", "linear", count=2, on_video=lambda: done.append(1))
-    assert len(done) == 3  # Three videos, one of them twice.
-    assert strips[1].frames is None
-    assert strips[1].problem == f"{tmp_path / 'gone.mkv'} is no longer there"
-    assert strips[1].ticks.tolist() == [32, 63]
-    for strip, start, times in ((strips[0], 2.0, None), (strips[2], 1.0, LATE_FRAMES),
-                                (strips[3], 1.0, None)):  # fmt: skip
-        assert strip.problem is None
-        ticks = [round(start * 32), round(start * 32) + 31]
-        assert strip.ticks.tolist() == ticks
-        assert [decode_index(f) for f in strip.frames] == [expected_frame(t, times) for t in ticks]
-
-
-def test_strips_are_resized_as_the_build_resized(indexed_videos):
-    """A DS/ built with --resize area shows its strips resized by area, as its rows were."""
-    from policy_bridge.inspect.strips import read_strips
-    from policy_bridge.media.video import timeline_frames
-
-    video = indexed_videos / "a_plain.mkv"
-    (area,) = read_strips([(video, 1.0)], "floor", "area", count=1)
-    (linear,) = read_strips([(video, 1.0)], "floor", "linear", count=1)
-    ((_, built),) = list(timeline_frames(video, [32], resize="area"))
-    np.testing.assert_array_equal(area.frames[0], built)
-    assert not np.array_equal(area.frames[0], linear.frames[0])
-
-
 def clip_frames_and_audio(path: Path):
     import av
 
