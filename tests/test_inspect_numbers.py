@@ -130,6 +130,10 @@ def test_distinct_moments_by_hand():
     assert distinct_moments(ranked, None, start, k=4).tolist() == [1, 0, 2, 5]
     assert distinct_moments(ranked, episode, None, k=4).tolist() == [1, 0, 2, 5]
     assert distinct_moments(ranked, episode, start, k=3, window_seconds=0.2).tolist() == [1, 0, 2]
+    # Row indices stay integers, even when nothing is ranked.
+    for episodes in (episode, None):
+        assert distinct_moments([], episodes, start, k=3).dtype == np.int64
+        assert distinct_moments([2, 1], episodes, start, k=3).dtype == np.int64
 
 
 def test_task_shares_and_the_top_share_count_by_hand():
