@@ -81,3 +81,35 @@ def test_each_strip_with_clips_gives_the_windows_frames_and_audio(indexed_videos
     # Without clips: no clip frames, no audio read.
     (only,) = [strip for _, strip in each_strip([(late, 1.0)], "floor", "linear", 2)]
     assert only.clip_frames is None and only.audio is None and only.audio_problem is None
+
+
+def test_a_clip_holds_its_frames_at_16_fps_and_its_second_of_sound(tmp_path):
+    import av
+
+    from policy_bridge.inspect.clips import write_clip
+
+    frames = [np.full((160, 256, 3), 10 * n, np.uint8) for n in range(16)]
+    tone = (0.5 * np.sin(np.arange(16000) * 2 * np.pi * 440 / 16000)).astype(np.float32)
+    write_clip(tmp_path / "c.webm", frames, tone)
+    with av.open(str(tmp_path / "c.webm")) as container:
+        assert container.format.name.split(",")[0] in ("matroska", "webm")
+        video, audio = container.streams.video[0], container.streams.audio[0]
+        assert (video.codec_context.name, audio.codec_context.name) == ("vp8", "opus")
+        assert (video.width, video.height) == (256, 160)
+        assert video.average_rate == 16 and audio.channels == 1
+        shown = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
+    assert len(shown) == 16
+    assert [round(float(f.mean()) / 10) for f in shown] == list(range(16))
+    with av.open(str(tmp_path / "c.webm")) as container:
+        sound = np.concatenate([f.to_ndarray().reshape(-1) for f in container.decode(audio=0)])
+    assert 0.95 < len(sound) / 48000 < 1.1
+    assert 0.3 < np.sqrt(np.mean(sound[4800:-4800] ** 2)) < 0.4  # 0.5 / sqrt(2), Opus-coded.
+    write_clip(tmp_path / "quiet.webm", frames[:4], None)
+    with av.open(str(tmp_path / "quiet.webm")) as container:
+        assert len(container.streams.audio) == 0 and len(container.streams.video) == 1
+    # A loud second is clipped to full scale, not wrapped.
+    write_clip(tmp_path / "loud.webm", frames[:2], 4 * tone)
+    with av.open(str(tmp_path / "loud.webm")) as container:
+        loud = np.concatenate([f.to_ndarray().reshape(-1) for f in container.decode(audio=0)])
+    assert np.abs(loud).max() < 1.2 and np.sqrt(np.mean(loud[4800:-4800] ** 2)) > 0.6
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.webm", "loud.webm", "quiet.webm"]
