@@ -259,6 +259,8 @@ def test_strip_image_and_figure_helpers():
     assert shown_range(counts, np.array([0.3])) == pytest.approx((-0.05, 0.35))
     assert shown_range(counts, np.array([0.01]), margin=0.0) == pytest.approx((0.0, 0.055))
     assert shown_range(np.zeros_like(counts), np.array([0.99, 0.5])) == pytest.approx((0.45, 1.0))
+    counts[[0, 300]] = 1  # Three occupied bins, the first at -1: the range stops at -1.
+    assert shown_range(counts, np.array([0.2])) == pytest.approx((-1.0, 0.555))
     points = np.array([[0.0, 0.0], [0.001, 0.0], [1.0, 1.0], [0.0, 0.002], [1.0, 1.005]])
     assert label_groups(points, near=0.01) == [[0, 1, 3], [2, 4]]
     assert label_groups(points, near=0.0001) == [[0], [1], [2], [3], [4]]
@@ -358,14 +360,38 @@ def test_goal_orders_heat_colours_and_task_styles():
 
 
 def test_the_histogram_svg_draws_each_bin_and_mark():
+    import xml.etree.ElementTree as ElementTree
+
     counts = np.zeros(len(HISTOGRAM_BINS) - 1, int)
     counts[[200, 210, 399]] = [1000, 1, 3]
     svg = histogram_svg(counts, [0.999, 0.05], "dig <x>")
-    assert svg.count("<rect") == 3 and svg.count('stroke="#c00"') == 2
-    assert "0.000 to 0.005: 1000 windows" in svg and "0.995 to 1.000: 3 windows" in svg
     assert "dig &lt;x&gt;" in svg and "<x>" not in svg
-    # log(1 + count) heights: 1000 fills the plot (76 px), 1 takes log 2 / log 1001 of it.
-    heights = [float(h) for h in __import__("re").findall(r'height="([0-9.]+)" fill', svg)]
-    assert heights == pytest.approx(
-        [76.0, 76 * math.log(2) / math.log(1001), 76 * math.log(4) / math.log(1001)], abs=0.05
-    )
+    parts = [(e.tag.split("}")[1], e.attrib, e.text) for e in ElementTree.fromstring(svg)]
+    # By hand: shown from 0 - 0.05 to 1.0 (span 1.05) over 476 px from x = 22; heights are
+    # log(1 + count) over log(1001) of 76 px, standing on y = 98.
+    rects = [(a["x"], a["y"], a["width"], a["height"]) for tag, a, _ in parts if tag == "rect"]
+    assert rects == [
+        ("44.7", "22.0", "2.3", "76.0"),  # [0, 0.005): 22 + 476 * 0.05 / 1.05.
+        ("67.3", "90.4", "2.3", "7.6"),  # [0.05, 0.055): 76 * log 2 / log 1001 = 7.63 tall.
+        ("495.7", "82.8", "2.3", "15.2"),  # [0.995, 1): 76 * log 4 / log 1001 = 15.25 tall.
+    ]
+    lines = [(a["x1"], a["x2"], a["y1"], a["y2"]) for tag, a, _ in parts if tag == "line"]
+    assert lines == [
+        ("497.5", "497.5", "22", "98"),  # The mark at 0.999.
+        ("67.3", "67.3", "22", "98"),
+        ("22", "498", "98", "98"),  # The axis.
+    ]
+    texts = [(a["x"], a["y"], text) for tag, a, text in parts if tag == "text"]
+    assert texts == [
+        ("22", "114", "-0.05"),
+        ("498", "114", "1.00"),
+        ("260.0", "114", "cosine to each window (log counts)"),
+        ("22", "14", "dig <x>: red lines, its 2 shown"),
+    ]
+    titles = [text for tag, _, text in parts if tag == "title"]
+    assert titles == ["cosines of dig <x>"]
+    assert "0.000 to 0.005: 1000 windows" in svg and "0.995 to 1.000: 3 windows" in svg
+    assert svg.count("</rect>") == 3 and svg.endswith("</svg>")
+    # The widest range, -1 to 1: a bin is 476 * 0.005 / 2 = 1.19 px wide.
+    widest = histogram_svg(counts, [-1.0], "g")
+    assert widest.count('width="1.2"') == 3 and 'x1="22.0"' in widest

@@ -21,25 +21,23 @@ def shown_range(counts: np.ndarray, marks, margin: float = 0.05) -> tuple[float,
 
 
 def histogram_svg(counts, marks, label: str) -> str:
-    """The histogram of ``counts`` over ``HISTOGRAM_BINS``, a red line at each of ``marks``."""
-    counts = np.asarray(counts, np.float64)
+    """The histogram of ``counts`` over ``HISTOGRAM_BINS``, a red line at each of ``marks``.
+    The shown range holds every occupied bin, so every bar is drawn whole."""
+    counts = np.asarray(counts)
     low, high = shown_range(counts, marks)
-    span = high - low
     plot = WIDTH - 2 * MARGIN
-    top = float(np.log1p(counts.max())) or 1.0
+    top = float(np.log1p(counts.max()))
 
     def x(value: float) -> float:
-        return MARGIN + plot * (value - low) / span
+        return MARGIN + plot * (value - low) / (high - low)
 
     bars = []
     for number in np.flatnonzero(counts).tolist():
         left, right = HISTOGRAM_BINS[number], HISTOGRAM_BINS[number + 1]
-        if right <= low or left >= high:
-            continue
         tall = (HEIGHT - 2 * MARGIN) * float(np.log1p(counts[number])) / top
         bars.append(
-            f'<rect x="{x(max(left, low)):.1f}" y="{HEIGHT - MARGIN - tall:.1f}" '
-            f'width="{max(x(min(right, high)) - x(max(left, low)), 0.5):.1f}" '
+            f'<rect x="{x(left):.1f}" y="{HEIGHT - MARGIN - tall:.1f}" '
+            f'width="{x(right) - x(left):.1f}" '
             f'height="{tall:.1f}" fill="#4c78a8"><title>{left:.3f} to {right:.3f}: '
             f"{int(counts[number])} windows</title></rect>"
         )
