@@ -378,6 +378,7 @@ def test_moved_videos_are_found_by_content_never_by_name(
         == f"{plain} is no longer there, and no video under {moved} has its content"
     )
     assert f"warning: episode 0: {plain} is no longer there, and no video" in result.err
+    assert "give --videos-root" not in result.err  # It was given.
 
 
 def test_a_video_whose_content_changed_in_place_is_not_shown(cli, indexed_videos, tmp_path):
@@ -594,6 +595,12 @@ def test_each_window_plays_its_second_from_the_strips_clock(cli, indexed_videos,
     page = PageParts.of(tmp_path / "r" / "goals" / "goal0.html")
     assert page.media == ["../prompts/goal0.wav", "../clips/row1.webm"]
     assert "../strips/row1.jpg" in page.links  # The strip links to its full-size image.
+    # A goal made from a video has no prompt audio to play, though its file is there.
+    visual = write_goals(tmp_path / "visual.npz", [basis(0, 1)], ["dig"], [str(videos[0])])
+    result = report(cli, visual, ds, tmp_path / "rv", "--top-k", "1", "--no-clips")
+    assert result.code == 0, result.err
+    assert summary_of(tmp_path / "rv")["goals"][0]["prompt_audio"] is None
+    assert not (tmp_path / "rv" / "prompts").exists()
     # --no-clips: no clip, the strips stay.
     result = report(cli, goals, ds, tmp_path / "r2", "--top-k", "1", "--no-clips")
     assert result.code == 0, result.err
@@ -627,6 +634,20 @@ def test_the_top_k_shows_one_window_a_moment(cli, indexed_videos, tmp_path):
     assert [n["strip"] for n in raw["goals"][0]["neighbours"]] == [
         f"strips/row{r}.jpg" for r in (0, 1, 2)
     ]
+
+
+def test_a_goal_whose_nearest_windows_are_one_moment_is_read_deeper(cli, indexed_videos, tmp_path):
+    # 60 rows of one moment (the same window, again and again) rank first: the first reading
+    # (16 rows a wanted moment) finds one moment, the deeper one the other video's row.
+    ds = write_ds(tmp_path / "ds", [indexed_videos / "a_plain.mkv", indexed_videos / "b_late.mkv"],
+                  [[1.0] * 60, [1.0]])  # fmt: skip
+    goal = basis(*[1.0 - i / 100 for i in range(61)])
+    goals = write_goals(tmp_path / "goals.npz", [goal])
+    result = report(cli, goals, ds, tmp_path / "r", "--top-k", "2", "--no-clips", "--no-frames")
+    assert result.code == 0, result.err
+    (entry,) = summary_of(tmp_path / "r")["goals"]
+    assert [n["row"] for n in entry["neighbours"]] == [0, 60]
+    assert [n["row"] for n in entry["neighbours_raw"]] == [0, 1]
 
 
 def test_bad_goals_and_rows_are_one_line_and_exit_2(cli, tmp_path):
@@ -715,6 +736,10 @@ def test_shards_still_building_are_not_sent_to_the_merge(cli, tmp_path):
         "of 3: 2 videos pending; shard 2 of 3 not started); once every shard has finished, "
         f"join them with steve-audio build-dataset --merge {folder} --out {folder}"
     )
+    (folder / "manifest.shard-0-of-3.json").write_text(json.dumps({"sources": [done, source]}))
+    (folder / "manifest.shard-2-of-3.json").write_text("{damaged")  # Left to the merge to name.
+    result = report(cli, goals, folder, tmp_path / "r")
+    assert "(shard 0 of 3: 1 videos pending); once every shard" in result.err
     (folder / "manifest.shard-0-of-3.json").write_text(json.dumps({"sources": [done]}))
     (folder / "manifest.shard-2-of-3.json").write_text(json.dumps({"sources": [done]}))
     result = report(cli, goals, folder, tmp_path / "r")
