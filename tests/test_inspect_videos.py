@@ -86,6 +86,20 @@ def test_the_recorded_path_is_taken_while_its_content_is_the_recorded(tmp_path):
     )
 
 
+def test_every_episode_asked_for_is_answered(tmp_path):
+    kept = write(tmp_path / "v" / "a.mkv", b"kept")
+    entries = {
+        0: recorded(kept, b"kept"),
+        1: recorded(tmp_path / "gone" / "b.mkv", b"moved"),
+        9: recorded(tmp_path / "gone" / "c.mkv", b"lost"),
+    }
+    moved = write(tmp_path / "root" / "b.mkv", b"moved")
+    found = find_recorded_videos(entries, [9, 5, 1, 0], tmp_path / "root")
+    assert sorted(found) == [0, 1, 5, 9]
+    assert (found[0].path, found[1].path, found[5].path, found[9].path) == (kept, moved, None, None)
+    assert found[5].problem == "episode 5 names no video"
+
+
 def test_the_first_file_with_the_content_is_taken_in_search_order(tmp_path):
     entry = recorded(tmp_path / "gone" / "a.mkv", b"same")
     first = write(tmp_path / "root" / "b" / "x.mkv", b"same")

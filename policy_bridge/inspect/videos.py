@@ -98,7 +98,7 @@ def find_recorded_videos(
         if index.holds(entry.path, entry):
             found[episode] = FoundVideo(entry.path)
             continue
-        moved = index.find(entry) if candidates else None
+        moved = index.find(entry)
         if moved is not None:
             found[episode] = FoundVideo(moved)
             continue
