@@ -135,3 +135,44 @@ def test_the_root_of_videos_in_several_folders_is_their_common_folder(tmp_path):
     rows = WindowRows(np.zeros((1, 4)), np.zeros(1, int), np.zeros(1), None, recorded)
     assert rows.root == tmp_path / "a"
     assert WindowRows(np.zeros((1, 4)), None, None, None).root is None
+
+
+def test_defaults_and_refusals_of_numbered_rows(named_videos, tmp_path):
+    from jaxclip.errors import UserInputError
+    from policy_bridge.inspect.rows import WindowRows, load_window_rows
+
+    np.savez(tmp_path / "plain.npz", video=np.ones((2, 4)))
+    with pytest.raises(UserInputError) as error:
+        load_window_rows(tmp_path / "plain.npz", named_videos)
+    assert (
+        str(error.value)
+        == f"{tmp_path / 'plain.npz'}: no 'episode' column to find each row's video by"
+    )
+    np.savez(tmp_path / "two.npz", video=np.ones((1, 4)), episode=[2], start_s=[0.0])
+    with pytest.raises(UserInputError) as error:  # Episodes 0 and 1 only: 2 is one too many.
+        load_window_rows(tmp_path / "two.npz", named_videos)
+    assert "holds 2 videos, but" in str(error.value)
+    np.savez(tmp_path / "one.npz", video=np.ones((1, 4)), episode=[1], start_s=[0.5])
+    rows = load_window_rows(tmp_path / "one.npz", named_videos)
+    assert (rows.unfinished, rows.audio_stream, rows.sampling, rows.resize) == (
+        0,
+        0,
+        "floor",
+        "linear",
+    )
+    assert rows.numbered == [named_videos / "a_plain.mkv", named_videos / "b_late.mkv"]
+    only = WindowRows(np.zeros((1, 4)), np.array([3]), None, None)
+    assert only.place(0) == (3, None) and not only.has_frames
+
+
+def test_a_moved_ds_finds_its_videos_under_the_given_folder(named_videos, tmp_path):
+    import shutil
+
+    from policy_bridge.inspect.rows import load_window_rows
+
+    ds = write_ds(tmp_path / "ds", [named_videos / "a_plain.mkv"], [[1.0]])
+    assert load_window_rows(ds).audio_stream == 0  # The manifest names no audio stream.
+    shutil.move(named_videos, tmp_path / "moved")
+    assert load_window_rows(ds).find_videos([0])[0].path is None
+    found = load_window_rows(ds, tmp_path / "moved").find_videos([0])[0]
+    assert found.path == tmp_path / "moved" / "a_plain.mkv" and found.verified

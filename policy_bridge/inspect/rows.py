@@ -10,7 +10,6 @@ import numpy as np
 from jaxclip.data.dataset_dir import DONE, PENDING, is_dataset_dir, read_manifest
 from jaxclip.data.pairs import load_arrays
 from jaxclip.errors import UserInputError
-from jaxclip.fileio import file_digest
 from policy_bridge.dataset.build_identity import stored_settings
 from policy_bridge.dataset.sources import collect_videos
 from policy_bridge.inspect.videos import (
@@ -73,10 +72,10 @@ class WindowRows:
         start = None if self.start_s is None else float(self.start_s[row])
         return episode, start
 
-    def find_videos(self, episodes, hash_file=file_digest) -> dict[int, FoundVideo]:
+    def find_videos(self, episodes) -> dict[int, FoundVideo]:
         """Each episode's video, checked by content where the build recorded it."""
         if self.recorded is not None:
-            return find_recorded_videos(self.recorded, episodes, self.videos_root, hash_file)
+            return find_recorded_videos(self.recorded, episodes, self.videos_root)
         return numbered_videos(self.numbered, episodes)
 
 
