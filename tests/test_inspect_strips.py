@@ -59,12 +59,12 @@ def test_each_strip_with_clips_gives_the_windows_frames_and_audio(indexed_videos
 
     plain, late = indexed_videos / "a_plain.mkv", indexed_videos / "b_late.mkv"
     silent, broken = indexed_videos / "c_silent.mkv", indexed_videos / "d_broken.mkv"
-    windows = [(late, 1.0), (plain, 0.5), (silent, 1.0), (broken, 1.0), (late, 2.0)]
+    windows = [(late, 1.0), (plain, 0.5), (silent, 1.0), (broken, 1.0), (late, 2.0), (broken, 2.0)]
     seen = []
     made = dict(
         each_strip(windows, "floor", "linear", 2, clips=True, on_video=lambda: seen.append(1))
     )
-    assert sorted(made) == [0, 1, 2, 3, 4] and len(seen) == 4
+    assert sorted(made) == [0, 1, 2, 3, 4, 5] and len(seen) == 4
     for number, (path, start) in enumerate(windows[:3]):
         strip = made[number]
         times = LATE_FRAMES if path == late else None
@@ -77,10 +77,16 @@ def test_each_strip_with_clips_gives_the_windows_frames_and_audio(indexed_videos
     np.testing.assert_array_equal(made[4].audio, window_audio(track, 2.0))
     assert made[0].audio_problem is None and made[0].audio.shape == (16000,)
     assert made[2].audio is None and made[2].audio_problem.startswith("no audio: ")
-    assert made[3].frames is None and made[3].problem.startswith(f"{broken}: ")
-    # Without clips: no clip frames, no audio read.
-    (only,) = [strip for _, strip in each_strip([(late, 1.0)], "floor", "linear", 2)]
-    assert only.clip_frames is None and only.audio is None and only.audio_problem is None
+    for number in (3, 5):  # Every window of a broken video says why.
+        assert made[number].frames is None and made[number].problem.startswith(f"{broken}: ")
+    # Without clips: no clip frames, no audio read (so a silent video's strip has no problem).
+    for video in (late, silent):
+        (only,) = [strip for _, strip in each_strip([(video, 1.0)], "floor", "linear", 2)]
+        assert only.clip_frames is None and only.audio is None and only.audio_problem is None
+        assert only.problem is None and len(only.frames) == 2
+    # The build's audio stream: a video with one has no stream 1.
+    ((_, other),) = each_strip([(late, 1.0)], "floor", "linear", 2, clips=True, audio_stream=1)
+    assert other.audio is None and "no audio stream 1" in other.audio_problem
 
 
 def test_a_clip_holds_its_frames_at_16_fps_and_its_second_of_sound(tmp_path):

@@ -88,9 +88,8 @@ def each_strip(
     for number, (path, _) in enumerate(windows):
         by_video.setdefault(Path(path), []).append(number)
     for path, numbers in by_video.items():
-        wanted = {int(t) for n in numbers for t in ticks[n]}
-        if seconds is not None:
-            wanted |= {int(t) for n in numbers for t in seconds[n]}
+        # A clip's ticks are the window's 16, among which the strip's are.
+        wanted = {int(t) for n in numbers for t in (seconds or ticks)[n]}
         frames, problem = _decode(path, sorted(wanted), resize)
         waveform, audio_problem = (None, None)
         if clips and not problem:
