@@ -145,9 +145,12 @@ def test_a_sweep_with_an_impossible_trial_is_refused_before_any_trains(
     cli, synthetic_files, tmp_path, axis, fragment
 ):
     spec = tmp_path / "spec.toml"
+    base = {"epochs": "1", "num_layers": "3", "hidden_dim": "32", "batch_size": "64"}
+    lines = [f"{name} = {value}" for name, value in base.items() if not axis.startswith(name)]
     spec.write_text(
-        f'kind = "clip"\ntrain = "{synthetic_files["train"]}"\nepochs = 1\nnum_layers = 3\n'
-        f"hidden_dim = 32\nbatch_size = 64\n[grid]\n{axis}\n"
+        f'kind = "clip"\ntrain = "{synthetic_files["train"]}"\n'
+        + "\n".join(lines)
+        + f"\n[grid]\n{axis}\n"
     )
     result = cli("sweep", spec, "--out", tmp_path / "sweep")
     assert_clean_failure(result, fragment)

@@ -27,7 +27,6 @@ CLIP_SPEC = """
 kind = "clip"
 train = "train.npz"
 val = "val.npz"
-epochs = 3
 batch_size = 64
 hidden_dim = 32
 num_layers = 3
@@ -177,7 +176,7 @@ def test_results_rows_are_what_each_trials_metrics_say(clip_sweep):
     for name, row in rows.items():
         records = read_metrics(clip_sweep["out"] / "trials" / name)
         assert len(records) == epochs[name] == row["epochs_done"] == row["epochs"]
-        assert row["status"] == "finished"  # Each trial against its own epochs, not the base 3.
+        assert row["status"] == "finished"  # Each trial against its own epochs.
         losses = [r["val_loss"] for r in records]
         assert row["final_val_loss"] == losses[-1] and row["best_val_loss"] == min(losses)
         recalls = [r["val_a2v_r10"] for r in records]

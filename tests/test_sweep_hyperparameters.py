@@ -59,7 +59,10 @@ def one_at_a_time_spec(kind: str, train, base: dict, changed: dict) -> str:
     its base value everywhere but at its own trials."""
     defaults = {name: default for name, (_, default) in (CLIP_SETTINGS | PRIOR_SETTINGS).items()}
     lines = [f'kind = "{kind}"', f'train = "{train}"']
-    lines += [f"{name} = {toml_value(value)}" for name, value in base.items()]
+    # A setting that is an axis takes its base value from its column, not a base line.
+    lines += [
+        f"{name} = {toml_value(value)}" for name, value in base.items() if name not in changed
+    ]
     lines.append("[zip]")
     last = len(changed) + 1
     for index, (name, value) in enumerate(changed.items(), start=1):

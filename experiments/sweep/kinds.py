@@ -60,7 +60,9 @@ KINDS = {
 }
 
 
-def sweep_trial(kind: str, name, run_dir, settings, train, val, train_fingerprint=None) -> Trial:
+def sweep_trial(
+    kind: str, name, run_dir, settings, train, val, train_fingerprint=None, val_fingerprint=None
+) -> Trial:
     return make_trial(
         name,
         KINDS[kind](settings),
@@ -70,6 +72,7 @@ def sweep_trial(kind: str, name, run_dir, settings, train, val, train_fingerprin
         epochs=settings["epochs"],
         checkpoint_every=settings["checkpoint_every"],
         train_fingerprint=train_fingerprint,
+        val_fingerprint=val_fingerprint,
     )
 
 

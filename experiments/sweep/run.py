@@ -98,6 +98,7 @@ def run_sweep(args) -> int:
                     train,
                     val,
                     identity["train_fingerprint"],
+                    identity["val_fingerprint"],
                 )
                 for name in progress(
                     chunk,

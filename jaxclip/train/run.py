@@ -48,6 +48,12 @@ def run_record(
     }
 
 
+def validation_fingerprint(val_data: dict | None) -> str:
+    """What ``run.json`` records of a run's validation set: its fingerprint, or
+    ``NO_VALIDATION``."""
+    return NO_VALIDATION if val_data is None else fingerprint(val_data)
+
+
 def fit_spec(
     kind: RunKind,
     run_dir,
@@ -108,8 +114,7 @@ def train_run(
     devices_used = placement.mesh.devices.flatten()
     warnings = kind.check(train_data, len(devices_used))
     check_fits(kind.step_estimate(), devices_used, advice=kind.advice)
-    val_fingerprint = NO_VALIDATION if val_data is None else fingerprint(val_data)
-    record = run_record(kind, train_data, data_fingerprint, val_fingerprint)
+    record = run_record(kind, train_data, data_fingerprint, validation_fingerprint(val_data))
     spec = fit_spec(
         kind,
         run_dir,

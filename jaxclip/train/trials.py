@@ -45,7 +45,7 @@ from jaxclip.fileio import read_json
 from jaxclip.progress import progress
 from jaxclip.train.kind import RunKind
 from jaxclip.train.recipe import epoch_body
-from jaxclip.train.run import fit_spec, run_record
+from jaxclip.train.run import fit_spec, run_record, validation_fingerprint
 from jaxclip.train.rundir import RUN_FILE, checkpoint_path
 from jaxclip.train.scalars import scalar_logs
 from jaxclip.train.trainer import BestEpoch, FitSpec, book_epoch, finish_run, open_run
@@ -75,9 +75,12 @@ def make_trial(
     epochs,
     checkpoint_every,
     train_fingerprint=None,
+    val_fingerprint=None,
 ) -> Trial:
-    """The trial that trains as the single run of ``kind`` in ``run_dir`` would."""
-    record = run_record(kind, train, train_fingerprint)
+    """The trial that trains as the single run of ``kind`` in ``run_dir`` would (its
+    ``run.json`` too: the fingerprints, when not given, are taken of ``train`` and ``val``)."""
+    val_fingerprint = val_fingerprint or validation_fingerprint(val)
+    record = run_record(kind, train, train_fingerprint, val_fingerprint)
     spec = fit_spec(
         kind, run_dir, record, train, val, epochs=epochs, checkpoint_every=checkpoint_every
     )
