@@ -366,7 +366,9 @@ def test_the_histogram_svg_draws_each_bin_and_mark():
     counts[[200, 210, 399]] = [1000, 1, 3]
     svg = histogram_svg(counts, [0.999, 0.05], "dig <x>")
     assert "dig &lt;x&gt;" in svg and "<x>" not in svg
-    parts = [(e.tag.split("}")[1], e.attrib, e.text) for e in ElementTree.fromstring(svg)]
+    root = ElementTree.fromstring(svg)
+    assert root.text is None and all(e.tail is None for e in root)  # Nothing between shapes.
+    parts = [(e.tag.split("}")[1], e.attrib, e.text) for e in root]
     # By hand: shown from 0 - 0.05 to 1.0 (span 1.05) over 476 px from x = 22; heights are
     # log(1 + count) over log(1001) of 76 px, standing on y = 98.
     rects = [(a["x"], a["y"], a["width"], a["height"]) for tag, a, _ in parts if tag == "rect"]
