@@ -353,6 +353,7 @@ def test_goal_orders_heat_colours_and_task_styles():
     assert heat_colour(1.0) == "rgb(255,0,0)" and heat_colour(-1.0) == "rgb(0,0,255)"
     assert heat_colour(0.0) == "rgb(255,255,255)" and heat_colour(0.5) == "rgb(255,128,128)"
     assert heat_colour(-0.5) == "rgb(128,128,255)" and heat_colour(7) == "rgb(255,0,0)"
+    assert heat_colour(-7) == "rgb(0,0,255)"
     styles = [task_style(n) for n in range(80)]
     assert len({(s["color"], s["marker"]) for s in styles}) == 80
     assert task_style(20)["color"] == task_style(0)["color"]

@@ -12,11 +12,17 @@ class Parsed(HTMLParser):
 
     def __init__(self):
         super().__init__()
-        self.tables, self.elements, self.chunks = [], [], []
-        self._row = self._cell = None
+        self.tables, self.elements, self.chunks, self.stray = [], [], [], []
+        self.headings, self.paragraphs = [], []
+        self._row = self._cell = self._open = None
+        self._depth = 0  # Elements open inside <body>.
 
     def handle_starttag(self, tag, attributes):
         self.elements.append((tag, dict(attributes)))
+        if self._depth or tag not in ("html", "head", "body"):
+            self._depth += tag not in ("meta", "img", "br")
+        if tag in ("h1", "h2", "h3", "p"):
+            self._open = (tag, [])
         if tag == "table":
             self.tables.append([])
         elif tag == "tr":
@@ -27,12 +33,22 @@ class Parsed(HTMLParser):
             self._row.append(self._cell)
 
     def handle_endtag(self, tag):
+        if self._depth and tag not in ("html", "body"):
+            self._depth -= 1
+        if self._open and tag == self._open[0]:
+            text = " ".join("".join(self._open[1]).split())
+            (self.paragraphs if tag == "p" else self.headings).append(text)
+            self._open = None
         if tag in ("td", "th") and self._row is not None:
             self._row[-1] = " ".join("".join(self._cell).split())
             self._cell = None
 
     def handle_data(self, data):
         self.chunks.append(data)
+        if self._open:
+            self._open[1].append(data)
+        if not self._depth and data.strip():
+            self.stray.append(data.strip())  # Text outside every element of the body.
         if self._cell is not None:
             self._cell.append(data)
 
@@ -183,6 +199,9 @@ def test_the_index_by_hand():
     assert links[:3] == ["goals/goal0.html", "goals/goal1.html", "goals/goal2.html"]  # The nav.
     assert links[3:5] == ["goals/goal0.html", "goals/goal1.html"]  # The collapsed group.
     assert "by_margin.html" in links
+    assert page.stray == []
+    assert page.headings == ["What the goals ask for", "Goals that collapse into one", "Tasks",
+                             "Goals", "Between goals", "Map"]  # fmt: skip
     assert "Goals that collapse into one" in page.text
     assert "These goals have cosines of 0.99 or more with each other" in page.text
     assert "2 goals, 2 tasks, lowest cosine 0.9950: dig/a, swim/b" in page.text
@@ -227,6 +246,14 @@ def test_the_index_by_margin_and_without_tasks():
     assert "The rows carry no task: which tasks the goals reach is not known" in page.text
     assert "Goals that collapse" not in page.text and "warning" not in str(page.elements)
     assert "each goal's top 2 by cosine, the plain ranking." in page.text
+    assert page.stray == [] and page.headings == ["What the goals ask for", "Tasks", "Goals",
+                                                  "Between goals", "Map"]  # fmt: skip
+    summary.update(zero_row_count=2, zero_rows=[4, 8])  # Every zero row listed: no ellipsis.
+    warning = Parsed.of(render_pages(summary)["index.html"]).paragraphs[1]
+    assert warning == (
+        "2 rows are all zeros (rows 4, 8): they have no direction, so their cosine to every "
+        "goal is 0"
+    )
     # Past 24 goals the cells keep only their titles; the cells share 900 px.
     summary["goals"] = summary["goals"][2:] * 30
     summary["goal_cosines"] = [[0.5] * 30 for _ in range(30)]
@@ -259,6 +286,11 @@ def test_a_goal_page_by_hand():
         "Top task dig, margin 0.00." in page.text
     )
     assert "mostly another task" not in page.text
+    assert page.stray == [] and page.headings == ["dig/a"]
+    assert page.paragraphs[-1] == (
+        "Its 2 windows: dig 50 %, other 50 %; its top 1 % (124 rows): dig 75 %, swim 25 %. "
+        "Top task dig, margin 0.00."
+    )
     table = page.tables[0]
     assert table[0] == ["#", "frames", "clip", "video", "episode", "row", "time", "cosine",
                         "row's task"]  # fmt: skip
@@ -267,6 +299,9 @@ def test_a_goal_page_by_hand():
     titles = [a["title"] for tag, a in page.elements if tag == "td" and "title" in a]
     assert titles == ["/data/videos/dig/clip1.mkv", "/data/videos/swim/clip1.mkv"]
     assert page.attributes("svg")[0]["width"] == "520"
+    summary = hand_summary()
+    summary["goals"][1]["reach"]["own_task_share"] = None  # Its task is no row's.
+    assert Parsed.of(render_pages(summary)["index.html"]).tables[1][2][7] == "-"
     second = Parsed.of(pages["goals/goal1.html"])
     assert second.attributes("audio") == [] and "from -" in second.text
     assert "Top task dig, margin 1.00. mostly another task" in second.text
@@ -274,4 +309,6 @@ def test_a_goal_page_by_hand():
     assert second.tables[0][2][4:7] == ["-", "8", "-"]
     third = Parsed.of(pages["goals/goal2.html"])
     assert third.tables[0][1][3] == "-" and third.tables[0][1][-1] == ""
+    assert [a["title"] for t, a in third.elements if t == "td" and "title" in a] == [""]
+    assert third.stray == [] and second.stray == []
     assert "Its " not in third.text  # No reach without the rows' tasks.

@@ -289,7 +289,7 @@ def _neighbour_row(rank: int, neighbour: dict) -> str:
             f'alt="window {neighbour["row"]}"></a>'
         )
     else:
-        picture = f'<span class="problem">{escape(neighbour.get("strip_problem") or "")}</span>'
+        picture = f'<span class="problem">{escape(neighbour["strip_problem"])}</span>'
     clip = ""
     if neighbour.get("clip"):
         clip = (
