@@ -199,6 +199,21 @@ def test_the_index_by_hand():
     assert links[:3] == ["goals/goal0.html", "goals/goal1.html", "goals/goal2.html"]  # The nav.
     assert links[3:5] == ["goals/goal0.html", "goals/goal1.html"]  # The collapsed group.
     assert "by_margin.html" in links
+    assert page.paragraphs[3:] == [
+        "These goals have cosines of 0.99 or more with each other (through a chain of such "
+        "pairs): the policy is asked for the same thing by each of them, whatever their prompts "
+        "meant. Goals of different tasks in one group cannot tell those tasks apart. Goals "
+        "collapse when the encoders do not tell the prompts apart: random-init weights do, and "
+        "so do prompts that the AST hears alike.",
+        "For the goals of each task: the share of their shown windows that are of their own "
+        "task (the rows' own task), and how many goals have under 50 % of theirs there.",
+        "Sorted by task; sort by margin. Top task: the task most of a goal's 2 shown windows "
+        "belong to; margin: its share less the next task's.",
+        "Cosines between the goals, goal numbers as in the table above (hover a cell for its "
+        "goals and value); red is alike, blue opposite.",
+        "The dataset's video rows in 2-D (PCA of unit rows, fitted on 12,345 of them), coloured "
+        "by task where the rows have one; each goal a star labelled with its number.",
+    ]
     assert page.stray == []
     assert page.headings == ["What the goals ask for", "Goals that collapse into one", "Tasks",
                              "Goals", "Between goals", "Map"]  # fmt: skip
@@ -243,7 +258,10 @@ def test_the_index_by_margin_and_without_tasks():
     summary.update(task_reach=None, collapsed=[], warnings=[], zero_row_count=0, zero_rows=[])
     summary["shown"] = "ranking"
     page = Parsed.of(render_pages(summary)["index.html"])
-    assert "The rows carry no task: which tasks the goals reach is not known" in page.text
+    assert page.paragraphs[1] == (
+        "The rows carry no task: which tasks the goals reach is not known (build the DS/ with "
+        "tasks from the video folders)."
+    )
     assert "Goals that collapse" not in page.text and "warning" not in str(page.elements)
     assert "each goal's top 2 by cosine, the plain ranking." in page.text
     assert page.stray == [] and page.headings == ["What the goals ask for", "Tasks", "Goals",
@@ -312,3 +330,21 @@ def test_a_goal_page_by_hand():
     assert [a["title"] for t, a in third.elements if t == "td" and "title" in a] == [""]
     assert third.stray == [] and second.stray == []
     assert "Its " not in third.text  # No reach without the rows' tasks.
+
+
+def test_the_heat_map_at_its_edges():
+    summary = hand_summary()
+    summary["goal_cosines"][0][1] = 0.6  # White ink only above 0.6.
+    cells = [a for t, a in Parsed.of(render_pages(summary)["index.html"]).elements if t == "td"]
+    heat = [a for a in cells if "title" in a]
+    assert "color:#000" in heat[1]["style"] and "color:#fff" in heat[0]["style"]  # 0.6, 1.0.
+    for count, shown, cell in ((24, True, 36), (25, False, 36), (300, False, 4)):
+        summary["goals"] = (hand_summary()["goals"] * 100)[:count]
+        summary["goal_cosines"] = [[0.25] * count for _ in range(count)]
+        summary["collapsed"] = []
+        parsed = Parsed.of(render_pages(summary)["index.html"])
+        heat = parsed.tables[-1]
+        assert len(heat) == count and (heat[0][1] == "0.25") is shown
+        first = [a for t, a in parsed.elements if t == "td" and "title" in a][0]
+        assert first["style"].endswith(f"width:{cell}px;height:{cell}px")
+        assert parsed.stray == []
