@@ -16,6 +16,7 @@ class Parsed(HTMLParser):
         self.headings, self.paragraphs = [], []
         self._row = self._cell = self._open = None
         self._depth = 0  # Elements open inside <body>.
+        self._tables = 0  # Tables open.
 
     def handle_starttag(self, tag, attributes):
         self.elements.append((tag, dict(attributes)))
@@ -25,6 +26,7 @@ class Parsed(HTMLParser):
             self._open = (tag, [])
         if tag == "table":
             self.tables.append([])
+            self._tables += 1
         elif tag == "tr":
             self._row = []
             self.tables[-1].append(self._row)
@@ -42,13 +44,19 @@ class Parsed(HTMLParser):
         if tag in ("td", "th") and self._row is not None:
             self._row[-1] = " ".join("".join(self._cell).split())
             self._cell = None
+        if tag in ("tr", "table"):
+            self._row = None
+        if tag == "table":
+            self._tables -= 1
 
     def handle_data(self, data):
         self.chunks.append(data)
         if self._open:
             self._open[1].append(data)
-        if not self._depth and data.strip():
-            self.stray.append(data.strip())  # Text outside every element of the body.
+        in_table = bool(self._tables) and self._row is None
+        loose = not self._depth or in_table or (self._row is not None and self._cell is None)
+        if loose and data.strip():
+            self.stray.append(data.strip())  # Outside every element, or in a row's gaps.
         if self._cell is not None:
             self._cell.append(data)
 
