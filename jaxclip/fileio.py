@@ -140,3 +140,37 @@ def read_json(path):
         raise open_error(path, error) from None
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise UserInputError(f"{path}: not valid JSON ({error})") from None
+
+
+def check_out_dir(path, advice: str = "", name: str = "") -> Path:
+    """``path`` as a folder a command may write into: missing or a directory. Anything else
+    is the one refusal, ``NAME PATH: exists and is not a directory; ADVICE``."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        named = f"{name} " if name else ""
+        raise UserInputError(
+            f"{named}{path}: exists and is not a directory" + (f"; {advice}" if advice else "")
+        )
+    return path
+
+
+def first_difference(there, now, where: str = ""):
+    """(the dotted key, its value there, its value now) where two JSON values first differ,
+    in key order (lists by index, a missing key as None), or None when they are equal."""
+    if isinstance(there, dict) and isinstance(now, dict):
+        for key in sorted(there.keys() | now.keys()):
+            found = first_difference(there.get(key), now.get(key), f"{where}.{key}".lstrip("."))
+            if found:
+                return found
+        return None
+    if isinstance(there, list) and isinstance(now, list):
+        for index, (a, b) in enumerate(zip(there, now, strict=False)):
+            found = first_difference(a, b, f"{where}[{index}]")
+            if found:
+                return found
+        if len(there) != len(now):
+            return f"{where} length", len(there), len(now)
+        return None
+    if there != now or type(there) is not type(now):
+        return where, there, now
+    return None

@@ -15,9 +15,20 @@ from jaxclip.train.chunked import mean_over_batches
 from jaxclip.train.config import TrainConfig, config_to_dict, train_config_from_dict
 from jaxclip.train.kind import bind_step
 from jaxclip.train.run import load_run, train_run
+from jaxclip.train.settings import (
+    NON_NEGATIVE,
+    POSITIVE_INT,
+    STATIC,
+    TRACED,
+    Choices,
+    DeclaredSettings,
+    Setting,
+    config_roots,
+    kind_settings,
+)
 from jaxclip.train.work import prior_step_flops
-from prior.config import PriorConfig, PriorObjective
-from prior.loss import cvae_loss
+from prior.config import PRIOR_SCHEDULE, PriorConfig, PriorObjective, default_prior_train_config
+from prior.loss import KL_REDUCTIONS, cvae_loss
 from prior.model import init_cvae
 
 KIND = "prior"
@@ -137,12 +148,59 @@ def prior_step_estimate(config: PriorConfig, batch_size: int) -> dict[str, int]:
     return step_estimate(matrices, layer_norms, batch_size)
 
 
-# The settings a single run and a sweep's group program take as traced scalars.
-PRIOR_TRACED = ("lr", "weight_decay", "beta")
+PRIOR_SETTINGS = kind_settings(
+    "rows",
+    "seeds the init, the permutations and z",
+    config_roots(
+        config=PriorConfig(),
+        objective=PriorObjective(),
+        train_config=default_prior_train_config(),
+        schedule=PRIOR_SCHEDULE,
+    ),
+    sweep_epochs=False,
+    model_first=(
+        Setting(
+            "beta",
+            ("objective.beta",),
+            float,
+            NON_NEGATIVE,
+            TRACED,
+            True,
+            "weight of the KL term (>= 0)",
+        ),
+        Setting(
+            "kl_reduction",
+            ("objective.kl_reduction",),
+            str,
+            Choices(KL_REDUCTIONS),
+            STATIC,
+            True,
+            "sum over batch and latent (the original) or mean per sample",
+        ),
+        Setting(
+            "latent_dim",
+            ("config.latent_dim",),
+            int,
+            POSITIVE_INT,
+            STATIC,
+            True,
+            "width of z (STEVE-1's prior: 512)",
+        ),
+        Setting(
+            "hidden_dim",
+            ("config.hidden_dim",),
+            int,
+            POSITIVE_INT,
+            STATIC,
+            True,
+            "MLP width (STEVE-1's prior: 512)",
+        ),
+    ),
+)
 
 
 @dataclasses.dataclass(frozen=True)
-class PriorRun:
+class PriorRun(DeclaredSettings):
     """A prior run's configs, and what the training engine asks of them
     (``jaxclip.train.kind.RunKind``)."""
 
@@ -150,20 +208,12 @@ class PriorRun:
     objective: PriorObjective
     train_config: TrainConfig
     name = KIND
+    settings = PRIOR_SETTINGS
     min_partial_rows = 1
     advice = f"lower {field('hidden_dim')}, {field('latent_dim')} or {field('batch_size')}"
 
     def init_state(self) -> dict:
         return init_prior_train_state(self.config, self.train_config)
-
-    def hyper_of(self) -> dict:
-        """The ``PRIOR_TRACED`` values."""
-        optim = self.train_config.optim
-        return {
-            "lr": optim.learning_rate,
-            "weight_decay": optim.weight_decay,
-            "beta": self.objective.beta,
-        }
 
     def make_step(self, hyper: dict, batch_sharding=None):
         groups = row_groups_for(batch_sharding)

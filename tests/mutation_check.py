@@ -295,20 +295,6 @@ MUTATIONS = (
                 ),
             ),
             (
-                "no layer limit",
-                "experiments/cli/arguments.py",
-                "    if value > MAX_NUM_LAYERS:",
-                "    if value > MAX_NUM_LAYERS * 1000:",
-                ("tests/test_sizes.py",),
-            ),
-            (
-                "no layer limit in a sweep",
-                "experiments/sweep/spec.py",
-                'if name == "num_layers" and value > MAX_NUM_LAYERS:',
-                'if name == "num_layers" and value > MAX_NUM_LAYERS + 1:',
-                ("tests/test_sizes.py",),
-            ),
-            (
                 "torch's advice shown for a pickle",
                 "jaxclip/fileio.py",
                 "    if unsafe:",
@@ -449,11 +435,6 @@ FIRST_LAYER = (
     '    for layer in params["layers"]:\n'
     "        h = apply_equalized_linear(layer, h, lr_multiplier, precision)"
 )
-CLIP_SEED = (
-    '        batch_size=settings["batch_size"],\n'
-    '        seed=settings["seed"],\n'
-    "        optim=optim,"
-)
 ORIGINAL_DRAWS = (
     "    rng = np.random.default_rng(seed)\n"
     '    results = {"loss": [], "a2v": [], "v2a": []}\n'
@@ -532,24 +513,10 @@ TRAINING_MUTATIONS = (
         SWEEP_SETTINGS,
     ),
     Mutation(
-        "sweep: every trial seeded 0",
-        "experiments/sweep/kinds.py",
-        CLIP_SEED,
-        CLIP_SEED.replace('seed=settings["seed"]', "seed=0"),
-        SWEEP_SETTINGS,
-    ),
-    Mutation(
-        "sweep: trials of other b1 in one group",
-        "experiments/sweep/spec.py",
-        '"clip": ("batch_size", "hidden_dim", "num_layers", "b1", "b2"),',
-        '"clip": ("batch_size", "hidden_dim", "num_layers", "b2"),',
-        ("tests/test_sweep.py",),
-    ),
-    Mutation(
         "sweep results: status against the base epochs",
         "experiments/sweep/run.py",
-        'row["epochs_done"] == settings["epochs"]',
-        'row["epochs_done"] == spec["base"]["epochs"]',
+        'row["epochs_done"], settings["epochs"])',
+        'row["epochs_done"], spec["base"]["epochs"])',
         ("tests/test_sweep.py",),
     ),
     Mutation(

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.sweep.kinds import group_body, group_inputs
-from experiments.sweep.spec import BASE_ONLY, CLIP_SETTINGS
+from jaxclip.clip.run import CLIP_SETTINGS
 from jaxclip.data.synth import synthesize
 from jaxclip.train.trials import group_epoch_fn, trial_mesh
 
@@ -16,8 +16,7 @@ LEARNING_RATES = (1e-3, 3e-3, 2e-3, 5e-4)
 
 
 def small_trials(count: int) -> list[dict]:
-    base = {k: default for k, (_, default) in {**CLIP_SETTINGS, **BASE_ONLY["clip"]}.items()}
-    small = {**base, "batch_size": 32, "hidden_dim": 16, "num_layers": 3}
+    small = {**CLIP_SETTINGS.default_values(), "batch_size": 32, "hidden_dim": 16, "num_layers": 3}
     return [{**small, "lr": lr} for lr in LEARNING_RATES[:count]]
 
 

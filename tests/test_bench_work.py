@@ -107,16 +107,13 @@ def test_the_torch_bf16_peer_is_skipped_with_a_reason(monkeypatch, capsys):
     monkeypatch.setattr(clip, "torch_clip_trainer", trainer)
     monkeypatch.setattr(clip, "_jax_trainer", lambda *a: lambda: 200.0)
     monkeypatch.setattr(clip, "product_rates", lambda: {})
-    monkeypatch.setattr(
-        clip,
-        "host_peak",
-        lambda p, torch_too=True: {
-            "rates": {"jnp.dot": 1e11},
-            "best": "jnp.dot",
-            "peak": 1e11,
-            "threads": 2,
-        },
-    )
+    peaks_asked = []
+
+    def peak(precision, torch_too=True):
+        peaks_asked.append((precision, torch_too))
+        return {"rates": {"jnp.dot": 1e11}, "best": "jnp.dot", "peak": 1e11, "threads": 2}
+
+    monkeypatch.setattr(clip, "host_peak", peak)
     args = build_parser().parse_args(["bench", "clip", "--batch-size", "8", "--steps", "1",
                                       "--rounds", "2"])  # fmt: skip
     from experiments.cli.bench import check_bench_options
@@ -131,9 +128,12 @@ def test_the_torch_bf16_peer_is_skipped_with_a_reason(monkeypatch, capsys):
     )
     assert "--torch-bf16 runs it anyway" in out
     assert "jax / torch float32 eager: 2.00–2.00–2.00x" in out
+    # The float32 peak still measures torch's float32 products: only its bf16 ones are slow.
+    assert peaks_asked == [("float32", True)]
     args.torch_bf16 = True
     clip.run_bench_clip(args)
     assert built == [False, False, True]
+    assert peaks_asked[1:] == [("float32", True), ("bf16", False)]
 
 
 def test_the_gpu_commands_are_valid_and_fit_the_budget():

@@ -8,10 +8,10 @@ from pathlib import Path
 import pytest
 
 from jaxclip.data.dataset_dir import array_length_problem
+from jaxclip.fileio import first_difference
 from policy_bridge.dataset.build_identity import (
     build_difference,
     difference_detail,
-    first_difference,
     stored_settings,
     video_list_difference,
 )
@@ -131,6 +131,11 @@ def test_build_difference_checks_count_settings_encoders_then_videos():
             {"audio": 4, "video": 4, "episode": 4, "start_s": 4},
             5,
             "its shard holds 4 rows, the manifest says 5",
+        ),
+        (  # More rows than the manifest accepted is not a whole shard either.
+            {"audio": 6, "video": 6, "episode": 6, "start_s": 6},
+            5,
+            "its shard holds 6 rows, the manifest says 5",
         ),
         ({"audio": 5, "video": 5, "episode": 5}, 5, "its shard has no 'start_s' array"),
         ({}, 5, "its shard has no 'audio' array"),

@@ -204,13 +204,17 @@ def test_a_worker_exits_once_the_process_that_started_it_is_gone(monkeypatch):
 
 
 def test_why_a_video_gives_no_window(monkeypatch, tmp_path):
+    held_asked = []
+
     def tracks(audio, video, holes=()):
         audio_track = types.SimpleNamespace(
             span=StreamSpan(*audio, holes), origin_s=0.0, waveform=np.zeros(4), record=dict
         )
         video_track = types.SimpleNamespace(span=StreamSpan(*video), origin_s=0.0, record=dict)
         monkeypatch.setattr(decode, "decode_audio", lambda path, stream: audio_track)
-        monkeypatch.setattr(decode, "probe_video", lambda path, held: video_track)
+        monkeypatch.setattr(
+            decode, "probe_video", lambda path, held: held_asked.append(held) or video_track
+        )
 
     tracks((0.0, 2.5), (0.25, 1.75))
     with pytest.raises(MediaError) as raised:
@@ -225,7 +229,10 @@ def test_why_a_video_gives_no_window(monkeypatch, tmp_path):
     audio_track = decode.decode_audio(None, 0)
     audio_track.origin_s = 1.23456789  # To the microsecond in the manifest.
     decode.probe_video(None, 0).origin_s = 0.5
-    prepared = decode.prepare_video(tmp_path / "v.mkv", settings(audio_stream=1))
+    prepared = decode.prepare_video(
+        tmp_path / "v.mkv", settings(audio_stream=1, held_frame_seconds=0.75)
+    )
+    assert held_asked[-1] == 0.75  # The build's own threshold reaches the probe.
     assert prepared.starts.tolist() == [1.0]
     assert prepared.waveform is audio_track.waveform and prepared.video_origin_s == 0.5
     assert prepared.ticks.tolist() == [32 + o for o in (0, 2, 4, 6, 8, 10, 12, 14, 16, 18,

@@ -5,8 +5,8 @@ settings agree with them and with the paper's recipe, written out here by hand (
 import pytest
 
 from experiments.cli.parser import build_parser
-from experiments.sweep.kinds import clip_configs, prior_configs
-from experiments.sweep.spec import BASE_ONLY, SWEEPABLE
+from experiments.sweep.kinds import kind_from_settings
+from experiments.sweep.spec import TABLES
 from jaxclip.clip.config import ClipConfig
 from jaxclip.train.config import TrainConfig
 from prior.config import PriorConfig, PriorObjective, default_prior_train_config
@@ -17,11 +17,14 @@ PAPER = {
         "lr": 1e-3, "weight_decay": 0.01, "batch_size": 1024, "hidden_dim": 1024,
         "num_layers": 10, "epochs": 100, "seed": 0, "checkpoint_every": 10,
         "recipe": "default", "precision": "float32", "clamp_logit_scale": False,
+        "matmul_precision": "highest", "b1": 0.9, "b2": 0.999, "lr_multiplier": 0.01,
+        "leaky_slope": 0.2, "logit_scale_init": 2.659260036932778,  # ln(1 / 0.07).
     },
     "prior": {
         "lr": 1e-4, "weight_decay": 0.01, "batch_size": 2048, "hidden_dim": 256,
         "latent_dim": 256, "beta": 1.0, "kl_reduction": "sum", "epochs": 500, "seed": 0,
         "checkpoint_every": 50, "recipe": "default", "precision": "float32",
+        "matmul_precision": "highest", "b1": 0.9, "b2": 0.999,
     },
 }  # fmt: skip
 COMMANDS = {"clip": "train-clip", "prior": "train-prior"}
@@ -33,8 +36,7 @@ def cli_defaults(kind: str) -> dict:
 
 
 def sweep_defaults(kind: str) -> dict:
-    table = {**SWEEPABLE[kind], **BASE_ONLY[kind]}
-    return {name: default for name, (_, default) in table.items()}
+    return TABLES[kind].default_values()
 
 
 @pytest.mark.parametrize("kind", ["clip", "prior"])
@@ -49,11 +51,11 @@ def test_the_cli_and_the_sweep_default_every_shared_setting_to_the_recipe(kind):
 
 def test_the_sweeps_default_trial_is_the_config_dataclasses_own():
     """The third place: a trial of nothing but defaults builds the dataclasses' defaults."""
-    config, train_config = clip_configs(sweep_defaults("clip"))
-    assert config == ClipConfig() and train_config == TrainConfig()
-    config, objective, train_config = prior_configs(sweep_defaults("prior"))
-    assert config == PriorConfig() and objective == PriorObjective()
-    assert train_config == default_prior_train_config()
+    clip = kind_from_settings("clip", sweep_defaults("clip"))
+    assert clip.config == ClipConfig() and clip.train_config == TrainConfig()
+    prior = kind_from_settings("prior", sweep_defaults("prior"))
+    assert prior.config == PriorConfig() and prior.objective == PriorObjective()
+    assert prior.train_config == default_prior_train_config()
 
 
 def test_an_error_names_its_fields_and_the_cli_renders_them_as_flags():

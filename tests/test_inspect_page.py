@@ -2,6 +2,7 @@
 warning and note read back through the standard library's HTML parser. Milliseconds; the
 browser test (tests/test_inspect_browser.py) checks what a browser makes of the same pages."""
 
+import re
 from html.parser import HTMLParser
 
 from policy_bridge.inspect.page import STYLE, render_pages
@@ -205,6 +206,8 @@ def test_the_index_by_hand():
     )
     links = [a["href"] for a in page.attributes("a")]
     assert links[:3] == ["goals/goal0.html", "goals/goal1.html", "goals/goal2.html"]  # The nav.
+    nav = html.split('<nav class="goals">', 1)[1].split("</nav>", 1)[0]
+    assert re.fullmatch(r'(<a href="goals/goal\d+\.html">[^<]*</a>)+', nav), nav  # Links only.
     assert links[3:5] == ["goals/goal0.html", "goals/goal1.html"]  # The collapsed group.
     assert "by_margin.html" in links
     assert page.paragraphs[3:] == [

@@ -118,4 +118,9 @@ def test_a_clip_holds_its_frames_at_16_fps_and_its_second_of_sound(tmp_path):
     with av.open(str(tmp_path / "loud.webm")) as container:
         loud = np.concatenate([f.to_ndarray().reshape(-1) for f in container.decode(audio=0)])
     assert np.abs(loud).max() < 1.2 and np.sqrt(np.mean(loud[4800:-4800] ** 2)) > 0.6
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.webm", "loud.webm", "quiet.webm"]
+    write_clip(tmp_path / "one.webm", frames[5:6], None)  # A clip of a single frame.
+    with av.open(str(tmp_path / "one.webm")) as container:
+        (single,) = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
+    assert single.shape == (160, 256, 3) and round(float(single.mean())) == 50
+    names = ["c.webm", "loud.webm", "one.webm", "quiet.webm"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == names

@@ -223,3 +223,26 @@ def test_processes_that_disagree_all_exit_with_one_line_naming_the_difference(
         assert len(lines) == 1 and "the processes of this run disagree" in lines[0], err
         assert expected in lines[0], lines[0]
     assert not (tmp_path / "run").exists()
+
+
+def test_a_validation_loss_only_process_zero_sees_stops_every_process(tmp_path):
+    """Process 0 alone validates: the others learn from it that the run diverged, and exit as
+    it does instead of waiting for it in the next epoch's collectives."""
+    from jaxclip.fileio import save_arrays
+    from tests.conftest import SMALL_PRIOR
+    from tests.test_divergence import prior_rows
+
+    save_arrays(tmp_path / "train.npz", prior_rows(0))
+    save_arrays(tmp_path / "val.npz", prior_rows(1, scale=1e30))
+    port = free_port()
+    command = [
+        "train-prior", "--train", tmp_path / "train.npz", "--val", tmp_path / "val.npz",
+        "--out", tmp_path / "run", "--epochs", "3", *SMALL_PRIOR,
+    ]  # fmt: skip
+    outputs = run_processes([[*command, *distributed(port, 2, i)] for i in (0, 1)], timeout=150)
+    (zero_code, zero_err), (one_code, one_err) = outputs
+    assert zero_code == one_code == 1, outputs
+    assert "error: epoch 1: validation loss is inf; stopped" in zero_err, zero_err
+    assert "error: epoch 1: validation diverged; stopped" in one_err, one_err
+    record = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert record["diverged"] == {"epoch": 1, "metric": "val_loss", "value": "inf"}

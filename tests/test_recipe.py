@@ -10,7 +10,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from experiments.cli.clip import clip_config_from_args
+from experiments.cli.clip import clip_run_from_args
 from experiments.cli.parser import build_parser
 from jaxclip.clip.loss import symmetric_infonce_loss
 from jaxclip.clip.run import ClipRun
@@ -40,7 +40,8 @@ def cli_configs(*extra):
         ["train-clip", "--train", "t.npz", "--out", "o", "--batch-size", str(BATCH)]
         + ["--hidden-dim", str(HIDDEN), "--num-layers", str(LAYERS), *extra]
     )
-    return clip_config_from_args(args)
+    kind = clip_run_from_args(args)
+    return kind.config, kind.train_config
 
 
 def random_pairs(n, seed=0):

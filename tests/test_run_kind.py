@@ -26,8 +26,8 @@ from jaxclip.train.config import TrainConfig, config_to_dict
 from jaxclip.train.kind import RunKind, bind_step
 from jaxclip.train.recipe import epoch_body
 from jaxclip.train.run import fit_spec, load_run, run_record, train_run
-from jaxclip.train.rundir import checkpoint_path, read_metrics
-from jaxclip.train.trainer import BestEpoch, book_epoch
+from jaxclip.train.rundir import RUN_FILE, checkpoint_path, read_metrics, write_run_record
+from jaxclip.train.trainer import BestEpoch, DivergedEpoch, book_epoch
 from jaxclip.train.trials import make_trial, train_trials
 from prior.config import PriorConfig, PriorObjective
 from prior.training import PriorRun, prior_run_of
@@ -58,8 +58,10 @@ def test_each_kind_provides_every_member_of_the_interface(kind):
     members = interface_members()
     assert {"init_state", "make_step", "hyper_of", "evaluate", "record", "select_best"} <= members
     assert {name for name in members if not hasattr(kind, name)} == set()
-    # Each member is the kind's own (a field, or defined on its class), not the Protocol's stub.
-    own = set(vars(type(kind))) | set(type(kind).__dataclass_fields__)
+    # Each member is the kind's own (a field, or defined on its class or a base of it such as
+    # DeclaredSettings), not the Protocol's stub.
+    bases = [cls for cls in type(kind).__mro__ if cls not in (object, RunKind)]
+    own = {name for cls in bases for name in vars(cls)} | set(type(kind).__dataclass_fields__)
     assert members - own == set()
 
 
@@ -232,6 +234,7 @@ def test_book_epoch_writes_a_finite_epoch_and_only_the_held_best_of_a_diverged_o
     record = run_record(PRIOR, data)
     spec = fit_spec(PRIOR, tmp_path, record, data, None, epochs=4, checkpoint_every=3)
     (tmp_path / "checkpoints").mkdir()
+    write_run_record(tmp_path, record)
     state, best = PRIOR.init_state(), BestEpoch()
     line = book_epoch(spec, 1, {"loss": 2.0}, state, 0.5, best)
     assert line == {
@@ -244,10 +247,49 @@ def test_book_epoch_writes_a_finite_epoch_and_only_the_held_best_of_a_diverged_o
     assert read_metrics(tmp_path) == [line]
     assert best.meta == {"value": 2.0, "epoch": 1, "metric": "train_loss"}
     assert not checkpoint_path(tmp_path, "best").exists()  # Held until a checkpoint epoch.
-    assert book_epoch(spec, 2, {"loss": math.nan}, state, 0.5, best) is None
+    with pytest.raises(DivergedEpoch, match="epoch 2: training loss is nan"):
+        book_epoch(spec, 2, {"loss": math.nan}, state, 0.5, best)
     assert read_metrics(tmp_path) == [line]  # Nothing of the diverged epoch.
     assert checkpoint_path(tmp_path, "best").is_file()  # The held best is kept.
     assert not checkpoint_path(tmp_path).exists()
+    stored = json.loads((tmp_path / RUN_FILE).read_text())
+    assert stored["diverged"] == {"epoch": 2, "metric": "train_loss", "value": "nan"}
+    assert {k: v for k, v in stored.items() if k != "diverged"} == record
+
+
+@pytest.mark.parametrize(
+    "train_loss, validation, where",
+    [
+        (math.inf, {"val_loss": 1.0}, ("train_loss", "inf", "training loss is inf")),
+        (-math.inf, {"val_loss": 1.0}, ("train_loss", "-inf", "training loss is -inf")),
+        (1.0, {"val_loss": math.nan}, ("val_loss", "nan", "validation loss is nan")),
+        (1.0, {"val_loss": math.inf, "val_a2v_r1": 0.0}, ("val_loss", "inf", "loss is inf")),
+    ],
+)
+def test_an_infinite_loss_or_a_validation_loss_that_is_not_finite_diverges_an_epoch(
+    tmp_path, train_loss, validation, where
+):
+    data = rows(8, 5, 6)
+    record = run_record(PRIOR, data)
+    spec = fit_spec(PRIOR, tmp_path, record, data, None, epochs=4, checkpoint_every=3)
+    spec = dataclasses.replace(spec, evaluate=lambda state: validation)
+    write_run_record(tmp_path, record)
+    metric, value, message = where
+    with pytest.raises(DivergedEpoch, match=message) as stop:
+        book_epoch(spec, 3, {"loss": train_loss}, PRIOR.init_state(), 0.5, BestEpoch())
+    assert (stop.value.epoch, stop.value.metric) == (3, metric)
+    assert read_metrics(tmp_path) == [] and not checkpoint_path(tmp_path).exists()
+    stored = json.loads((tmp_path / RUN_FILE).read_text())
+    assert stored["diverged"] == {"epoch": 3, "metric": metric, "value": value}
+
+
+def test_finite_retrieval_scores_beside_a_finite_validation_loss_are_a_good_epoch(tmp_path):
+    data = rows(8, 5, 6)
+    record = run_record(PRIOR, data)
+    spec = fit_spec(PRIOR, tmp_path, record, data, None, epochs=4, checkpoint_every=3)
+    spec = dataclasses.replace(spec, evaluate=lambda state: {"val_loss": 0.5, "val_x": math.nan})
+    line = book_epoch(spec, 1, {"loss": 1.0}, PRIOR.init_state(), 0.5, BestEpoch())
+    assert line["val_loss"] == 0.5 and read_metrics(tmp_path)[0]["epoch"] == 1
 
 
 def test_a_groups_epochs_run_under_the_transfer_guard(tmp_path, monkeypatch):

@@ -7,8 +7,8 @@ import jax
 import numpy as np
 import pytest
 
-from experiments.sweep.kinds import clip_configs, prior_configs
-from experiments.sweep.spec import BASE_ONLY, CLIP_SETTINGS, PRIOR_SETTINGS
+from experiments.sweep.kinds import kind_from_settings
+from experiments.sweep.spec import TABLES
 from jaxclip.clip.run import clip_step_estimate
 from jaxclip.clip.training import init_clip_train_state
 from jaxclip.memory import ADAM_COPIES
@@ -16,10 +16,13 @@ from prior.training import init_prior_train_state, prior_step_estimate
 from tests.conftest import assert_clean_failure
 from tests.test_devices import run_in_process
 
-DEFAULTS = {
-    kind: {name: default for name, (_, default) in {**settings, **BASE_ONLY[kind]}.items()}
-    for kind, settings in (("clip", CLIP_SETTINGS), ("prior", PRIOR_SETTINGS))
-}
+DEFAULTS = {kind: table.default_values() for kind, table in TABLES.items()}
+
+
+def sized(kind: str, **sizes):
+    """The model config and train config of a default ``kind`` run with other ``sizes``."""
+    run = kind_from_settings(kind, {**DEFAULTS[kind], **sizes})
+    return run.config, run.train_config
 
 
 def parameter_count(state) -> int:
@@ -28,9 +31,7 @@ def parameter_count(state) -> int:
 
 @pytest.mark.parametrize("hidden, layers", [(32, 3), (48, 5), (1024, 10)])
 def test_the_clip_estimate_counts_the_parameters_that_init_makes(hidden, layers):
-    config, train_config = clip_configs(
-        {**DEFAULTS["clip"], "hidden_dim": hidden, "num_layers": layers}
-    )
+    config, train_config = sized("clip", hidden_dim=hidden, num_layers=layers)
     real = jax.eval_shape(lambda: init_clip_train_state(config, train_config))
     estimate = clip_step_estimate(config, 256)
     assert estimate["gradients"] == 4 * parameter_count(real)
@@ -42,9 +43,7 @@ def test_the_clip_estimate_counts_the_parameters_that_init_makes(hidden, layers)
 
 @pytest.mark.parametrize("hidden, latent", [(32, 8), (256, 256), (512, 512)])
 def test_the_prior_estimate_counts_the_parameters_that_init_makes(hidden, latent):
-    config, _, train_config = prior_configs(
-        {**DEFAULTS["prior"], "hidden_dim": hidden, "latent_dim": latent}
-    )
+    config, train_config = sized("prior", hidden_dim=hidden, latent_dim=latent)
     real = jax.eval_shape(lambda: init_prior_train_state(config, train_config))
     assert prior_step_estimate(config, 64)["gradients"] == 4 * parameter_count(real)
 
@@ -127,11 +126,11 @@ def test_a_layer_count_that_would_compile_for_hours_is_refused_in_one_line(
 
 
 def test_the_layer_limit_itself_is_allowed():
-    from experiments.cli.arguments import layer_count
-    from experiments.sweep.spec import _check_value
+    from experiments.sweep.spec import checked_value
+    from jaxclip.clip.run import CLIP_SETTINGS
 
-    assert layer_count("256") == 256
-    assert _check_value("num_layers", 256, int, "spec") == 256
+    assert CLIP_SETTINGS["num_layers"].parsed("256") == 256
+    assert checked_value(CLIP_SETTINGS, "num_layers", 256, "spec:") == 256
 
 
 @pytest.mark.parametrize(
@@ -155,3 +154,46 @@ def test_a_sweep_with_an_impossible_trial_is_refused_before_any_trains(
     result = cli("sweep", spec, "--out", tmp_path / "sweep")
     assert_clean_failure(result, fragment)
     assert not (tmp_path / "sweep").exists()
+
+
+# In a process of two CPU devices: a CLIP trial that takes over half the host's memory fits
+# alone, and two of them do not, though each device holds one: CPU devices share the host.
+SHARED_HOST_MEMORY = """
+import json
+import jax
+import numpy as np
+from experiments.sweep.kinds import kind_from_settings
+from experiments.sweep.run import check_group
+from experiments.sweep.spec import TABLES
+from jaxclip.errors import UserInputError
+from jaxclip.memory import device_memory_bytes, needed_bytes
+
+devices = jax.local_devices()
+available = device_memory_bytes(devices[0])
+settings = {**TABLES["clip"].default_values(), "num_layers": 4, "batch_size": 64}
+hidden = 256
+while True:
+    kind = kind_from_settings("clip", {**settings, "hidden_dim": hidden})
+    one = needed_bytes(kind.step_estimate(), 1, 1)
+    if one > 0.6 * available:
+        break
+    hidden = int(hidden * 1.05) + 1
+train = {"audio": np.zeros((128, 527), np.float32), "video": np.zeros((128, 512), np.float32)}
+check_group(kind, train, 1)
+try:
+    check_group(kind, train, 2)
+    refused = None
+except UserInputError as error:
+    refused = str(error)
+print(json.dumps({"devices": len(devices), "share": one / available, "refused": refused}))
+"""
+
+
+def test_a_groups_memory_on_several_cpu_devices_counts_every_trial_of_the_host():
+    from tests.conftest import run_python
+
+    two = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    result, _ = run_python(SHARED_HOST_MEMORY, env_extra=two)
+    assert result["devices"] == 2 and 0.6 < result["share"] < 0.7
+    assert "for 2 trials" in result["refused"]
+    assert "more than the host's available memory" in result["refused"]

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments.sweep.kinds import clip_configs
+from experiments.sweep.kinds import kind_from_settings
 from experiments.sweep.spec import group_trials, load_spec
 from jaxclip.clip.run import train_clip_run
 from jaxclip.crash_hook import CRASH_ENV
@@ -313,11 +313,11 @@ BAD_SPECS = {
     ),
     "seed out of range": (
         'kind = "clip"\ntrain = "train.npz"\n[grid]\nseed = [0, 18446744073709551616]',
-        "seed 18446744073709551616 is out of range",
+        "[grid] seed must be an integer seed in [0, 9223372036854775807], got 18446744073709551616",
     ),
     "negative seed": (
         'kind = "clip"\ntrain = "train.npz"\nseed = -1\n[grid]\nlr = [1e-3]',
-        "seed must be >= 0",
+        "seed must be an integer seed in [0, 9223372036854775807], got -1",
     ),
     "other kind's setting": (
         'kind = "clip"\ntrain = "train.npz"\n[grid]\nbeta = [1.0]',
@@ -366,7 +366,8 @@ def test_a_bf16_sweep_trains_its_trials_in_bf16(cli, data_dir, tmp_path):
     name, settings = "t000", load_spec(spec)["trials"]["t000"]
     record = json.loads((out / "trials" / name / "run.json").read_text())
     assert record["config"]["train"]["precision"] == "bf16"
-    config, train_config = clip_configs({**settings, "precision": "bf16"})
+    kind = kind_from_settings("clip", {**settings, "precision": "bf16"})
+    config, train_config = kind.config, kind.train_config
     alone = tmp_path / "alone"
     train_clip_run(
         alone,
@@ -428,8 +429,9 @@ def test_trials_in_turn_train_bitwise_their_single_runs(cli, data_dir, tmp_path,
     data = [load_pairs(data_dir / f"{name}.npz", audio_dim=527) for name in ("train", "val")]
     for name, settings in load_spec(spec)["trials"].items():
         alone = tmp_path / f"alone_{name}"
-        config, train_config = clip_configs(settings)
-        train_clip_run(alone, config, train_config, *data, epochs=settings["epochs"],
+        kind = kind_from_settings("clip", settings)
+        train_clip_run(alone, kind.config, kind.train_config, *data,
+                       epochs=settings["epochs"],
                        checkpoint_every=1, resume=False)  # fmt: skip
         assert_bitwise_run(out / "trials" / name, alone)
         expected = list(range(1, settings["epochs"] + 1))

@@ -11,8 +11,8 @@ import math
 
 import numpy as np
 
-from experiments.sweep.kinds import clip_configs, prior_configs
-from experiments.sweep.spec import CLIP_SETTINGS, PRIOR_SETTINGS
+from experiments.sweep.kinds import kind_from_settings
+from experiments.sweep.spec import TABLES
 from jaxclip.clip.run import train_clip_run
 from prior.training import train_prior_run
 from tests.test_sweep import assert_bitwise_run, params_of
@@ -57,7 +57,7 @@ def one_at_a_time_spec(kind: str, train, base: dict, changed: dict) -> str:
     """A spec whose trial 0 is ``base``, whose trial i changes the i-th setting alone, and
     whose last trial changes lr, weight decay and seed together: one [zip] axis per setting,
     its base value everywhere but at its own trials."""
-    defaults = {name: default for name, (_, default) in (CLIP_SETTINGS | PRIOR_SETTINGS).items()}
+    defaults = TABLES[kind].default_values()
     lines = [f'kind = "{kind}"', f'train = "{train}"']
     # A setting that is an axis takes its base value from its column, not a base line.
     lines += [
@@ -118,7 +118,8 @@ def test_every_clip_setting_reaches_its_trial(cli, tmp_path):
     train = load_pairs(train_path, audio_dim=527)
 
     def train_alone(name, settings):
-        config, train_config = clip_configs(settings)
+        kind = kind_from_settings("clip", settings)
+        config, train_config = kind.config, kind.train_config
         alone = tmp_path / "alone" / name
         train_clip_run(
             alone, config, train_config, train, None, epochs=settings["epochs"],
@@ -139,7 +140,8 @@ def test_every_prior_setting_reaches_its_trial(cli, pipeline, tmp_path):
     train = load_prior_pairs(pipeline["train"], False)
 
     def train_alone(name, settings):
-        config, objective, train_config = prior_configs(settings)
+        kind = kind_from_settings("prior", settings)
+        config, objective, train_config = kind.config, kind.objective, kind.train_config
         alone = tmp_path / "alone" / name
         train_prior_run(
             alone, config, objective, train_config, train, None, epochs=settings["epochs"],

@@ -22,8 +22,8 @@ import jax
 import jax.numpy as jnp
 
 from experiments.bench.work import host_peak, peak_line
-from experiments.sweep.kinds import KINDS, group_body, group_inputs
-from experiments.sweep.spec import CLIP_SETTINGS
+from experiments.sweep.kinds import group_body, group_inputs, kind_from_settings
+from jaxclip.clip.run import CLIP_SETTINGS
 from jaxclip.data.synth import synthesize
 from jaxclip.train.recipe import make_epoch
 from jaxclip.train.trials import (
@@ -41,9 +41,8 @@ SIZES = {"paper (1024 x 10)": (1024, 10), "small (256 x 4)": (256, 4)}
 
 
 def _settings(lr, hidden, layers, batch_size, precision):
-    base = {name: default for name, (_, default) in CLIP_SETTINGS.items()}
     return {
-        **base,
+        **CLIP_SETTINGS.default_values(),
         "lr": lr,
         "hidden_dim": hidden,
         "num_layers": layers,
@@ -59,7 +58,7 @@ def _sequential(trials, data):
     runs = []
     started = time.perf_counter()
     for settings in trials:
-        kind = KINDS["clip"](settings)
+        kind = kind_from_settings("clip", settings)
         state, run_epoch = kind.init_state(), make_epoch(kind)
         runs.append([run_epoch.compile_for(state, data), state])
     compile_seconds = time.perf_counter() - started
@@ -139,7 +138,7 @@ def _layouts() -> dict:
 def _sweeps_layout(trials) -> str:
     """The layout the ``sweep`` command gives this group here."""
     devices = group_devices(jax.devices(), len(trials))
-    if in_turn_for(devices, KINDS["clip"](trials[0]).step_flops()):
+    if in_turn_for(devices, kind_from_settings("clip", trials[0]).step_flops()):
         return "in turn"
     if not side_by_side_for(devices, len(trials)):
         return "vmapped"
@@ -176,7 +175,7 @@ def run_bench_sweep(args) -> int:
         print(f"  {label:<18}" + "".join(f"{rates[n]:>14.0f}" for n in columns) + _ratios(rates))
         chosen[label] = _sweeps_layout(trials)
         whole.append((label, {name: (built[name][1], epoch[name]) for name in built}))
-        work[label] = len(trials) * steps * KINDS["clip"](trials[0]).step_flops()
+        work[label] = len(trials) * steps * kind_from_settings("clip", trials[0]).step_flops()
         reached[label] = {name: work[label] / seconds for name, seconds in epoch.items()}
     peak = host_peak(args.precision)
     print(peak_line(args.precision, peak))

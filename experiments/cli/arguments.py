@@ -4,9 +4,8 @@ import argparse
 import math
 import re
 
-from jaxclip.nn.mapping import LAYER_LIMIT_REASON, MAX_NUM_LAYERS
 from jaxclip.parallel.distributed import DistributedOptions
-from jaxclip.train.config import MAX_INT, MAX_SEED, TrainConfig
+from jaxclip.train.config import MAX_INT, MAX_SEED
 
 # Every form jaxclip.data.pairs.load_arrays reads, named once for each command's help.
 ARRAY_INPUTS = (
@@ -32,13 +31,6 @@ def bounded_int(text: str, low: int, high: int, what: str) -> int:
 
 def positive_int(text: str) -> int:
     return bounded_int(text, 1, MAX_INT, "a positive integer")
-
-
-def layer_count(text: str) -> int:
-    value = positive_int(text)
-    if value > MAX_NUM_LAYERS:
-        raise argparse.ArgumentTypeError(f"must be {LAYER_LIMIT_REASON}, got {text}")
-    return value
 
 
 def non_negative_int(text: str) -> int:
@@ -78,66 +70,12 @@ def non_negative_float(text: str) -> float:
     return value
 
 
-def add_field(parser, config, name: str, kind, helptext: str) -> None:
-    """The flag of the config field ``name`` (``flag_of``), defaulting to ``config``'s value
-    (a dataclass or an instance of one), so the default lives in the config alone; ``kind``
-    is the flag's type, or a tuple of its choices."""
-    options = {"choices": kind} if isinstance(kind, tuple) else {"type": kind}
-    parser.add_argument(flag_of(name), **options, default=getattr(config, name), help=helptext)
-
-
-def add_schedule_arguments(parser, schedule, train_config, *, rows: str) -> None:
-    """The options every training command shares, defaulting to its model's recipe: the
-    ``schedule`` (a ``Schedule``) and ``train_config`` (a ``TrainConfig``) hold it."""
-    epochs, batch_size = schedule.epochs, train_config.batch_size
-    lr = train_config.optim.learning_rate
-    parser.add_argument(
-        "--epochs", type=positive_int, default=epochs, help="passes over the training set"
-    )
-    parser.add_argument(
-        "--batch-size", type=positive_int, default=batch_size, help=f"{rows} per step"
-    )
-    parser.add_argument("--lr", type=positive_float, default=lr, help="AdamW learning rate")
-    parser.add_argument(
-        "--weight-decay",
-        type=non_negative_float,
-        default=train_config.optim.weight_decay,
-        help="AdamW decoupled weight decay, on every parameter",
-    )
-
-
 def add_tensorboard_argument(parser) -> None:
     parser.add_argument(
         "--tensorboard",
         metavar="DIR",
         help="also write each epoch's metrics as TensorBoard scalars under DIR (needs the "
         "tensorboard extra: pip install 'steve-audio[tensorboard]')",
-    )
-
-
-def add_precision_argument(parser, default: str | None = TrainConfig.precision) -> None:
-    from jaxclip.nn.layers import PRECISIONS
-
-    parser.add_argument(
-        "--precision",
-        choices=PRECISIONS,
-        default=default,
-        help="what the training matmuls read: float32 (the recipe, default) or bf16 (bf16 "
-        "operands, float32 accumulation and master weights; reaches AMX on CPU)",
-    )
-
-
-def add_matmul_precision_argument(
-    parser, default: str | None = TrainConfig.matmul_precision
-) -> None:
-    from jaxclip.train.config import MATMUL_PRECISIONS
-
-    parser.add_argument(
-        "--matmul-precision",
-        choices=MATMUL_PRECISIONS,
-        default=default,
-        help="precision of the training step's float32 matmuls: highest (default, full float32 "
-        "as torch), high or default (TF32-like on GPUs)",
     )
 
 
@@ -184,17 +122,6 @@ def add_devices_argument(parser) -> None:
     )
 
 
-def add_recipe_argument(parser) -> None:
-    from jaxclip.train.config import RECIPES
-
-    parser.add_argument(
-        "--recipe",
-        choices=RECIPES,
-        default=TrainConfig.recipe,
-        help="default: ours (see README); original: what the released training code did",
-    )
-
-
 def add_distributed_arguments(parser) -> None:
     parser.add_argument(
         "--coordinator",
@@ -219,26 +146,6 @@ def add_training_command(subparsers, name: str, helptext: str, train: str, val: 
     parser.add_argument("--val", help=array_input_help(val))
     parser.add_argument("--out", required=True, help="run directory")
     return parser
-
-
-def add_run_arguments(parser, schedule) -> None:
-    """The flags of train-clip and train-prior after their model's: how and where a run trains,
-    and its checkpoints (``schedule``: the kind's default ``Schedule``)."""
-    add_recipe_argument(parser)
-    add_precision_argument(parser)
-    add_devices_argument(parser)
-    add_data_placement_arguments(parser)
-    add_distributed_arguments(parser)
-    add_tensorboard_argument(parser)
-    add_matmul_precision_argument(parser)
-    parser.add_argument(
-        "--checkpoint-every",
-        type=positive_int,
-        default=schedule.checkpoint_every,
-        help="write checkpoints/last.npz every N epochs, and at the end",
-    )
-    parser.add_argument("--resume", action="store_true", help="continue the run in --out")
-    parser.add_argument("--drop-nonfinite", action="store_true", help="skip rows with NaN/Inf")
 
 
 class OneLineErrorParser(argparse.ArgumentParser):

@@ -1,11 +1,8 @@
 """``steve-audio bench``: benchmarks that print figures."""
 
-from experiments.cli.arguments import (
-    add_matmul_precision_argument,
-    add_precision_argument,
-    positive_float,
-    positive_int,
-)
+from experiments.cli.arguments import positive_float, positive_int
+from experiments.cli.settings_flags import add_setting_flag
+from jaxclip.clip.run import CLIP_SETTINGS
 from jaxclip.errors import UserInputError
 
 TARGETS = ("clip", "prior", "dataset", "sweep", "stream", "checksum", "gpu", "inspect")
@@ -79,8 +76,8 @@ def register(subparsers) -> None:
         help="dataset: the encoders' sizes, small unless given; sweep: small runs only the "
         "small configs, full (what it runs unless given) the paper's too",
     )
-    add_precision_argument(bench, default=None)
-    add_matmul_precision_argument(bench, default=None)
+    for name in ("precision", "matmul_precision"):
+        add_setting_flag(bench, CLIP_SETTINGS[name], default=None)
     bench.add_argument(
         "--profile",
         action="store_true",

@@ -6,29 +6,23 @@ import sys
 import numpy as np
 
 from experiments.cli.arguments import (
-    add_field,
-    add_run_arguments,
-    add_schedule_arguments,
     add_training_command,
     array_input_help,
-    layer_count,
     non_negative_float,
     positive_int,
     seed,
 )
-from experiments.cli.training import train_config_from_args, train_from_args
-from jaxclip.clip.config import CLIP_SCHEDULE, ClipConfig
+from experiments.cli.settings_flags import add_run_arguments, settings_of
+from experiments.cli.training import train_from_args
+from jaxclip.clip.run import CLIP_SETTINGS, ClipRun
 from jaxclip.data.pairs import AST_LOGITS_DIM, load_pairs
-from jaxclip.fileio import save_arrays
-from jaxclip.train.config import TrainConfig
+from jaxclip.fileio import check_out_dir, save_arrays
+from jaxclip.train.settings import kind_of
 
-TRAIN_DEFAULTS = TrainConfig()  # The paper's AV-CLIP recipe: what every flag defaults to.
-MAPPING = ClipConfig().audio  # Both towers share these sizes.
 TRAIN_CLIP_HELP = "train the Audio-Video CLIP"
 TRAIN_HELP = "paired training set: audio (N,527) AST logits, video (N,512)"
 VAL_HELP = "validation set with the same keys"
 WORLD_SEED_HELP = "fixes the tasks and the audio/video maps; keep it for a held-out split"
-LAYERS_HELP = "equalized-LR layers per mapping net (the paper: 10)"
 EMBED_OUT_HELP = "output .npz (or .pt): audio and video (N, 512) embeddings"
 
 
@@ -41,16 +35,7 @@ def register(subparsers) -> None:
     synth.set_defaults(handler=run_synth)
 
     train = add_training_command(subparsers, "train-clip", TRAIN_CLIP_HELP, TRAIN_HELP, VAL_HELP)
-    add_schedule_arguments(train, CLIP_SCHEDULE, TRAIN_DEFAULTS, rows="pairs")
-    add_field(train, TRAIN_DEFAULTS, "seed", seed, "seeds the init and the epochs' permutations")
-    add_run_arguments(train, CLIP_SCHEDULE)
-    train.add_argument(
-        "--clamp-logit-scale",
-        action="store_true",
-        help="clamp the logit scale at ln(100) after each step (open_clip)",
-    )
-    add_field(train, MAPPING, "hidden_dim", positive_int, "mapping-net width (the paper: 1024)")
-    add_field(train, MAPPING, "num_layers", layer_count, LAYERS_HELP)
+    add_run_arguments(train, CLIP_SETTINGS)
     train.set_defaults(handler=run_train_clip)
 
     for name, helptext, handler in (
@@ -103,26 +88,17 @@ def run_synth(args) -> int:
     return 0
 
 
-def clip_config_from_args(args) -> tuple[ClipConfig, TrainConfig]:
-    from jaxclip.clip.run import small_variant
-
-    config = small_variant(
-        ClipConfig(clamp_logit_scale=args.clamp_logit_scale),
-        hidden_dim=args.hidden_dim,
-        num_layers=args.num_layers,
-    )
-    return config, train_config_from_args(args)
+def clip_run_from_args(args) -> ClipRun:
+    return kind_of(ClipRun, CLIP_SETTINGS, settings_of(args, CLIP_SETTINGS))
 
 
 def run_train_clip(args) -> int:
-    from jaxclip.clip.run import ClipRun
-
     def load(path, mapped):
         return load_pairs(
             path, audio_dim=AST_LOGITS_DIM, drop_nonfinite=args.drop_nonfinite, mapped=mapped
         )
 
-    train_from_args(args, ClipRun(*clip_config_from_args(args)), load)
+    train_from_args(args, clip_run_from_args(args), load)
     print(f"finished: {args.out}", file=sys.stderr)
     return 0
 
@@ -164,7 +140,6 @@ def _share(text: str) -> float:
 
 
 def run_split(args) -> int:
-    from pathlib import Path
 
     from jaxclip.data.split import check_shares, content_of_rows, split_episodes
     from jaxclip.errors import UserInputError
@@ -177,9 +152,7 @@ def run_split(args) -> int:
         raise UserInputError(f"{args.data}: no 'episode' column; splits are made by episode")
     content = content_of_rows(args.data, arrays["episode"])
     sides = split_episodes(content, args.val, args.test, args.seed)
-    out = Path(args.out_dir)
-    if out.exists() and not out.is_dir():
-        raise UserInputError(f"{out}: exists and is not a directory")
+    out = check_out_dir(args.out_dir)
     keeps = {name: np.isin(content, sides[name]) for name in ("train", "val", "test")}
     counts = {name: int(keep.sum()) for name, keep in keeps.items()}
     asked = {"train": 1 - args.val - args.test, "val": args.val, "test": args.test}

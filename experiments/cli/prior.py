@@ -6,34 +6,29 @@ import sys
 import numpy as np
 
 from experiments.cli.arguments import (
-    add_field,
-    add_run_arguments,
-    add_schedule_arguments,
     add_training_command,
     array_input_help,
-    non_negative_float,
     positive_int,
     seed,
 )
-from experiments.cli.training import train_config_from_args, train_from_args
+from experiments.cli.settings_flags import add_run_arguments, settings_of
+from experiments.cli.training import train_from_args
 from jaxclip.data.pairs import (
     AST_LOGITS_DIM,
     load_conditions,
     load_pairs,
 )
 from jaxclip.fileio import save_arrays
-from prior.config import PRIOR_SCHEDULE, PriorConfig, PriorObjective, default_prior_train_config
+from jaxclip.train.settings import kind_of
 from prior.data import PRIOR_AUDIO_HINT, load_prior_pairs
 from prior.evaluate import MODES
-from prior.loss import KL_REDUCTIONS
+from prior.training import PRIOR_SETTINGS, PriorRun
 
-TRAIN_DEFAULTS = default_prior_train_config()  # STEVE-1's prior recipe: what the flags default to.
 # The help of --train and --val.
 DATA_HELP = (
     "prior dataset from prior-data: audio (N,512), video (N,512)",
     "held-out prior dataset; picks the best epoch",
 )
-KL_REDUCTION_HELP = "sum over batch and latent (the original) or mean per sample"
 
 
 def register(subparsers) -> None:
@@ -47,13 +42,7 @@ def register(subparsers) -> None:
     data.set_defaults(handler=run_prior_data)
 
     train = add_training_command(subparsers, "train-prior", "train the CVAE prior", *DATA_HELP)
-    add_schedule_arguments(train, PRIOR_SCHEDULE, TRAIN_DEFAULTS, rows="rows")
-    add_field(train, PriorObjective, "beta", non_negative_float, "weight of the KL term (>= 0)")
-    add_field(train, PriorObjective, "kl_reduction", KL_REDUCTIONS, KL_REDUCTION_HELP)
-    add_field(train, PriorConfig, "latent_dim", positive_int, "width of z (STEVE-1's prior: 512)")
-    add_field(train, PriorConfig, "hidden_dim", positive_int, "MLP width (STEVE-1's prior: 512)")
-    add_field(train, TRAIN_DEFAULTS, "seed", seed, "seeds the init, the permutations and z")
-    add_run_arguments(train, PRIOR_SCHEDULE)
+    add_run_arguments(train, PRIOR_SETTINGS)
     train.set_defaults(handler=run_train_prior)
 
     for name, helptext in (
@@ -103,11 +92,7 @@ def run_prior_data(args) -> int:
 
 
 def run_train_prior(args) -> int:
-    from prior.training import PriorRun
-
-    config = PriorConfig(hidden_dim=args.hidden_dim, latent_dim=args.latent_dim)
-    objective = PriorObjective(beta=args.beta, kl_reduction=args.kl_reduction)
-    kind = PriorRun(config, objective, train_config_from_args(args))
+    kind = kind_of(PriorRun, PRIOR_SETTINGS, settings_of(args, PRIOR_SETTINGS))
     train_from_args(args, kind, lambda path, mapped: load_prior_pairs(path, args.drop_nonfinite))
     print(f"finished: {args.out} (best epoch in checkpoints/best.npz)", file=sys.stderr)
     return 0

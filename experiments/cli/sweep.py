@@ -1,11 +1,9 @@
 """``steve-audio sweep``: a grid of configs, each group of equal shapes one compiled program."""
 
-from experiments.cli.arguments import (
-    add_precision_argument,
-    add_tensorboard_argument,
-    positive_int,
-)
+from experiments.cli.arguments import add_tensorboard_argument, positive_int
+from experiments.cli.settings_flags import add_setting_flag
 from experiments.sweep.spec import DEFAULT_MAX_TRIALS
+from jaxclip.clip.run import CLIP_SETTINGS
 
 
 def register(subparsers) -> None:
@@ -34,7 +32,8 @@ def register(subparsers) -> None:
         default=DEFAULT_MAX_TRIALS,
         help=f"refuse a spec of more trials than this (default: {DEFAULT_MAX_TRIALS:,})",
     )
-    add_precision_argument(sweep, default=None)
+    # Every trial's precision at once, over the spec's; the spec holds the other settings.
+    add_setting_flag(sweep, CLIP_SETTINGS["precision"], default=None)
     add_tensorboard_argument(sweep)
     sweep.set_defaults(handler=_run_sweep)
 

@@ -1,28 +1,14 @@
-"""What train-clip and train-prior do alike: their training settings from the flags, the
+"""What train-clip and train-prior do alike: the
 checks before any device is touched, and the run of their kind."""
 
 import sys
 
 from experiments.cli.arguments import flag_of
 from jaxclip.data.pairs import fingerprint
-from jaxclip.nn.optim import OptimConfig
 from jaxclip.parallel.distributed import DistributedOptions, start_distributed
-from jaxclip.train.config import TrainConfig
 from jaxclip.train.kind import RunKind
 from jaxclip.train.recipe import require_min_rows
 from jaxclip.train.scalars import check_scalar_dir
-
-
-def train_config_from_args(args) -> TrainConfig:
-    """The run's ``TrainConfig`` from the flags both training commands share."""
-    return TrainConfig(
-        batch_size=args.batch_size,
-        seed=args.seed,
-        optim=OptimConfig(learning_rate=args.lr, weight_decay=args.weight_decay),
-        recipe=args.recipe,
-        precision=args.precision,
-        matmul_precision=args.matmul_precision,
-    )
 
 
 def train_from_args(args, kind: RunKind, load) -> None:

@@ -6,58 +6,22 @@ import functools
 
 import jax.numpy as jnp
 
-from jaxclip.clip.config import ClipConfig
-from jaxclip.clip.run import ClipRun, small_variant
+from jaxclip.clip.run import ClipRun
 from jaxclip.data.pairs import AST_LOGITS_DIM, load_pairs
-from jaxclip.nn.optim import OptimConfig
-from jaxclip.train.config import TrainConfig
 from jaxclip.train.recipe import epoch_body
+from jaxclip.train.settings import kind_of
 from jaxclip.train.trials import Trial, hyper_arrays, make_trial, place_group, stack_trials
-from prior.config import PriorConfig, PriorObjective
 from prior.data import load_prior_pairs
 from prior.training import PriorRun
 
-# The settings of both mapping networks alike (``jaxclip.nn.mapping.MappingConfig``).
-MAPPING_SETTINGS = ("hidden_dim", "num_layers", "lr_multiplier", "leaky_slope")
+# The kinds a sweep trains, by the name a spec gives; each declares its settings.
+KINDS = {"clip": ClipRun, "prior": PriorRun}
 
 
-def clip_configs(settings: dict) -> tuple[ClipConfig, TrainConfig]:
-    towers = ClipConfig(
-        init_logit_scale=settings["logit_scale_init"],
-        clamp_logit_scale=settings["clamp_logit_scale"],
-    )
-    config = small_variant(towers, **{name: settings[name] for name in MAPPING_SETTINGS})
-    optim = OptimConfig(
-        learning_rate=settings["lr"],
-        b1=settings["b1"],
-        b2=settings["b2"],
-        weight_decay=settings["weight_decay"],
-    )
-    return config, _train_config(settings, optim)
-
-
-def prior_configs(settings: dict):
-    config = PriorConfig(hidden_dim=settings["hidden_dim"], latent_dim=settings["latent_dim"])
-    objective = PriorObjective(beta=settings["beta"], kl_reduction=settings["kl_reduction"])
-    optim = OptimConfig(learning_rate=settings["lr"], weight_decay=settings["weight_decay"])
-    return config, objective, _train_config(settings, optim)
-
-
-def _train_config(settings: dict, optim: OptimConfig) -> TrainConfig:
-    return TrainConfig(
-        batch_size=settings["batch_size"],
-        seed=settings["seed"],
-        optim=optim,
-        recipe=settings["recipe"],
-        precision=settings["precision"],
-    )
-
-
-# A trial's settings -> the kind of its single run.
-KINDS = {
-    "clip": lambda settings: ClipRun(*clip_configs(settings)),
-    "prior": lambda settings: PriorRun(*prior_configs(settings)),
-}
+def kind_from_settings(kind: str, settings: dict):
+    """The kind of a trial's single run, built from its settings (``jaxclip.train.settings``)."""
+    kind_type = KINDS[kind]
+    return kind_of(kind_type, kind_type.settings, settings)
 
 
 def sweep_trial(
@@ -65,7 +29,7 @@ def sweep_trial(
 ) -> Trial:
     return make_trial(
         name,
-        KINDS[kind](settings),
+        kind_from_settings(kind, settings),
         run_dir,
         train,
         val,
@@ -79,7 +43,7 @@ def sweep_trial(
 def group_body(kind: str, settings: dict):
     """``make_body(hyper)``: the epoch of a group whose shapes are those of ``settings``, its
     hyperparameters traced: the body a single run of that kind traces."""
-    return functools.partial(epoch_body, KINDS[kind](settings))
+    return functools.partial(epoch_body, kind_from_settings(kind, settings))
 
 
 def group_inputs(kind: str, trials: list[dict], data: dict, mesh, limit: int):
@@ -87,7 +51,7 @@ def group_inputs(kind: str, trials: list[dict], data: dict, mesh, limit: int):
     states, every trial allowed ``limit`` epochs, placed over ``mesh`` (their count a multiple
     of its devices; a sweep pads its groups): what the group's program takes, for the benches
     and tests that run a group without run directories."""
-    kinds = [KINDS[kind](settings) for settings in trials]
+    kinds = [kind_from_settings(kind, settings) for settings in trials]
     return place_group(
         stack_trials([k.init_state() for k in kinds]),
         hyper_arrays(kinds),

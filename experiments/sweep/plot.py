@@ -42,7 +42,7 @@ def plot_sweep(path, rows: list[dict], axes: list[str], metrics: dict[str, list[
     curves.set_ylabel(curve_key)
     curves.xaxis.set_major_locator(MaxNLocator(integer=True))
     curves.grid(alpha=0.3)
-    if len(metrics) <= MAX_LEGEND_TRIALS:
+    if len(metrics) <= MAX_LEGEND_TRIALS and curves.lines:  # No line: every trial stopped at 1.
         curves.legend(fontsize="small")
     if len(axes) >= 2:
         _heatmap(summary, rows, axes[0], axes[1], best_key, figure)

@@ -15,16 +15,22 @@ from pathlib import Path
 
 import jax
 
-from experiments.sweep.kinds import KINDS, load_kind_data, sweep_trial
+from experiments.sweep.kinds import kind_from_settings, load_kind_data, sweep_trial
 from experiments.sweep.plot import plot_sweep
-from experiments.sweep.spec import group_trials, load_spec, spec_record, with_base_setting
+from experiments.sweep.spec import (
+    TABLES,
+    group_trials,
+    load_spec,
+    spec_record,
+    with_base_setting,
+)
 from jaxclip.data.pairs import fingerprint
 from jaxclip.errors import UserInputError
-from jaxclip.fileio import read_json, write_json_atomic, write_text_atomic
+from jaxclip.fileio import check_out_dir, read_json, write_json_atomic, write_text_atomic
 from jaxclip.memory import check_fits
 from jaxclip.progress import progress
 from jaxclip.train.recipe import require_min_rows
-from jaxclip.train.rundir import read_metrics
+from jaxclip.train.rundir import RUN_FILE, divergence_of, read_metrics
 from jaxclip.train.scalars import check_scalar_dir
 from jaxclip.train.trials import group_devices, train_trials, trial_dir
 
@@ -40,12 +46,11 @@ def _data_path(spec_path: Path, name: str) -> Path:
 
 
 def prepare_sweep_dir(out: Path, identity: dict, spec_text: str, resume: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise UserInputError(f"{out}: exists and is not a directory")
+    check_out_dir(out)
     if resume:
         if not (out / SWEEP_FILE).is_file():
             raise UserInputError(f"{out}: --resume needs a sweep directory ({SWEEP_FILE})")
-        if read_json(out / SWEEP_FILE) != identity:
+        if _with_new_settings(read_json(out / SWEEP_FILE), identity) != identity:
             raise UserInputError(
                 f"{out}: --resume with a changed spec or data; start a new --out instead"
             )
@@ -58,6 +63,17 @@ def prepare_sweep_dir(out: Path, identity: dict, spec_text: str, resume: bool) -
     write_text_atomic(out / "spec.toml", spec_text)
 
 
+def _with_new_settings(stored: dict, identity: dict) -> dict:
+    """A ``sweep.json`` written before a setting existed, with that setting at its default:
+    the value its trials trained with. (Only a setting the kind's table declares and the
+    stored base lacks is filled, so a changed value still differs.)"""
+    spec, defaults = stored.get("spec", {}), TABLES.get(identity["spec"]["kind"])
+    if not isinstance(spec.get("base"), dict) or defaults is None:
+        return stored
+    new = {k: v for k, v in defaults.default_values().items() if k not in spec["base"]}
+    return {**stored, "spec": {**spec, "base": {**spec["base"], **new}}}
+
+
 def run_sweep(args) -> int:
     spec_path = Path(args.spec)
     spec = load_spec(spec_path, args.max_trials)
@@ -67,7 +83,7 @@ def run_sweep(args) -> int:
     train = load_kind_data(kind, _data_path(spec_path, spec["train"]))
     val = load_kind_data(kind, _data_path(spec_path, spec["val"])) if spec["val"] else None
     largest = max(settings["batch_size"] for settings in spec["trials"].values())
-    first = KINDS[kind](next(iter(spec["trials"].values())))
+    first = kind_from_settings(kind, next(iter(spec["trials"].values())))
     require_min_rows(train, largest, spec["train"], spec["base"]["recipe"], first.min_partial_rows)
     identity = {
         "spec": spec_record(spec),
@@ -78,7 +94,9 @@ def run_sweep(args) -> int:
     groups = group_trials(spec)
     chunk_size = args.max_parallel or max(len(names) for names in groups)
     for names in groups:  # Every group is checked before anything is written.
-        check_group(KINDS[kind](spec["trials"][names[0]]), train, min(len(names), chunk_size))
+        check_group(
+            kind_from_settings(kind, spec["trials"][names[0]]), train, min(len(names), chunk_size)
+        )
     out = Path(args.out)
     prepare_sweep_dir(out, identity, spec_path.read_text(), args.resume)
     print(
@@ -156,7 +174,7 @@ def collect_results(out: Path, spec: dict) -> list[dict]:
         records = read_metrics(trial_dir(out, name))
         row = {"trial": name, **{axis: settings[axis] for axis in spec["axes"]}}
         row["epochs_done"] = records[-1]["epoch"] if records else 0
-        row["status"] = "finished" if row["epochs_done"] == settings["epochs"] else "stopped"
+        row["status"] = trial_status(trial_dir(out, name), row["epochs_done"], settings["epochs"])
         for metric in LOWER_IS_BETTER + HIGHER_IS_BETTER:
             values = [r[metric] for r in records if metric in r and math.isfinite(r[metric])]
             pick = min if metric in LOWER_IS_BETTER else max
@@ -165,6 +183,15 @@ def collect_results(out: Path, spec: dict) -> list[dict]:
         rows.append(row)
     key = ranking_metric(rows)
     return sorted(rows, key=lambda r: (r[key] is None, r[key] if r[key] is not None else 0))
+
+
+def trial_status(run_dir: Path, epochs_done: int, epochs: int) -> str:
+    """``diverged`` (its run.json records where), ``finished`` or ``stopped``."""
+    run_file = run_dir / RUN_FILE
+    record = read_json(run_file) if run_file.is_file() else None
+    if isinstance(record, dict) and divergence_of(record):
+        return "diverged"
+    return "finished" if epochs_done == epochs else "stopped"
 
 
 def write_results(out: Path, rows: list[dict]) -> None:

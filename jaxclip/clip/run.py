@@ -3,7 +3,7 @@ directories: created, resumed and loaded by the engine's ``jaxclip.train.run``."
 
 import dataclasses
 
-from jaxclip.clip.config import ClipConfig, clip_config_from_dict
+from jaxclip.clip.config import CLIP_SCHEDULE, ClipConfig, clip_config_from_dict
 from jaxclip.clip.training import (
     MIN_PARTIAL_CLIP_ROWS,
     clip_train_step,
@@ -12,42 +12,115 @@ from jaxclip.clip.training import (
 )
 from jaxclip.errors import UserInputError, field
 from jaxclip.memory import FLOAT_BYTES, step_estimate
+from jaxclip.nn.mapping import LAYER_LIMIT_REASON, MAX_NUM_LAYERS
 from jaxclip.train.config import TrainConfig, config_to_dict, train_config_from_dict
 from jaxclip.train.kind import bind_step
 from jaxclip.train.run import load_run, train_run
+from jaxclip.train.settings import (
+    POSITIVE,
+    POSITIVE_INT,
+    STATE,
+    STATIC,
+    TRACED,
+    AnyValue,
+    DeclaredSettings,
+    Interval,
+    Setting,
+    config_roots,
+    kind_settings,
+)
 from jaxclip.train.work import clip_step_flops
 
 KIND = "clip"
-# The settings a single run and a sweep's group program take as traced scalars (one value
-# per trial in a group); the others fix shapes or constants (they form a sweep's groups) or
-# set up the initial state. Adam's b1 and b2 stay constants: their bias corrections take
-# log(b) in double, as torch does, which a float32 traced b would round (1e-5 relative).
-CLIP_TRACED = ("lr", "weight_decay", "clamp_logit_scale", "lr_multiplier", "leaky_slope")
+
+
+def _both_towers(name: str) -> tuple[str, str]:
+    """Both mapping nets share their settings."""
+    return (f"config.audio.{name}", f"config.video.{name}")
+
+
+CLIP_SETTINGS = kind_settings(
+    "pairs",
+    "seeds the init and the epochs' permutations",
+    config_roots(config=ClipConfig(), train_config=TrainConfig(), schedule=CLIP_SCHEDULE),
+    sweep_epochs=True,
+    model_last=(
+        Setting(
+            "clamp_logit_scale",
+            ("config.clamp_logit_scale",),
+            bool,
+            AnyValue(),
+            TRACED,
+            True,
+            "clamp the logit scale at ln(100) after each step (open_clip)",
+        ),
+        Setting(
+            "hidden_dim",
+            _both_towers("hidden_dim"),
+            int,
+            POSITIVE_INT,
+            STATIC,
+            True,
+            "mapping-net width (the paper: 1024)",
+        ),
+        Setting(
+            "num_layers",
+            _both_towers("num_layers"),
+            int,
+            Interval(
+                1,
+                MAX_NUM_LAYERS,
+                what=f"a positive integer in [1, {MAX_NUM_LAYERS}]",
+                why=LAYER_LIMIT_REASON,
+            ),
+            STATIC,
+            True,
+            "equalized-LR layers per mapping net (the paper: 10)",
+        ),
+        Setting(
+            "logit_scale_init",
+            ("config.init_logit_scale",),
+            float,
+            AnyValue(),
+            STATE,
+            True,
+            "the logit scale at epoch 0, ln(1 / temperature) (CLIP: ln(1 / 0.07))",
+        ),
+        Setting(
+            "lr_multiplier",
+            _both_towers("lr_multiplier"),
+            float,
+            POSITIVE,
+            TRACED,
+            True,
+            "the mapping nets' equalized-LR multiplier (StyleGAN, the paper: 0.01)",
+        ),
+        Setting(
+            "leaky_slope",
+            _both_towers("leaky_slope"),
+            float,
+            AnyValue(),
+            TRACED,
+            True,
+            "the negative slope of the mapping nets' LeakyReLU (the paper: 0.2)",
+        ),
+    ),
+)
 
 
 @dataclasses.dataclass(frozen=True)
-class ClipRun:
+class ClipRun(DeclaredSettings):
     """An AV-CLIP run's configs, and what the training engine asks of them."""
 
     config: ClipConfig
     train_config: TrainConfig
     name = KIND
+    settings = CLIP_SETTINGS
     min_partial_rows = MIN_PARTIAL_CLIP_ROWS
     advice = f"lower {field('hidden_dim')}, {field('num_layers')} or {field('batch_size')}"
 
     def init_state(self) -> dict:
         return init_clip_train_state(self.config, self.train_config)
-
-    def hyper_of(self) -> dict:
-        """The ``CLIP_TRACED`` values (both towers share their mapping settings)."""
-        config, optim = self.config, self.train_config.optim
-        return {
-            "lr": optim.learning_rate,
-            "weight_decay": optim.weight_decay,
-            "clamp_logit_scale": config.clamp_logit_scale,
-            "lr_multiplier": config.audio.lr_multiplier,
-            "leaky_slope": config.audio.leaky_slope,
-        }
 
     def make_step(self, hyper: dict, batch_sharding=None):
         steps_per_batch = self.train_config.rules().clip_steps_per_batch

@@ -49,7 +49,7 @@ def clip_train_step(
     ``precision`` is what the matmuls read (``TrainConfig.precision``); the loss, the logit
     scale, BatchNorm and the optimizer stay float32 either way.
     ``traced``: ``lr_multiplier``, ``leaky_slope`` and ``clamp_logit_scale`` as a program's
-    traced inputs (``jaxclip.clip.run.CLIP_TRACED``), read in place of ``config``'s values
+    traced inputs (``jaxclip.clip.run.CLIP_SETTINGS``), read in place of ``config``'s values
     (other keys are the optimizer's); None reads the config.
     ``key`` is unused (the CLIP step is deterministic) but keeps the generic step signature.
     """

@@ -237,6 +237,18 @@ def is_multi_process() -> bool:
     return jax.process_count() > 1
 
 
+def main_process_word(word: str | None, told: str) -> str | None:
+    """Whether process 0 said a word (``word`` not None there), told to every process: where
+    it did, each process keeps its own word or, having none, gets ``told``; where it did not,
+    None. A collective: every process calls it."""
+    from jax.experimental import multihost_utils
+
+    spoke = multihost_utils.broadcast_one_to_all(np.int32(word is not None))
+    if not int(spoke):
+        return None
+    return told if word is None else word
+
+
 def host_copy(tree):
     """numpy copies of a tree of (fully replicated) arrays, read from this process's own
     replica: no collective, so process 0 alone can write them."""

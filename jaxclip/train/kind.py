@@ -12,10 +12,13 @@ from typing import Protocol
 
 from jaxclip.nn.optim import make_optimizer
 from jaxclip.train.config import TrainConfig
+from jaxclip.train.settings import SettingsTable
 
 
 class RunKind(Protocol):
     name: str  # The run record's ``kind``: "clip", "prior".
+    # Its settings (``jaxclip.train.settings``): flags, sweep keys, ``hyper_of``, groups.
+    settings: SettingsTable
     train_config: TrainConfig
     # The smallest trailing partial batch the recipe trains (where it trains one at all).
     min_partial_rows: int
@@ -26,7 +29,8 @@ class RunKind(Protocol):
         """The state at epoch 0: everything a checkpoint holds, with ``key`` and ``epoch``."""
 
     def hyper_of(self) -> dict:
-        """The settings a program takes as traced inputs, by name, at this run's values."""
+        """The settings a program takes as traced inputs, by name, at this run's values
+        (``DeclaredSettings`` reads them from ``settings``)."""
 
     def make_step(self, hyper: dict, batch_sharding=None) -> Callable:
         """``step(state, batch, key, mask=None) -> (state, metrics)``, reading the traced

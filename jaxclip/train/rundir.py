@@ -14,14 +14,23 @@ import sys
 from pathlib import Path
 
 from jaxclip.errors import UserInputError, field
-from jaxclip.fileio import read_json, write_json_atomic, write_text_atomic
+from jaxclip.fileio import (
+    check_out_dir,
+    first_difference,
+    read_json,
+    write_json_atomic,
+    write_text_atomic,
+)
 from jaxclip.runlock import is_unlocked, raise_if_locked
-from jaxclip.train.checkpoint import load_checkpoint
+from jaxclip.train.checkpoint import load_checkpoint, read_checkpoint
 
 RUN_FILE = "run.json"
 METRICS_FILE = "metrics.jsonl"
 NO_VALIDATION = "none"  # A run's val_fingerprint when it has no validation data.
 STAGING_MARK = ".new-"  # A new run is built in ``.RUN.new-PID`` and renamed into place.
+DIVERGED = "diverged"  # run.json's record of the epoch whose loss was not finite.
+# How a divergence names the loss that was not finite.
+LOSS_WORDS = {"train_loss": "training loss", "val_loss": "validation loss"}
 
 
 def checkpoint_path(run_dir, which: str = "last") -> Path:
@@ -36,9 +45,7 @@ def staging_dir(run_dir, pid: int) -> Path:
 def check_new_run_dir(run_dir) -> None:
     """A new run needs a missing or empty directory; an empty one is removed (the run is built
     beside it and renamed into place)."""
-    run_dir = Path(run_dir)
-    if run_dir.exists() and not run_dir.is_dir():
-        raise UserInputError(f"{run_dir}: exists and is not a directory")
+    run_dir = check_out_dir(run_dir)
     if run_dir.is_dir():
         raise_if_locked(run_dir)
         if any(run_dir.iterdir()):
@@ -91,9 +98,7 @@ def prepare_resume(run_dir, record: dict) -> dict:
     The run must be of the same kind, and its ``config``, ``data_fingerprint`` and (where it
     records one) ``val_fingerprint`` must equal this invocation's.
     """
-    run_dir = Path(run_dir)
-    if run_dir.exists() and not run_dir.is_dir():
-        raise UserInputError(f"{run_dir}: exists and is not a directory")
+    run_dir = check_out_dir(run_dir)
     if not (run_dir / RUN_FILE).is_file() or not checkpoint_path(run_dir).is_file():
         raise UserInputError(
             f"{run_dir}: {field('resume')} needs a run directory with a checkpoint"
@@ -102,9 +107,10 @@ def prepare_resume(run_dir, record: dict) -> dict:
     if stored["kind"] != record["kind"]:
         raise UserInputError(f"{run_dir}: is a {stored['kind']!r} run, not {record['kind']!r}")
     if stored["config"] != record["config"]:
-        diff = _first_difference(stored["config"], record["config"])
+        where, then, now = first_difference(stored["config"], record["config"])
         raise UserInputError(
-            f"{run_dir}: {field('resume')} config differs from the checkpoint's ({diff})"
+            f"{run_dir}: {field('resume')} config differs from the checkpoint's ({where}: "
+            f"checkpoint {then!r}, now {now!r})"
         )
     if stored["data_fingerprint"] != record["data_fingerprint"]:
         raise UserInputError(
@@ -138,16 +144,37 @@ def check_checkpoint_identity(meta: dict, record: dict, path) -> None:
             )
 
 
-def _first_difference(stored, current, prefix="") -> str:
-    if isinstance(stored, dict) and isinstance(current, dict):
-        for key in sorted(set(stored) | set(current)):
-            if stored.get(key) != current.get(key):
-                return _first_difference(stored.get(key), current.get(key), f"{prefix}{key}.")
-    return f"{prefix.rstrip('.')}: checkpoint {stored!r}, now {current!r}"
-
-
 def write_run_record(run_dir, record: dict) -> None:
     write_json_atomic(Path(run_dir) / RUN_FILE, record)
+
+
+def mark_diverged(run_dir, epoch: int, metric: str, value: float) -> None:
+    """Records in ``run.json`` that ``epoch``'s ``metric`` was ``value`` (not finite), so a
+    sweep's resume leaves the trial alone and a command that loads the run says why it
+    cannot. The value is kept as text: strict JSON has no NaN."""
+    record = read_json(Path(run_dir) / RUN_FILE)
+    divergence = {"epoch": epoch, "metric": metric, "value": str(value)}
+    write_run_record(run_dir, {**record, DIVERGED: divergence})
+
+
+def divergence_of(record: dict) -> dict | None:
+    """A run record's divergence (``mark_diverged``), or None for a run that did not."""
+    divergence = record.get(DIVERGED)
+    return divergence if isinstance(divergence, dict) else None
+
+
+def diverged_message(run_dir, divergence: dict) -> str:
+    """What a run that diverged is: where it stopped, and its last finite checkpoint."""
+    run_dir, last = Path(run_dir), checkpoint_path(run_dir)
+    metric = divergence.get("metric")
+    what = LOSS_WORDS.get(metric, metric)
+    kept = f"; its last finite checkpoint is {last}"
+    if last.is_file():
+        kept += f" (epoch {read_checkpoint(last)[1]['epoch']})"
+    return (
+        f"{run_dir}: the run diverged at epoch {divergence.get('epoch')} (its {what} was "
+        f"{divergence.get('value')}), so it has no final state{kept}"
+    )
 
 
 def load_finished_run(run_dir, kind: str) -> dict:
@@ -156,6 +183,9 @@ def load_finished_run(run_dir, kind: str) -> dict:
     record = read_run_record(run_dir)
     if record["kind"] != kind:
         raise UserInputError(f"{run_dir}: is a {record['kind']!r} run, expected a {kind!r} run")
+    divergence = divergence_of(record)
+    if divergence:
+        raise UserInputError(diverged_message(run_dir, divergence))
     if not record.get("finished"):
         raise UserInputError(
             f"{run_dir}: the run has not finished; resume it with {field('resume')} first"

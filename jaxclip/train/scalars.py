@@ -6,9 +6,9 @@ one scalar, tagged with the field's name, at the epoch as its step.
 """
 
 import contextlib
-from pathlib import Path
 
 from jaxclip.errors import UserInputError, field
+from jaxclip.fileio import check_out_dir
 
 INSTALL_HINT = "pip install 'steve-audio[tensorboard]' (or pip install tensorboardX)"
 
@@ -22,8 +22,7 @@ def check_scalar_dir(log_dir) -> None:
         import tensorboardX  # noqa: F401
     except ImportError:
         raise UserInputError(f"{field('tensorboard')} needs tensorboardX: {INSTALL_HINT}") from None
-    if Path(log_dir).exists() and not Path(log_dir).is_dir():
-        raise UserInputError(f"{field('tensorboard')} {log_dir}: exists and is not a directory")
+    check_out_dir(log_dir, name=field("tensorboard"))
 
 
 def purge_step(first_epoch: int) -> int | None:

@@ -24,15 +24,19 @@ from jaxclip.parallel.distributed import (
     host_copy,
     is_main_process,
     is_multi_process,
+    main_process_word,
 )
 from jaxclip.progress import progress
 from jaxclip.runlock import lock_run_dir
 from jaxclip.train.checkpoint import load_checkpoint, save_checkpoint
 from jaxclip.train.rundir import (
+    DIVERGED,
+    LOSS_WORDS,
     append_metrics,
     check_checkpoint_identity,
     check_new_run_dir,
     checkpoint_path,
+    mark_diverged,
     prepare_resume,
     read_metrics,
     remove_stale_staging,
@@ -126,7 +130,9 @@ def open_run(run_dir, record: dict, init_state: Callable[[], dict], *, resume: b
             state, records, best = resume_state(run_dir, template, stored, epochs)
             remove_stale_temporaries(run_dir)
             write_metrics(run_dir, records)  # Drops lines past the checkpoint's epoch.
-            write_run_record(run_dir, {**stored, "epochs": epochs, "finished": False})
+            # A resumed run trains on from its last checkpoint: an old divergence is history.
+            kept = {key: value for key, value in stored.items() if key != DIVERGED}
+            write_run_record(run_dir, {**kept, "epochs": epochs, "finished": False})
             yield state, records, best
         finally:
             if lock:
@@ -192,12 +198,17 @@ def epoch_record(spec: FitSpec, epoch: int, train: dict, state: dict, seconds: f
     }
 
 
-def check_finite_loss(train: dict, epoch: int, last_path, saved_epoch: int) -> None:
-    if not math.isfinite(train["loss"]):
-        raise TrainingDivergedError(
-            f"epoch {epoch}: training loss is {train['loss']}; stopped, the last good "
-            f"checkpoint {last_path} (epoch {saved_epoch}) is kept"
-        )
+class DivergedEpoch(Exception):
+    """An epoch whose training or validation loss was not finite (``book_epoch``)."""
+
+    def __init__(self, epoch: int, metric: str, value: float):
+        super().__init__(f"epoch {epoch}: {LOSS_WORDS[metric]} is {value}")
+        self.epoch, self.metric, self.value = epoch, metric, value
+
+
+# The validation losses that diverge a run when they are not finite (the AV-CLIP's and the
+# prior's ``val_loss``; the retrieval scores of a diverged model are merely low).
+DIVERGING_VALIDATION = ("val_loss",)
 
 
 @dataclasses.dataclass
@@ -252,17 +263,30 @@ def record_epoch(spec: FitSpec, epoch: int, record: dict, state: dict, best: Bes
 
 def book_epoch(
     spec: FitSpec, epoch: int, train: dict, state: dict, seconds: float, best: BestEpoch
-) -> dict | None:
+) -> dict:
     """A trained epoch's bookkeeping, for a single run and for each trial of a group alike:
-    its metrics line and its checkpoints (``record_epoch``), and that line returned. A
-    non-finite training loss writes nothing of the epoch, only the best epoch held since the
-    last checkpoint (so the last good checkpoint and its best stay), and returns None."""
-    if not math.isfinite(train["loss"]):
+    its metrics line and its checkpoints (``record_epoch``), and that line returned.
+
+    A non-finite training loss, or a non-finite validation loss, writes nothing of the epoch,
+    only the best epoch held since the last checkpoint (so the last good checkpoint and its
+    best stay) and the divergence in ``run.json``; then raises ``DivergedEpoch``."""
+    record = None
+    if math.isfinite(train["loss"]):
+        record = epoch_record(spec, epoch, train, state, seconds)
+    bad = ("train_loss", train["loss"]) if record is None else _diverging_validation(record)
+    if bad:
         best.write(spec)
-        return None
-    record = epoch_record(spec, epoch, train, state, seconds)
+        mark_diverged(spec.run_dir, epoch, *bad)
+        raise DivergedEpoch(epoch, *bad)
     record_epoch(spec, epoch, record, state, best)
     return record
+
+
+def _diverging_validation(record: dict) -> tuple[str, float] | None:
+    for metric in DIVERGING_VALIDATION:
+        if metric in record and not math.isfinite(record[metric]):
+            return metric, record[metric]
+    return None
 
 
 def is_checkpoint_epoch(spec: FitSpec, epoch: int) -> bool:
@@ -308,13 +332,25 @@ def fit(spec: FitSpec, run_epoch, state: dict, data: dict, records: list[dict], 
                     state, metrics = compiled(state, data)
                 train = epoch_means(metrics)  # Reading the means back waits for the epoch.
                 seconds = time.perf_counter() - started
-                record = None
+                record, diverged = None, None
                 if main:
                     # With several processes the bookkeeping reads process 0's own replica, so
                     # validation and checkpoints involve no other process.
                     local = host_copy(state) if several else state
-                    record = book_epoch(spec, epoch, train, local, seconds, best)
-                check_finite_loss(train, epoch, checkpoint_path(spec.run_dir), saved_epoch)
+                    try:
+                        record = book_epoch(spec, epoch, train, local, seconds, best)
+                    except DivergedEpoch as stop:
+                        diverged = str(stop)
+                elif not math.isfinite(train["loss"]):
+                    diverged = f"epoch {epoch}: {LOSS_WORDS['train_loss']} is {train['loss']}"
+                if several and spec.evaluate is not None:
+                    # Only process 0 validates: the others learn from it whether to stop.
+                    diverged = main_process_word(diverged, f"epoch {epoch}: validation diverged")
+                if diverged:
+                    raise TrainingDivergedError(
+                        f"{diverged}; stopped, the last good checkpoint "
+                        f"{checkpoint_path(spec.run_dir)} (epoch {saved_epoch}) is kept"
+                    )
                 if is_checkpoint_epoch(spec, epoch):
                     saved_epoch = epoch
                 if record is not None:

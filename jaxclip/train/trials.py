@@ -46,9 +46,16 @@ from jaxclip.progress import progress
 from jaxclip.train.kind import RunKind
 from jaxclip.train.recipe import epoch_body
 from jaxclip.train.run import fit_spec, run_record, validation_fingerprint
-from jaxclip.train.rundir import RUN_FILE, checkpoint_path
+from jaxclip.train.rundir import LOSS_WORDS, RUN_FILE, checkpoint_path, divergence_of
 from jaxclip.train.scalars import scalar_logs
-from jaxclip.train.trainer import BestEpoch, FitSpec, book_epoch, finish_run, open_run
+from jaxclip.train.trainer import (
+    BestEpoch,
+    DivergedEpoch,
+    FitSpec,
+    book_epoch,
+    finish_run,
+    open_run,
+)
 
 
 @dataclasses.dataclass
@@ -88,12 +95,17 @@ def make_trial(
 
 
 def is_finished(trial: Trial) -> bool:
+    """Whether the trial has nothing left to train: it finished its epochs, or it diverged
+    (``run.json`` records where; training it again would only diverge again)."""
     run_file = trial.spec.run_dir / RUN_FILE
     if not run_file.is_file() or not checkpoint_path(trial.spec.run_dir).is_file():
         return False
     record = read_json(run_file)
-    finished = isinstance(record, dict) and record.get("finished")
-    return bool(finished) and record.get("epochs") == trial.epochs
+    if not isinstance(record, dict):
+        return False
+    if divergence_of(record):
+        return True
+    return bool(record.get("finished")) and record.get("epochs") == trial.epochs
 
 
 TRIAL_AXIS = "trials"
@@ -322,7 +334,7 @@ def train_trials(
     One trial's training step's work (``RunKind.step_flops``) picks the layout on a CPU (see
     ``in_turn_for``). Each trained epoch runs under ``transfer_guard("disallow")``, as a
     single run's does, and is booked per trial by the single run's ``book_epoch``. Finished
-    trials are left alone on resume. Returns the trials that trained here.
+    and diverged trials are left alone on resume. Returns the trials that trained here.
     """
     todo = [t for t in trials if not (resume and is_finished(t))]
     if not todo:
@@ -377,14 +389,15 @@ def train_trials(
                     if not active[lane]:
                         continue
                     train = {key: float(np.mean(value[lane])) for key, value in host.items()}
-                    record = book_epoch(
-                        trial.spec, epoch, train, lane_states[lane], seconds, bests[lane]
-                    )
-                    if record is None:
+                    try:
+                        record = book_epoch(
+                            trial.spec, epoch, train, lane_states[lane], seconds, bests[lane]
+                        )
+                    except DivergedEpoch as stop:
                         trial.diverged = True
                         tqdm.write(
-                            f"warning: {trial.name}: training loss is {train['loss']} at epoch "
-                            f"{epoch}; the trial stops, its last good checkpoint is kept",
+                            f"warning: {trial.name}: {LOSS_WORDS[stop.metric]} is {stop.value} "
+                            f"at epoch {epoch}; the trial stops, its last good checkpoint is kept",
                             file=sys.stderr,
                         )
                         continue

@@ -2,6 +2,8 @@
 shard count and the video list. A rerun, a shard beside other shards and the merge all
 compare through here, and each refusal names the first difference."""
 
+from jaxclip.fileio import first_difference
+
 # Manifests written before a setting existed were built as this value of it says.
 # held_frame_seconds: before held frames, every gap longer than a frame period was a hole,
 # which is what 0 gives.
@@ -12,28 +14,6 @@ def stored_settings(manifest: dict) -> dict:
     """A manifest's settings, with the values of those added since it was written."""
     stored = manifest.get("settings")
     return {**SETTINGS_ADDED_SINCE, **stored} if isinstance(stored, dict) else stored
-
-
-def first_difference(there, now, where: str = ""):
-    """(the dotted key, its value there, its value now) where two JSON values first differ,
-    in key order (lists by index, a missing key as None), or None when they are equal."""
-    if isinstance(there, dict) and isinstance(now, dict):
-        for key in sorted(there.keys() | now.keys()):
-            found = first_difference(there.get(key), now.get(key), f"{where}.{key}".lstrip("."))
-            if found:
-                return found
-        return None
-    if isinstance(there, list) and isinstance(now, list):
-        for index, (a, b) in enumerate(zip(there, now, strict=False)):
-            found = first_difference(a, b, f"{where}[{index}]")
-            if found:
-                return found
-        if len(there) != len(now):
-            return f"{where} length", len(there), len(now)
-        return None
-    if there != now or type(there) is not type(now):
-        return where, there, now
-    return None
 
 
 # How a refusal names the two sides it compares: what is on disk, and this run.

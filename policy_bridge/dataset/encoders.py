@@ -4,7 +4,7 @@ them, the device they run on, and random-init stand-ins in the official layouts.
 from pathlib import Path
 
 from jaxclip.errors import UserInputError
-from jaxclip.fileio import file_digest, write_text_atomic
+from jaxclip.fileio import check_out_dir, file_digest, write_text_atomic
 from policy_bridge.models.ast_model import hf_without_bars, load_ast
 from policy_bridge.models.mineclip_checkpoint import load_mineclip, official_attn_state_dict
 from policy_bridge.models.torch_files import save_torch_atomic
@@ -90,9 +90,7 @@ def write_random_encoders(out, size: str = "small", seed: int = 0) -> dict[str, 
     )
 
     sizes = RANDOM_SIZES[size]
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise UserInputError(f"{out}: exists and is not a directory")
+    out = check_out_dir(out)
     for taken in (out / "mineclip_attn.pth", out / "ast"):
         if taken.exists():
             raise UserInputError(f"{taken}: already exists; choose a new --out")

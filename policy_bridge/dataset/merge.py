@@ -31,7 +31,7 @@ from jaxclip.data.dataset_dir import (
     shard_problem,
 )
 from jaxclip.errors import UserInputError
-from jaxclip.fileio import atomic_path, read_json, write_json_atomic
+from jaxclip.fileio import atomic_path, check_out_dir, read_json, write_json_atomic
 from jaxclip.runlock import lock_run_dir
 from policy_bridge.dataset.build_identity import build_difference
 
@@ -178,8 +178,7 @@ def merge_datasets(inputs, out) -> dict:
         problem = shard_problem(holder[source["episode"]], source)
         if problem:
             raise UserInputError(f"{source['path']}: {problem}; rerun the shard that built it")
-    if out.exists() and not out.is_dir():
-        raise UserInputError(f"{out}: exists and is not a directory; use a new --out")
+    check_out_dir(out, "use a new --out")
     if out.is_dir():
         foreign = foreign_entry(out, is_input=any(out.samefile(p) for p in map(Path, inputs)))
         if foreign:

@@ -28,8 +28,9 @@ def write_clip(path, frames: list[np.ndarray], audio: np.ndarray | None) -> None
     import av
 
     height, width = frames[0].shape[:2]
+    # The container's format follows the file's suffix, the temporary file's too.
     with atomic_path(path, suffix=CLIP_SUFFIX) as tmp:
-        with av.open(str(tmp), "w", format="webm") as container:
+        with av.open(str(tmp), "w") as container:
             video = container.add_stream("libvpx", rate=CLIP_FPS, options=VIDEO_OPTIONS)
             video.width, video.height, video.pix_fmt = width, height, "yuv420p"
             sound = None
@@ -42,7 +43,9 @@ def write_clip(path, frames: list[np.ndarray], audio: np.ndarray | None) -> None
                 container.mux(video.encode(picture))
             container.mux(video.encode())
             if sound is not None:
-                samples = np.clip(audio, -1.0, 1.0).astype(np.float32)[None, :]
+                # Opus takes 16-bit samples: the conversion saturates a louder second at full
+                # scale (it does not wrap).
+                samples = audio.astype(np.float32)[None, :]
                 chunk = av.AudioFrame.from_ndarray(samples, format="flt", layout="mono")
                 chunk.sample_rate, chunk.pts = SAMPLE_RATE, 0
                 container.mux(sound.encode(chunk))

@@ -20,6 +20,7 @@ from jaxclip import __version__
 from jaxclip.errors import UserInputError, field
 from jaxclip.fileio import (
     atomic_path,
+    check_out_dir,
     current_umask,
     read_json,
     write_json_atomic,
@@ -255,8 +256,7 @@ def _check_out(out: Path) -> None:
     """``out`` may be new, empty, or an earlier report, which the new one replaces."""
     if not out.exists():
         return
-    if not out.is_dir():
-        raise UserInputError(f"{out}: exists and is not a directory; give a new --out")
+    check_out_dir(out, "give a new --out")
     if not any(out.iterdir()):
         return
     marker = out / "summary.json"
