@@ -32,11 +32,33 @@ def reduce_rows(values, reduction: str, mask=None):
     return total if reduction == "sum" else total / jnp.sum(mask)
 
 
-def row_groups(batch_size: int, groups: int) -> list[tuple[int, int]]:
-    """``groups`` consecutive (start, stop) row ranges covering the batch, as even as can be."""
-    bounds = [batch_size * index // groups for index in range(groups + 1)]
-    pairs = zip(bounds[:-1], bounds[1:], strict=True)
-    return [(start, stop) for start, stop in pairs if stop > start]
+def latent_noise(key, rows: int, config: PriorConfig):
+    """The reparameterisation's standard normal draw, one (latent_dim,) row per batch row."""
+    return jax.random.normal(key, (rows, config.latent_dim), jnp.float32)
+
+
+def cvae_rows(params, batch: dict, noise, config: PriorConfig, precision: str = "float32"):
+    """Each row's KL (B,) and mean squared reconstruction error (B,) on ``batch = {audio:
+    cond, video: target}``, its z reparameterised with ``noise``. Rows are independent here
+    (LayerNorm normalises rows): a batch's rows and any split of them give the same values."""
+    visual, condition = batch["video"], batch["audio"]
+    mu, logvar = encode(params, visual, condition, config, precision)
+    z = mu + jnp.exp(0.5 * logvar) * noise
+    reconstruction = decode(params, z, condition, config, precision)
+    return gaussian_kl_rows(mu, logvar), jnp.mean(jnp.square(reconstruction - visual), axis=-1)
+
+
+def cvae_objective(kl_rows, error_rows, objective: PriorObjective, mask=None, beta=None):
+    """``beta * KL + mean MSE`` of the rows' terms (``cvae_rows``) and its parts. ``mask`` (B,)
+    marks the real rows of a zero-padded partial batch; ``beta``: a program's traced input,
+    read in place of ``objective.beta``."""
+    mse = reduce_rows(error_rows, "mean", mask)
+    kl = reduce_rows(kl_rows, objective.kl_reduction, mask)
+    loss = (objective.beta if beta is None else beta) * kl + mse
+    # The summed KL, and so the loss, grows with the rows of a batch: a partial batch (a
+    # validation set's last) scores lower. Per sample, batches of any size compare.
+    kl_per_sample = reduce_rows(kl_rows, "mean", mask)
+    return loss, {"loss": loss, "kl": kl, "mse": mse, "kl_per_sample": kl_per_sample}
 
 
 def cvae_loss(
@@ -47,36 +69,15 @@ def cvae_loss(
     objective: PriorObjective,
     mask=None,
     precision: str = "float32",
-    groups: int = 1,
     beta=None,
 ):
     """Reparameterised ``beta * KL + mean MSE`` on ``batch = {audio: cond, video: target}``.
 
     ``mask`` (B,) marks the real rows of a zero-padded partial batch: the loss then equals the
     unmasked one on those rows alone. ``precision`` is what the matmuls read; the loss itself
-    is float32 either way.
-
-    ``groups`` > 1 runs the networks on that many slices of the batch's rows, side by side.
-    Every row is independent up to the loss's sums (LayerNorm normalises rows), so the math is
-    the same and z the same draw; but XLA's CPU runtime can then run the slices' products
-    concurrently, where the one narrow chain of a whole batch keeps its cores partly idle.
-
-    ``beta``: a program's traced input, read in place of ``objective.beta``.
+    is float32 either way. ``beta``: a program's traced input, read in place of
+    ``objective.beta``.
     """
-    noise = jax.random.normal(key, (batch["video"].shape[0], config.latent_dim), jnp.float32)
-    kl_rows, error_rows = [], []
-    for start, stop in row_groups(batch["video"].shape[0], groups):
-        visual, condition = batch["video"][start:stop], batch["audio"][start:stop]
-        mu, logvar = encode(params, visual, condition, config, precision)
-        z = mu + jnp.exp(0.5 * logvar) * noise[start:stop]
-        reconstruction = decode(params, z, condition, config, precision)
-        kl_rows.append(gaussian_kl_rows(mu, logvar))
-        error_rows.append(jnp.mean(jnp.square(reconstruction - visual), axis=-1))
-    mse = reduce_rows(jnp.concatenate(error_rows), "mean", mask)
-    kl_rows = jnp.concatenate(kl_rows)
-    kl = reduce_rows(kl_rows, objective.kl_reduction, mask)
-    loss = (objective.beta if beta is None else beta) * kl + mse
-    # The summed KL, and so the loss, grows with the rows of a batch: a partial batch (a
-    # validation set's last) scores lower. Per sample, batches of any size compare.
-    kl_per_sample = reduce_rows(kl_rows, "mean", mask)
-    return loss, {"loss": loss, "kl": kl, "mse": mse, "kl_per_sample": kl_per_sample}
+    noise = latent_noise(key, batch["video"].shape[0], config)
+    rows = cvae_rows(params, batch, noise, config, precision)
+    return cvae_objective(*rows, objective, mask, beta)

@@ -13,6 +13,7 @@ from jaxclip.memory import step_estimate
 from jaxclip.nn.optim import apply_updates, make_optimizer
 from jaxclip.train.chunked import mean_over_batches
 from jaxclip.train.config import TrainConfig, config_to_dict, train_config_from_dict
+from jaxclip.train.cpu_layout import row_groups_for, row_slices
 from jaxclip.train.kind import bind_step
 from jaxclip.train.run import load_run, train_run
 from jaxclip.train.settings import (
@@ -28,7 +29,7 @@ from jaxclip.train.settings import (
 )
 from jaxclip.train.work import prior_step_flops
 from prior.config import PRIOR_SCHEDULE, PriorConfig, PriorObjective, default_prior_train_config
-from prior.loss import KL_REDUCTIONS, cvae_loss
+from prior.loss import KL_REDUCTIONS, cvae_loss, cvae_objective, cvae_rows, latent_noise
 from prior.model import init_cvae
 
 KIND = "prior"
@@ -46,19 +47,25 @@ def init_prior_train_state(config: PriorConfig, train_config: TrainConfig) -> di
     }
 
 
-# Row groups of the prior's step on one CPU device (prior.loss.cvae_loss): two slices of the
-# batch side by side keep both cores of a 2-core host busy, where one narrow chain of products
-# leaves them partly idle (BENCHMARKS.md, ``bench prior``, has the step times).
-CPU_ROW_GROUPS = 2
-
-
-def row_groups_for(batch_sharding=None) -> int:
-    """How many row slices the step runs side by side: ``CPU_ROW_GROUPS`` on a single CPU
-    device, else one (an accelerator runs one kernel at a time; a sharded batch is already
-    split over devices)."""
-    mesh = getattr(batch_sharding, "mesh", None)
-    single = mesh is None or mesh.size == 1
-    return CPU_ROW_GROUPS if single and jax.default_backend() == "cpu" else 1
+def split_cvae_loss(
+    params, batch, key, config, objective, mask=None, precision="float32", groups=1, beta=None
+):
+    """``cvae_loss`` with the networks run on ``groups`` slices of the batch's rows side by
+    side (``jaxclip.train.cpu_layout``): the same draw of z and the same math, row for row;
+    XLA's CPU runtime runs the slices' products concurrently."""
+    noise = latent_noise(key, batch["video"].shape[0], config)
+    parts = [
+        cvae_rows(
+            params,
+            {name: batch[name][start:stop] for name in ("audio", "video")},
+            noise[start:stop],
+            config,
+            precision,
+        )
+        for start, stop in row_slices(batch["video"].shape[0], groups)
+    ]
+    kl_rows, error_rows = (jnp.concatenate(terms) for terms in zip(*parts, strict=True))
+    return cvae_objective(kl_rows, error_rows, objective, mask, beta)
 
 
 def prior_train_step(
@@ -78,12 +85,12 @@ def prior_train_step(
 
     ``mask`` (B,) marks the real rows of a padded partial batch (``--recipe original``);
     ``precision`` is what the matmuls read (``TrainConfig.precision``); ``groups``: the row
-    slices the networks run on side by side (``cvae_loss``); ``traced``: a program's inputs,
+    slices the networks run on side by side (``split_cvae_loss``); ``traced``: a program's inputs,
     of which ``beta`` is read in place of the objective's (the others are the optimizer's).
     """
     beta = (traced or {}).get("beta")
     grads, metrics = jax.grad(
-        lambda params: cvae_loss(
+        lambda params: split_cvae_loss(
             params, batch, key, config, objective, mask, precision, groups, beta
         ),
         has_aux=True,

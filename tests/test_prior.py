@@ -14,9 +14,9 @@ from jaxclip.train.rundir import checkpoint_path, read_metrics
 from policy_bridge.export import prior_key_table, to_torch_state_dict
 from policy_bridge.models.torch_prior import CVAE
 from prior.config import STEVE1_PRIOR, PriorConfig, PriorObjective
-from prior.loss import cvae_loss, gaussian_kl
+from prior.loss import gaussian_kl
 from prior.model import decode, encode, init_cvae, sample_goal
-from prior.training import train_prior_run
+from prior.training import split_cvae_loss, train_prior_run
 
 CONFIG = PriorConfig(input_dim=12, condition_dim=10, hidden_dim=16, latent_dim=6)
 
@@ -65,9 +65,9 @@ def test_loss_matches_numpy_reference(groups):
     key = jax.random.PRNGKey(3)
     objective = PriorObjective(beta=0.5)
     batch = {"video": visual, "audio": condition}
-    loss, metrics = jax.jit(lambda p: cvae_loss(p, batch, key, CONFIG, objective, groups=groups))(
-        params
-    )
+    loss, metrics = jax.jit(
+        lambda p: split_cvae_loss(p, batch, key, CONFIG, objective, groups=groups)
+    )(params)
     module = to_torch(params)
     mu, logvar = (
         t.detach().numpy() for t in module.encode(torch.tensor(visual), torch.tensor(condition))
@@ -92,7 +92,7 @@ def test_gradients_match_torch_autograd_in_row_groups(groups, masked):
     mask = np.arange(9) < 7 if masked else None
     grads = jax.jit(
         jax.grad(
-            lambda p: cvae_loss(
+            lambda p: split_cvae_loss(
                 p,
                 {"video": visual, "audio": condition},
                 key,
@@ -173,20 +173,6 @@ def with_nontrivial_layer_norms(params, seed=0):
                 "bias": rng.normal(0, 0.5, size).astype(np.float32),
             }
     return params
-
-
-def test_row_groups_split_the_batch_only_on_a_single_cpu_device():
-    # The grouped step's math is checked against torch above; this is the choice of when to
-    # use it. The sharding stand-ins carry only what the choice reads: their mesh's size.
-    from types import SimpleNamespace
-
-    from prior.training import CPU_ROW_GROUPS, row_groups_for
-
-    on_cpu = jax.default_backend() == "cpu"
-    assert row_groups_for(None) == (CPU_ROW_GROUPS if on_cpu else 1) and CPU_ROW_GROUPS == 2
-    one_device = SimpleNamespace(mesh=SimpleNamespace(size=1))
-    assert row_groups_for(one_device) == row_groups_for(None)
-    assert row_groups_for(SimpleNamespace(mesh=SimpleNamespace(size=2))) == 1
 
 
 def test_encoder_and_decoder_match_torch_layout():

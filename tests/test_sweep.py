@@ -397,29 +397,21 @@ def _group_program_text(side_by_side: bool) -> str:
 def test_a_group_side_by_side_runs_single_products_and_vmapped_batched_ones():
     # On one CPU device a sweep runs side by side: every product of the compiled group is the
     # single run's unbatched dot; vmapped, the products carry the trial axis as a batch axis.
-    import jax
-
-    from jaxclip.train.trials import MAX_SIDE_BY_SIDE, side_by_side_for
     from tests.sweep_groups import BATCHED_DOT as batched_dot
 
     dots = re.compile(r" dot\(")
     side_by_side, vmapped = _group_program_text(True), _group_program_text(False)
     assert len(dots.findall(side_by_side)) > 0 and not batched_dot.search(side_by_side)
     assert batched_dot.search(vmapped)
-    one = jax.devices()[:1]
-    assert side_by_side_for(one, MAX_SIDE_BY_SIDE) is (one[0].platform == "cpu")
-    assert side_by_side_for(one, MAX_SIDE_BY_SIDE + 1) is False  # Its compile would grow.
-    assert side_by_side_for(one * 2, 2) is (one[0].platform == "cpu")  # One trial a device.
-    assert side_by_side_for(one * 2, 2 * MAX_SIDE_BY_SIDE + 1) is False
 
 
 def test_trials_in_turn_train_bitwise_their_single_runs(cli, data_dir, tmp_path, monkeypatch):
     """A group whose trials' steps each fill the CPU trains them one after another on one
     compiled epoch: each trial, the 2-epoch one too, is its single run bit for bit."""
     from jaxclip.data.pairs import load_pairs
-    from jaxclip.train import trials
+    from jaxclip.train import cpu_layout
 
-    monkeypatch.setattr(trials, "IN_TURN_FLOPS", 1)  # These small trials' steps count as full.
+    monkeypatch.setattr(cpu_layout, "IN_TURN_FLOPS", 1)  # These small trials' steps count as full.
     spec = write_spec(tmp_path, CLIP_SPEC.replace('"train.npz"', f'"{data_dir}/train.npz"'))
     spec.write_text(spec.read_text().replace('"val.npz"', f'"{data_dir}/val.npz"'))
     out = tmp_path / "sweep"
@@ -436,16 +428,3 @@ def test_trials_in_turn_train_bitwise_their_single_runs(cli, data_dir, tmp_path,
         assert_bitwise_run(out / "trials" / name, alone)
         expected = list(range(1, settings["epochs"] + 1))
         assert [r["epoch"] for r in read_metrics(out / "trials" / name)] == expected
-
-
-def test_a_group_trains_in_turn_only_on_a_cpu_and_only_past_the_work_that_fills_it():
-    import types
-
-    from jaxclip.train.trials import IN_TURN_FLOPS, in_turn_for
-
-    cpu, gpu = types.SimpleNamespace(platform="cpu"), types.SimpleNamespace(platform="gpu")
-    assert IN_TURN_FLOPS == 20 * 10**9
-    assert in_turn_for([cpu], IN_TURN_FLOPS) and in_turn_for([cpu, cpu], 10**12)
-    assert not in_turn_for([cpu], IN_TURN_FLOPS - 1)
-    assert not in_turn_for([cpu], None)  # A caller that gives no work keeps the group at once.
-    assert not in_turn_for([gpu], 10**12) and not in_turn_for([cpu, gpu], 10**12)

@@ -19,12 +19,12 @@ from experiments.bench.breakdown import breakdown_lines, products_program, secon
 from experiments.bench.profile import print_epoch_profile
 from experiments.bench.timing import spread, timed_run_epochs
 from experiments.bench.work import host_peak, peak_line, work_line
+from jaxclip.train.cpu_layout import row_groups_for, row_slices
 from jaxclip.train.recipe import make_epoch
 from jaxclip.train.work import prior_layers, prior_step_flops
 from policy_bridge.peers import torch_description, torch_prior_epoch
 from prior.config import PriorConfig, PriorObjective, default_prior_train_config
-from prior.loss import row_groups
-from prior.training import PriorRun, row_groups_for
+from prior.training import PriorRun
 
 
 def _jax_epoch(data, train_config):
@@ -129,9 +129,9 @@ def run_bench_prior(args) -> int:
 def _breakdown_rounds(kind, data, steps: int):
     """The breakdown's two timings, each a function that runs ``steps`` steps and returns
     their seconds: the step's products alone, on the row slices the step runs side by side
-    (``prior.training.row_groups_for``), and the compiled epoch."""
+    (``jaxclip.train.cpu_layout.row_groups_for``), and the compiled epoch."""
     train_config = kind.train_config
-    slices = [stop - start for start, stop in row_groups(train_config.batch_size, row_groups_for())]
+    slices = [stop - start for start, stop in row_slices(train_config.batch_size, row_groups_for())]
     run, operands = products_program(
         prior_layers(kind.config),
         slices,

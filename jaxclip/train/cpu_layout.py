@@ -48,6 +48,13 @@ def row_groups_for(batch_sharding=None) -> int:
     return CPU_ROW_GROUPS if single and jax.default_backend() == "cpu" else 1
 
 
+def row_slices(batch_size: int, groups: int) -> list[tuple[int, int]]:
+    """``groups`` consecutive (start, stop) row ranges covering the batch, as even as can be."""
+    bounds = [batch_size * index // groups for index in range(groups + 1)]
+    pairs = zip(bounds[:-1], bounds[1:], strict=True)
+    return [(start, stop) for start, stop in pairs if stop > start]
+
+
 def side_by_side_for(devices, trials: int) -> bool:
     """Whether a group of ``trials`` on ``devices`` holds them side by side: on CPU devices, up
     to ``MAX_SIDE_BY_SIDE`` trials a device."""

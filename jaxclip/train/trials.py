@@ -7,16 +7,9 @@ shared: the trials' states are stacked, their hyperparameters are arrays with a 
 axis (never Python constants baked into the trace), and one jitted epoch advances them all,
 ``vmap``-ped over the trial axis.
 
-On CPU devices the group's program holds its trials side by side instead: the same per-trial
-epoch, written once per trial (a Python loop at trace time), its hyperparameters still read
-from the arrays. XLA's CPU runtime runs the batched products of a vmapped step through a
-slower path than single products; side by side, every trial runs its single run's products
-(BENCHMARKS.md, ``bench sweep``, has the figures). The ``sweep`` command splits the CPU into
-one device per core (``jaxclip.parallel.devices.split_cpu_into_devices``) and spreads a
-group's trials over them, each device holding its share side by side (``shard_map``): the
-devices run concurrently, where one device's program can leave the second core mostly idle.
-Accelerators and groups of more than ``MAX_SIDE_BY_SIDE`` trials a device keep ``vmap``, which
-is what fills a GPU with small networks.
+On CPU devices the group's program may hold its trials side by side instead (the same
+per-trial epoch, written once per trial, its hyperparameters still read from the arrays), or
+train them in turn; ``jaxclip.train.cpu_layout`` says when, and why.
 
 A trial advances only when it is at the group's previous epoch and below its own epoch count,
 so a trial with fewer epochs keeps its state from its last epoch, and a resumed group whose
@@ -43,6 +36,7 @@ from tqdm import tqdm
 
 from jaxclip.fileio import read_json
 from jaxclip.progress import progress
+from jaxclip.train.cpu_layout import in_turn_for, side_by_side_for
 from jaxclip.train.kind import RunKind
 from jaxclip.train.recipe import epoch_body
 from jaxclip.train.run import fit_spec, run_record, validation_fingerprint
@@ -156,23 +150,10 @@ def group_epoch_fn(
     )
 
 
-# Side by side, the program holds one copy of the epoch per trial of a device, so its compile
-# grows with the group (small size: 12 trials compiled 4x as long as 4), where a vmapped group's
-# compile does not. Larger groups stay vmapped; ``--max-parallel`` can chunk them instead.
-MAX_SIDE_BY_SIDE = 8
-
-
 def group_devices(devices, trials: int) -> list:
     """The devices a group of ``trials`` uses: one per trial at most, since a padded lane costs
     a whole trial's work."""
     return list(devices)[: max(1, min(len(devices), trials))]
-
-
-def side_by_side_for(devices, trials: int) -> bool:
-    """Whether a group of ``trials`` on ``devices`` holds them side by side: on CPU devices, up
-    to ``MAX_SIDE_BY_SIDE`` trials a device."""
-    on_cpu = all(device.platform == "cpu" for device in devices)
-    return on_cpu and math.ceil(trials / len(devices)) <= MAX_SIDE_BY_SIDE
 
 
 def _lane(tree, index: int):
@@ -218,21 +199,6 @@ def place_group(states, hyper, limits, data, mesh: Mesh | None):
         jax.device_put(limits, by_trial),
         jax.device_put(data, replicated),
     )
-
-
-# On a CPU, a trial whose step does this much work keeps every core busy by itself: trials side
-# by side on a device per core then only split the cores between them, and lose to the same
-# trials run one after another (BENCHMARKS.md, ``bench sweep``: the paper's size, 117 GFLOP a
-# step, loses; the small size, 7.5, gains). Such a group's trials train in turn.
-IN_TURN_FLOPS = 20 * 10**9
-
-
-def in_turn_for(devices, step_flops: int | None) -> bool:
-    """Whether a group's trials train in turn, each epoch one trial after another on the one
-    compiled epoch of a single trial: on CPU devices, when a trial's step is large enough to
-    fill the cores alone (``IN_TURN_FLOPS``)."""
-    on_cpu = all(device.platform == "cpu" for device in devices)
-    return on_cpu and step_flops is not None and step_flops >= IN_TURN_FLOPS
 
 
 class _AtOnce:

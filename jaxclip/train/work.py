@@ -1,6 +1,6 @@
 """A training step's floating-point work, counted from the layer shapes: the products only (2
 FLOPs a multiply-add), forward and backward. The benches compare it with the rate a step
-reached; a sweep picks its layout by it (``jaxclip.train.trials.in_turn_for``)."""
+reached; a sweep picks its layout by it (``jaxclip.train.cpu_layout.in_turn_for``)."""
 
 import dataclasses
 import itertools
