@@ -194,7 +194,6 @@ def test_the_prior_bench_prints_its_ratios_work_and_breakdown(monkeypatch, capsy
     samples/s, 50 ms a step of its loop), torch 0.2 s and 0.125 s; the breakdown's rounds
     60 and 80 ms, and every timing in the same alternating rounds."""
     from experiments.bench import prior as bench_prior
-    from experiments.cli.bench import check_bench_options
     from experiments.cli.parser import build_parser
 
     order = []
@@ -217,7 +216,6 @@ def test_the_prior_bench_prints_its_ratios_work_and_breakdown(monkeypatch, capsy
         lambda kind, data, steps: (timing("products", 0.060), timing("epoch", 0.080)),
     )
     args = build_parser().parse_args(["bench", "prior", "--steps", "2", "--rounds", "3"])
-    check_bench_options(args)  # The defaults of the options this bench reads.
     assert bench_prior.run_bench_prior(args) == 0
     out = capsys.readouterr().out
     assert "jax float32 (train-prior)          40960–40960–40960 samples/s" in out

@@ -116,9 +116,6 @@ def test_the_torch_bf16_peer_is_skipped_with_a_reason(monkeypatch, capsys):
     monkeypatch.setattr(clip, "host_peak", peak)
     args = build_parser().parse_args(["bench", "clip", "--batch-size", "8", "--steps", "1",
                                       "--rounds", "2"])  # fmt: skip
-    from experiments.cli.bench import check_bench_options
-
-    check_bench_options(args)
     assert clip.run_bench_clip(args) == 0
     out = capsys.readouterr().out
     assert built == [False]
@@ -137,7 +134,7 @@ def test_the_torch_bf16_peer_is_skipped_with_a_reason(monkeypatch, capsys):
 
 
 def test_the_gpu_commands_are_valid_and_fit_the_budget():
-    from experiments.cli.bench import check_bench_options
+    from experiments.cli.bench import check_device_report
     from experiments.cli.parser import build_parser
 
     assert sum(limit for _, limit, _, _ in gpu.BENCHES) + gpu.SETUP_SECONDS <= gpu.TOTAL_SECONDS
@@ -146,7 +143,7 @@ def test_the_gpu_commands_are_valid_and_fit_the_budget():
     assert names == ["clip", "prior", "sweep", "dataset"]
     for _, _, on_gpu, dry in gpu.BENCHES:
         for argv in (on_gpu, dry):
-            check_bench_options(build_parser().parse_args(["bench", *argv]))
+            check_device_report(build_parser().parse_args(["bench", *argv]))
     clip, prior, sweep, dataset = (on_gpu for _, _, on_gpu, _ in gpu.BENCHES)
     assert clip[:3] == ["clip", "--device", "cuda"] and prior[:3] == ["prior", "--device", "cuda"]
     assert dataset[:5] == ["dataset", "--device", "cuda", "--size", "full"]
@@ -203,7 +200,10 @@ def test_the_dry_run_runs_every_bench_on_the_cpu(cli, tmp_path):
 def test_bench_gpu_needs_an_out_folder(cli):
     result = cli("bench", "gpu", "--dry-run")
     assert result.code == 2
-    assert result.err.strip() == "error: bench gpu needs --out, the folder for its figures"
+    assert result.err.strip() == (
+        "error: steve-audio bench gpu: the following arguments are required: --out (see "
+        "steve-audio bench gpu --help)"
+    )
 
 
 def test_the_stolen_share_of_cpu_time_is_read_from_proc_stat_and_warned_of(tmp_path):

@@ -31,6 +31,7 @@ def shown_help(action) -> str:
 def test_every_command_and_option_says_what_it_does():
     commands = subcommands()
     assert len(commands) == 18
+    commands |= {f"bench {name}": parser for name, parser in bench_commands().items()}
     for name, parser in commands.items():
         assert parser.description, name
         for action in options(parser):
@@ -131,70 +132,81 @@ def test_a_dataset_option_names_every_form_the_loader_reads(tmp_path, command, o
             np.testing.assert_array_equal(loaded[key], value, err_msg=form)
 
 
-BENCH_MODULES = {"clip": "clip", "clip --device": "device", "prior": "prior", "sweep": "sweep",
-                 "stream": "stream", "checksum": "checksum", "dataset": "dataset",
-                 "gpu": "gpu"}  # fmt: skip
+BENCH_MODULES = {"clip": ("clip", "device"), "prior": ("prior",), "sweep": ("sweep",),
+                 "stream": ("stream",), "checksum": ("checksum",), "dataset": ("dataset",),
+                 "gpu": ("gpu",), "inspect": ("inspect",)}  # fmt: skip
 
 
-def test_each_bench_option_applies_to_exactly_the_benches_that_read_it():
-    """The oracle is each bench's own source: the ``args.<option>`` it reads."""
-    from experiments.cli.bench import APPLIES
+def bench_commands() -> dict[str, argparse.ArgumentParser]:
+    (targets,) = [
+        a for a in subcommands()["bench"]._actions if isinstance(a, argparse._SubParsersAction)
+    ]
+    return dict(targets.choices)
 
-    for bench, module in BENCH_MODULES.items():
-        source = (ROOT / "experiments" / "bench" / f"{module}.py").read_text()
-        read = set(re.findall(r"args\.([a-z_0-9]+)", source))
-        assert read <= set(APPLIES), (bench, read - set(APPLIES))
-        for dest, benches in APPLIES.items():
-            if dest == "device":  # Not read by a bench: it picks which one runs.
-                continue
-            assert (dest in read) == (bench in benches), (bench, dest)
+
+def test_each_bench_takes_exactly_the_options_its_code_reads():
+    """The oracle is each bench's own source: the ``args.<option>`` it reads (``--device``
+    picks the clip bench's report, and is read there too)."""
+    commands = bench_commands()
+    assert sorted(commands) == sorted(BENCH_MODULES)
+    for bench, modules in BENCH_MODULES.items():
+        read = set()
+        for module in modules:
+            source = (ROOT / "experiments" / "bench" / f"{module}.py").read_text()
+            read |= set(re.findall(r"args\.([a-z_0-9]+)", source))
+        taken = {a.dest for a in options(commands[bench])}
+        assert taken == read | ({"device"} if bench == "clip" else set()), bench
 
 
 @pytest.mark.parametrize(
     ("argv", "named"),
     [
-        (["clip", "--gigabytes", "4"], ["--gigabytes", "checksum, stream"]),
-        (["dataset", "--precision", "bf16"], ["bench dataset", "--precision"]),
-        (["clip", "--device", "cpu", "--profile"], ["bench clip --device", "--profile"]),
-        (["clip", "--devices", "2"], ["bench clip does not use --devices"]),
-        (["prior", "--batch-size", "1024"], ["bench prior", "--batch-size"]),
+        (
+            ["clip", "--gigabytes", "4"],
+            "steve-audio bench clip: unrecognized arguments: --gigabytes 4",
+        ),
+        (["dataset", "--precision", "bf16"], "steve-audio bench dataset: unrecognized arguments"),
+        (["prior", "--batch-size", "1024"], "steve-audio bench prior: unrecognized arguments"),
+        (["stream", "--steps", "2"], "(see steve-audio bench stream --help)"),
+        (["clip", "--device", "cpu", "--profile"], "bench clip --device does not use --profile"),
+        (["clip", "--device", "cpu", "--precision", "bf16"], "does not use --precision"),
+        (["clip", "--device", "cpu", "--torch-bf16"], "does not use --torch-bf16"),
+        (["clip", "--devices", "2"], "bench clip uses --devices only with --device"),
+        (["gpu"], "the following arguments are required: --out"),
     ],
 )
-def test_a_bench_refuses_an_option_it_would_ignore(argv, named):
-    from experiments.cli.bench import check_bench_options
-    from jaxclip.errors import UserInputError
-
-    with pytest.raises(UserInputError) as refused:
-        check_bench_options(build_parser().parse_args(["bench", *argv]))
-    for fragment in named:
-        assert fragment in str(refused.value), fragment
-
-
-def test_the_refusal_is_one_line_and_runs_no_bench(cli, monkeypatch):
-    import experiments.bench.stream
-
-    def never(args):
-        raise AssertionError("the bench ran")
-
-    monkeypatch.setattr(experiments.bench.stream, "run_bench_stream", never)
-    assert_clean_failure(cli("bench", "stream", "--steps", "2"), "bench stream", "--steps")
+def test_a_bench_refuses_an_option_it_would_ignore_in_one_line_and_runs_nothing(cli, argv, named):
+    result = cli("bench", *argv)
+    assert_clean_failure(result, named)
 
 
 @pytest.mark.parametrize(
     ("argv", "expected"),
     [
         (["clip"], {"steps": 5, "batch_size": 1024, "rounds": 3, "precision": "float32"}),
-        (["prior"], {"steps": 20, "matmul_precision": "highest"}),
-        (["sweep", "--steps", "7"], {"steps": 7}),
-        (["sweep"], {"steps": 3}),
+        (["prior"], {"steps": 20, "matmul_precision": "highest", "rounds": 3}),
+        (["sweep", "--steps", "7"], {"steps": 7, "size": "full"}),
+        (["sweep"], {"steps": 3, "batch_size": 1024}),
         (["checksum"], {"gigabytes": 4.0}),
-        (["dataset"], {"seconds": 60.0, "size": "small"}),
+        (["dataset"], {"seconds": 60.0, "size": "small", "decode_workers": None}),
+        (["inspect"], {"rounds": 3}),
     ],
 )
-def test_bench_defaults_are_filled_after_the_check(argv, expected):
-    from experiments.cli.bench import check_bench_options
-
+def test_each_bench_has_its_own_defaults_shown_in_its_help(argv, expected):
     args = build_parser().parse_args(["bench", *argv])
-    check_bench_options(args)
     for dest, value in expected.items():
         assert getattr(args, dest) == value, dest
+    command = bench_commands()[argv[0]]
+    shown = " ".join(command.format_help().split())
+    for dest in expected:
+        default = command.get_default(dest)
+        if default is not None and dest not in ("precision", "matmul_precision"):
+            assert f"(default: {default})" in shown, dest
+
+
+def test_a_device_report_option_check_leaves_the_other_benches_alone():
+    from experiments.cli.bench import check_device_report
+
+    for argv in (["prior", "--device", "cpu", "--profile"], ["clip", "--profile"],
+                 ["clip", "--device", "cpu", "--devices", "2"]):  # fmt: skip
+        check_device_report(build_parser().parse_args(["bench", *argv]))

@@ -154,6 +154,27 @@ class OneLineErrorParser(argparse.ArgumentParser):
     def error(self, message):
         self.exit(2, f"error: {self.prog}: {message} (see {self.prog} --help)\n")
 
+    def parse_args(self, args=None, namespace=None):
+        """As argparse's, but an option no command takes is named by the deepest command
+        parsed (``steve-audio bench stream``), whose ``--help`` lists what it does take."""
+        parsed, extras = self.parse_known_args(args, namespace)
+        if extras:
+            self._deepest(parsed).error(f"unrecognized arguments: {' '.join(extras)}")
+        return parsed
+
+    def _deepest(self, parsed):
+        parser = self
+        while True:
+            chosen = [
+                action.choices[getattr(parsed, action.dest)]
+                for action in parser._actions
+                if isinstance(action, argparse._SubParsersAction)
+                and getattr(parsed, action.dest, None) in action.choices
+            ]
+            if not chosen:
+                return parser
+            parser = chosen[0]
+
 
 def parse_command(register, argv) -> argparse.Namespace:
     """``argv`` parsed as the command that ``register`` adds, with every default filled in as

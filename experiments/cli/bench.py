@@ -1,155 +1,181 @@
-"""``steve-audio bench``: benchmarks that print figures."""
+"""``steve-audio bench TARGET``: benchmarks that print figures, one sub-command each.
 
-from experiments.cli.arguments import positive_float, positive_int
+Each bench declares the options it reads (``BENCHES``), so argparse itself refuses one it
+would ignore, and shows each default in its own ``--help``. An option is written once
+(``OPTIONS``); a bench may give it another default or help.
+"""
+
+from experiments.cli.arguments import flag_of, positive_float, positive_int
 from experiments.cli.settings_flags import add_setting_flag
 from jaxclip.clip.run import CLIP_SETTINGS
 from jaxclip.errors import UserInputError
 
-TARGETS = ("clip", "prior", "dataset", "sweep", "stream", "checksum", "gpu", "inspect")
-DEVICE_REPORT = "clip --device"  # bench clip --device is a report of its own, with other options.
-# Option -> the benches that read it. Options default to None in the parser, so one typed for a
-# bench that would ignore it is refused, even when typed with its default value.
-APPLIES = {
-    "batch_size": {"clip", DEVICE_REPORT, "sweep", "stream"},
-    "rounds": {"clip", DEVICE_REPORT, "prior", "sweep", "checksum", "dataset", "inspect"},
-    "steps": {"clip", DEVICE_REPORT, "prior", "sweep"},
-    "seconds": {"dataset"},
-    "size": {"dataset", "sweep"},
-    "precision": {"clip", "prior", "sweep"},
-    "matmul_precision": {"clip", DEVICE_REPORT, "prior"},
-    "profile": {"clip", "prior"},
-    "gigabytes": {"stream", "checksum"},
-    "device": {"clip", DEVICE_REPORT, "dataset", "prior"},
-    "torch_bf16": {"clip"},
-    "out": {"gpu"},
-    "dry_run": {"gpu"},
-    "devices": {DEVICE_REPORT},
-    "decode_workers": {"dataset"},
+ROUNDS = 3  # Alternating rounds of each contender: min, median and max need three.
+# Every option a bench may read: its argparse keywords (its flag is its name's, flag_of).
+OPTIONS = {
+    "batch_size": {
+        "type": positive_int,
+        "default": CLIP_SETTINGS.default_values()["batch_size"],
+        "help": "pairs per step",
+    },
+    "rounds": {
+        "type": positive_int,
+        "default": ROUNDS,
+        "help": "alternating rounds of each contender",
+    },
+    "steps": {"type": positive_int, "help": "timed steps per round"},
+    "seconds": {"type": positive_float, "default": 60.0, "help": "video length in seconds"},
+    "size": {"choices": ("small", "full"), "default": "small"},
+    "profile": {
+        "action": "store_true",
+        "help": "also print where one epoch's time goes, by kind of XLA operation",
+    },
+    "gigabytes": {
+        "type": positive_float,
+        "default": 4.0,
+        "help": "size of the synthetic dataset",
+    },
+    "device": {"choices": ("cpu", "gpu", "cuda"), "default": None},
+    "torch_bf16": {
+        "action": "store_true",
+        "help": "run the torch bf16-autocast peer even where a short product finds torch's "
+        "bf16 products not native (on such a CPU its rounds take hours)",
+    },
+    "out": {
+        "required": True,
+        "help": "the folder for bench-gpu.txt (every figure) and bench-gpu.json (each "
+        "command's exit status and seconds)",
+    },
+    "dry_run": {
+        "action": "store_true",
+        "help": "the same benches with tiny sizes on the CPU, to check the script",
+    },
+    "devices": {
+        "type": positive_int,
+        "default": None,
+        "help": "with --device only: train on N devices and report the scaling from 1",
+    },
+    "decode_workers": {
+        "type": positive_int,
+        "default": None,
+        "help": "decode workers of the whole build, against 0 (default: the usable cores "
+        "minus one, at least 1)",
+    },
 }
-DEFAULTS = {
-    "batch_size": 1024,
-    "rounds": 3,
-    "seconds": 60.0,
-    "size": "small",
-    "precision": "float32",
-    "matmul_precision": "highest",
-    "gigabytes": 4.0,
+SETTINGS = ("precision", "matmul_precision")  # Options that are the training settings' own.
+CLIP_DEVICE = (
+    "report samples/s, torch on the same device and the paper recipe's projected wall time "
+    "on this platform"
+)
+# Bench -> (its help, {option it reads: what it changes of the option}), in the order the
+# help lists them.
+BENCHES = {
+    "clip": (
+        "AV-CLIP training: JAX against torch eager (and torch bf16 autocast); with --device, "
+        "a device report",
+        {
+            "batch_size": {},
+            "rounds": {},
+            "steps": {"default": 5},
+            "precision": {},
+            "matmul_precision": {},
+            "profile": {},
+            "device": {"help": CLIP_DEVICE},
+            "torch_bf16": {},
+            "devices": {},
+        },
+    ),
+    "prior": (
+        "CVAE prior training: JAX against torch's DataLoader loop",
+        {
+            "rounds": {},
+            "steps": {"default": 20},
+            "precision": {},
+            "matmul_precision": {},
+            "profile": {},
+            "device": {"help": "where the torch peer runs, which must be JAX's platform too"},
+        },
+    ),
+    "dataset": (
+        "build-dataset's throughput and the hours a whole dataset takes",
+        {
+            "rounds": {},
+            "seconds": {},
+            "size": {"help": "the encoders' sizes"},
+            "device": {"help": "where the encoders run (gpu and cuda both mean a CUDA GPU)"},
+            "decode_workers": {},
+        },
+    ),
+    "sweep": (
+        "a group of AV-CLIP trials in one program against the same trials one after another",
+        {
+            "batch_size": {},
+            "rounds": {},
+            "steps": {"default": 3},
+            "size": {
+                "default": "full",
+                "help": "small runs only the small configs, full the paper's too",
+            },
+            "precision": {},
+        },
+    ),
+    "stream": (
+        "training from a memory-mapped dataset against the dataset on the device",
+        {"batch_size": {}, "gigabytes": {}},
+    ),
+    "checksum": (
+        "the CRC check of a DS/ shard against a plain read",
+        {"rounds": {}, "gigabytes": {}},
+    ),
+    "gpu": (
+        "the benches behind BENCHMARKS.md on one GPU, within a time budget",
+        {"out": {}, "dry_run": {}},
+    ),
+    "inspect": ("inspect's report, with and without clips", {"rounds": {}}),
 }
-BENCH_DEFAULTS = {"sweep": {"size": "full"}}  # Where a bench's default is not DEFAULTS'.
-DEFAULT_STEPS = {"clip": 5, DEVICE_REPORT: 5, "prior": 20, "sweep": 3}
-
-
-def _benches(dest: str) -> str:
-    return ", ".join(sorted(APPLIES[dest]))
+TARGETS = tuple(BENCHES)
+# What ``bench clip --device`` (the device report) does not read, and what only it reads.
+NOT_IN_DEVICE_REPORT = ("precision", "profile", "torch_bf16")
 
 
 def register(subparsers) -> None:
     bench = subparsers.add_parser("bench", help="benchmarks that print figures")
-    bench.add_argument("target", choices=TARGETS, help="which bench")
-    bench.add_argument(
-        "--batch-size",
-        type=positive_int,
-        help=f"pairs per step; the prior uses the original's 2048 ({_benches('batch_size')}; "
-        f"default: {DEFAULTS['batch_size']})",
+    targets = bench.add_subparsers(
+        dest="target", required=True, metavar="TARGET", help="which bench"
     )
-    bench.add_argument(
-        "--rounds",
-        type=positive_int,
-        help=f"alternating rounds of each contender ({_benches('rounds')}; "
-        f"default: {DEFAULTS['rounds']})",
-    )
-    bench.add_argument(
-        "--steps",
-        type=positive_int,
-        help="timed steps per round (default: "
-        + ", ".join(f"{name} {steps}" for name, steps in DEFAULT_STEPS.items())
-        + ")",
-    )
-    bench.add_argument(
-        "--seconds",
-        type=positive_float,
-        help=f"video length in seconds (dataset; default: {DEFAULTS['seconds']:g})",
-    )
-    bench.add_argument(
-        "--size",
-        choices=("small", "full"),
-        help="dataset: the encoders' sizes, small unless given; sweep: small runs only the "
-        "small configs, full (what it runs unless given) the paper's too",
-    )
-    for name in ("precision", "matmul_precision"):
-        add_setting_flag(bench, CLIP_SETTINGS[name], default=None)
-    bench.add_argument(
-        "--profile",
-        action="store_true",
-        help="also print where one epoch's time goes, by kind of XLA operation "
-        f"({_benches('profile')})",
-    )
-    bench.add_argument(
-        "--gigabytes",
-        type=positive_float,
-        help=f"size of the synthetic dataset ({_benches('gigabytes')}; "
-        f"default: {DEFAULTS['gigabytes']:g})",
-    )
-    bench.add_argument(
-        "--device",
-        choices=("cpu", "gpu", "cuda"),
-        default=None,
-        help="clip: report samples/s, torch on the same device and the paper recipe's "
-        "projected wall time on this platform; prior: where the torch peer runs, which must "
-        "be JAX's platform too; dataset: where the encoders run (gpu and cuda both mean a "
-        "CUDA GPU)",
-    )
-    bench.add_argument(
-        "--torch-bf16",
-        action="store_true",
-        help="clip: run the torch bf16-autocast peer even where a short product finds torch's "
-        "bf16 products not native (on such a CPU its rounds take hours)",
-    )
-    bench.add_argument(
-        "--out",
-        help="gpu: the folder for bench-gpu.txt (every figure) and bench-gpu.json (each "
-        "command's exit status and seconds)",
-    )
-    bench.add_argument(
-        "--dry-run",
-        action="store_true",
-        help="gpu: the same benches with tiny sizes on the CPU, to check the script",
-    )
-    bench.add_argument(
-        "--devices",
-        type=positive_int,
-        default=None,
-        help="clip --device only: train on N devices and report the scaling from 1",
-    )
-    bench.add_argument(
-        "--decode-workers",
-        type=positive_int,
-        default=None,
-        help="dataset: decode workers of the whole build, against 0 (default: the usable "
-        "cores minus one, at least 1)",
-    )
-    bench.set_defaults(handler=_run_bench)
+    for name, (helptext, reads) in BENCHES.items():
+        target = targets.add_parser(name, help=helptext, description=helptext)
+        for option, changes in reads.items():
+            _add_option(target, option, changes)
+        target.set_defaults(handler=_run_bench)
 
 
-def check_bench_options(args) -> None:
-    """Refuses an option the chosen bench would ignore, then fills in the defaults."""
-    bench = DEVICE_REPORT if args.target == "clip" and args.device else args.target
-    for dest, benches in APPLIES.items():
-        if getattr(args, dest) not in (None, False) and bench not in benches:
-            raise UserInputError(
-                f"bench {bench} does not use --{dest.replace('_', '-')} "
-                f"(it applies to: {_benches(dest)})"
-            )
-    for dest, value in {**DEFAULTS, **BENCH_DEFAULTS.get(bench, {})}.items():
-        if getattr(args, dest) is None:
-            setattr(args, dest, value)
-    args.steps = args.steps or DEFAULT_STEPS.get(bench)
+def _add_option(parser, name: str, changes: dict) -> None:
+    if name in SETTINGS:
+        add_setting_flag(parser, CLIP_SETTINGS[name], CLIP_SETTINGS.default_values()[name])
+        return
+    parser.add_argument(flag_of(name), **{**OPTIONS[name], **changes})
+
+
+def check_device_report(args) -> None:
+    """``bench clip`` is two benches: with ``--device`` the device report, which reads neither
+    the precision, the profile nor the bf16 peer; ``--devices`` belongs to it alone."""
+    if args.target != "clip":
+        return
+    defaults = {"precision": "float32", "profile": False, "torch_bf16": False}
+    if args.device:
+        typed = [name for name in NOT_IN_DEVICE_REPORT if getattr(args, name) != defaults[name]]
+        if typed:
+            flag = "--" + typed[0].replace("_", "-")
+            raise UserInputError(f"bench clip --device does not use {flag}")
+    elif args.devices is not None:
+        raise UserInputError("bench clip uses --devices only with --device (the device report)")
 
 
 def _run_bench(args) -> int:
     from experiments.bench.steal import cpu_times, steal_line
 
-    check_bench_options(args)
+    check_device_report(args)
     before = cpu_times()
     code = _bench(args)
     line = steal_line(before, cpu_times())
@@ -168,8 +194,6 @@ def _bench(args) -> int:
     if args.target == "gpu":
         from experiments.bench.gpu import run_gpu_bench
 
-        if not args.out:
-            raise UserInputError("bench gpu needs --out, the folder for its figures")
         return run_gpu_bench(args)
     if args.target == "checksum":
         from experiments.bench.checksum import run_bench_checksum

@@ -32,9 +32,17 @@ def build_parser() -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for group in (clip, prior, bridge, inspect, dataset, demo, sweep, bench):
         group.register(subparsers)
-    # Each subcommand's --help opens with the line ``steve-audio --help`` lists for it.
+    _describe_commands(subparsers)
+    return parser
+
+
+def _describe_commands(subparsers) -> None:
+    """Each subcommand's --help (a sub-command's too: ``bench clip``) opens with the line its
+    parent's --help lists for it, and shows every default."""
     for listed in subparsers._choices_actions:
         command = subparsers.choices[listed.dest]
         command.description = command.description or listed.help
         command.formatter_class = DefaultsHelpFormatter
-    return parser
+        for action in command._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                _describe_commands(action)
