@@ -110,12 +110,21 @@ def test_two_shards_built_at_once_then_merged_equal_one_process(cli, sharded, si
         "manifest.shard-0-of-2.json", "manifest.shard-1-of-2.json",
     ]  # fmt: skip
     copy = tmp_path / "merged"
-    result = cli("build-dataset", "--merge", sharded, "--out", copy)
+    result = cli("merge-dataset", sharded, "--out", copy)
     assert result.code == 0, result.err
     assert "d_copy_of_a.mkv: the same content as episode 0" in result.err
+    assert "old spelling" not in result.err
     assert_same_build(copy, single)
+    # The old spelling merges the same, and says once that it is the old one.
     in_place = cli("build-dataset", "--merge", sharded, "--out", sharded)
     assert in_place.code == 0, in_place.err
+    assert (
+        in_place.err.count(
+            "note: build-dataset --merge is the old spelling of steve-audio merge-dataset DS... "
+            "--out DS"
+        )
+        == 1
+    )
     assert_same_build(sharded, single)
     data = load_dataset_dir(copy)
     assert data["audio"].shape[0] == json.loads((single / "manifest.json").read_text())["rows"]
@@ -182,7 +191,7 @@ def test_a_ds_of_unmerged_shards_says_to_merge(cli, sharded, tmp_path):
     (unmerged / "manifest.json").unlink(missing_ok=True)  # As before the merge.
     result = cli("split", "--data", unmerged, "--out-dir", tmp_path / "s")
     assert_clean_failure(
-        result, "no manifest.json; join them with steve-audio build-dataset --merge"
+        result, f"no manifest.json; join them with steve-audio merge-dataset {unmerged} --out"
     )
 
 

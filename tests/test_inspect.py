@@ -734,7 +734,7 @@ def test_shards_still_building_are_not_sent_to_the_merge(cli, tmp_path):
     assert result.err.strip() == (
         f"error: {folder}: holds the shards of a split build that has not finished (shard 0 "
         "of 3: 2 videos pending; shard 2 of 3 not started); once every shard has finished, "
-        f"join them with steve-audio build-dataset --merge {folder} --out {folder}"
+        f"join them with steve-audio merge-dataset {folder} --out {folder}"
     )
     (folder / "manifest.shard-0-of-3.json").write_text(json.dumps({"sources": [done, source]}))
     (folder / "manifest.shard-2-of-3.json").write_text("{damaged")  # Left to the merge to name.
@@ -744,4 +744,4 @@ def test_shards_still_building_are_not_sent_to_the_merge(cli, tmp_path):
     (folder / "manifest.shard-2-of-3.json").write_text(json.dumps({"sources": [done]}))
     result = report(cli, goals, folder, tmp_path / "r")
     assert result.code == 2 and "has not finished" not in result.err
-    assert f"build-dataset --merge {folder} --out {folder}" in result.err
+    assert f"merge-dataset {folder} --out {folder}" in result.err

@@ -1,4 +1,5 @@
-"""Subcommands that build training data from gameplay video: build-dataset, encoders."""
+"""Subcommands that build training data from gameplay video: build-dataset, merge-dataset,
+encoders."""
 
 import dataclasses
 import sys
@@ -123,6 +124,15 @@ def register(subparsers) -> None:
     )
     build.set_defaults(handler=run_build_dataset)
 
+    merge = subparsers.add_parser(
+        "merge-dataset", help="join the shards of a build split over processes into one DS/"
+    )
+    merge.add_argument("shards", nargs="+", metavar="DS", help="the shard builds' DS/ directories")
+    merge.add_argument(
+        "--out", required=True, help="the joined DS/ (one of the shards' own directories will do)"
+    )
+    merge.set_defaults(handler=run_merge_dataset)
+
     encoders = subparsers.add_parser(
         "encoders", help="random-init MineCLIP and AST files in the official layouts"
     )
@@ -156,7 +166,7 @@ def run_build_dataset(args) -> int:
     from policy_bridge.dataset.window_encoder import WindowEncoder, encoder_precision
 
     if args.merge:
-        return _run_merge(args)
+        return _run_old_merge(args)
     for name, value in build_defaults().items():
         if getattr(args, name, None) is None:
             setattr(args, name, value)
@@ -191,7 +201,7 @@ def run_build_dataset(args) -> int:
     if shard:
         print(
             f"build-dataset: shard {shard.index} of {shard.count} done; once every shard is, "
-            f"join them: steve-audio build-dataset --merge DS... --out {args.out}",
+            f"join them: steve-audio merge-dataset DS... --out {args.out}",
             file=sys.stderr,
         )
     return 0
@@ -225,9 +235,9 @@ def _typed(value) -> bool:
     return value is not None and value is not False
 
 
-def _run_merge(args) -> int:
-    from policy_bridge.dataset.merge import merge_datasets
-
+def _run_old_merge(args) -> int:
+    """``build-dataset --merge``, the old spelling of ``merge-dataset``: said once, then the
+    same merge. A build option beside it is refused, as the merge takes none."""
     given = [name for name in BUILD_ONLY if _typed(getattr(args, name))]
     if given:
         flags = ", ".join(f"--{name.replace('_', '-')}" for name in given)
@@ -235,11 +245,26 @@ def _run_merge(args) -> int:
             f"--merge joins finished shards with the settings they were built with; it takes "
             f"no {flags}"
         )
-    manifest = merge_datasets(args.merge, args.out)
+    print(
+        "note: build-dataset --merge is the old spelling of steve-audio merge-dataset DS... "
+        "--out DS",
+        file=sys.stderr,
+    )
+    return merge_into(args.merge, args.out)
+
+
+def run_merge_dataset(args) -> int:
+    return merge_into(args.shards, args.out)
+
+
+def merge_into(shards: list[str], out) -> int:
+    from policy_bridge.dataset.merge import merge_datasets
+
+    manifest = merge_datasets(shards, out)
     sources = manifest["sources"]
     built = sum(s["status"] == DONE for s in sources)
     print(
-        f"merged {len(args.merge)} DS/ into {args.out}: {manifest['rows']} windows in {built} "
+        f"merged {len(shards)} DS/ into {out}: {manifest['rows']} windows in {built} "
         f"shards from {len(sources)} videos",
         file=sys.stderr,
     )

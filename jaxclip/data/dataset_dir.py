@@ -17,7 +17,7 @@ from jaxclip.fileio import read_json
 
 MANIFEST_FILE = "manifest.json"
 # One process of a build split over N (``--num-shards N --shard-index I``) writes its own
-# manifest; ``build-dataset --merge`` joins them into MANIFEST_FILE, its only writer.
+# manifest; ``merge-dataset`` joins them into MANIFEST_FILE, its only writer.
 SHARD_MANIFEST_GLOB = "manifest.shard-*-of-*.json"
 SHARDS_DIR = "shards"
 SHARD_ARRAYS = ("audio", "video", "episode", "start_s")  # Every shard's; ``task`` is optional.

@@ -193,7 +193,7 @@ def load_arrays(path, mapped: bool = False) -> dict[str, np.ndarray]:
     if is_npy_dir(path):
         return load_npy_dir(path)
     if path.is_dir() and any(path.glob(SHARD_MANIFEST_GLOB)):
-        merge = f"steve-audio build-dataset {field('merge')} {path} {field('out')} {path}"
+        merge = f"steve-audio merge-dataset {path} {field('out')} {path}"
         unfinished = unfinished_shards(path)
         if unfinished:
             raise UserInputError(

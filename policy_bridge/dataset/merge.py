@@ -1,4 +1,4 @@
-"""``build-dataset --merge``: the shards of a build split over processes, joined into one DS/.
+"""``merge-dataset``: the shards of a build split over processes, joined into one DS/.
 
 Each process of ``build-dataset --num-shards N --shard-index I`` wrote its own manifest
 (``manifest.shard-I-of-N.json``) and the shard files of its episodes. The merge checks that
