@@ -93,12 +93,12 @@ def byte_size(text: str) -> int:
 
 
 def add_data_placement_arguments(parser) -> None:
-    from jaxclip.train.host_epoch import DATA_ON
+    from jaxclip.train.host_epoch import DATA_ON, DEFAULT_DATA_ON
 
     parser.add_argument(
         "--data-on",
         choices=DATA_ON,
-        default="auto",
+        default=DEFAULT_DATA_ON,
         help="device: the dataset lives on the devices; host: it stays in host memory (or "
         "memory-mapped from a directory of .npy files) and is streamed in chunks of steps; "
         "auto (default): host when it exceeds --device-data-budget",

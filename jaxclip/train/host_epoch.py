@@ -20,6 +20,7 @@ from jaxclip.parallel.distributed import host_copy, is_multi_process
 from jaxclip.train.epoch import epoch_order, partial_batch_rows
 
 DATA_ON = ("auto", "device", "host")
+DEFAULT_DATA_ON = "auto"  # Host streaming only where the dataset exceeds the device budget.
 DEFAULT_CPU_BUDGET = 2 * 1024**3  # What ``auto`` lets a CPU "device" hold: 2 GiB.
 GPU_BUDGET_SHARE = 0.5  # ``auto`` on an accelerator: half its memory for the dataset.
 

@@ -11,6 +11,7 @@ from jaxclip.memory import (
 from jaxclip.parallel.devices import batch_sharding, check_batch_divisible, data_mesh
 from jaxclip.parallel.distributed import is_multi_process
 from jaxclip.train.host_epoch import (
+    DEFAULT_DATA_ON,
     choose_data_on,
     chunk_steps,
     dataset_bytes,
@@ -26,7 +27,7 @@ class Placement:
 
 
 def plan_placement(
-    train_config, train_data: dict, *, devices=None, data_on="auto", budget=None
+    train_config, train_data: dict, *, devices=None, data_on=DEFAULT_DATA_ON, budget=None
 ) -> Placement:
     """Checks the device count and the budget against the batch, before anything is written."""
     mesh = data_mesh(devices)

@@ -13,6 +13,7 @@ from jaxclip.memory import check_fits
 from jaxclip.parallel.devices import replicated
 from jaxclip.parallel.distributed import is_main_process, place_replicated
 from jaxclip.train.epoch import samples_per_epoch
+from jaxclip.train.host_epoch import DEFAULT_DATA_ON
 from jaxclip.train.kind import RunKind
 from jaxclip.train.placement import plan_placement
 from jaxclip.train.recipe import make_epoch
@@ -95,7 +96,7 @@ def train_run(
     resume: bool,
     on_epoch_end=None,
     devices: int | None = None,
-    data_on: str = "auto",
+    data_on: str = DEFAULT_DATA_ON,
     device_data_budget: int | None = None,
     data_fingerprint: str | None = None,
     tensorboard_dir=None,
