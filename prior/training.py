@@ -27,7 +27,7 @@ from jaxclip.train.settings import (
     config_roots,
     kind_settings,
 )
-from jaxclip.train.work import prior_step_flops
+from jaxclip.train.work import DenseLayer, tower_layers
 from prior.config import PRIOR_SCHEDULE, PriorConfig, PriorObjective, default_prior_train_config
 from prior.loss import KL_REDUCTIONS, cvae_loss, cvae_objective, cvae_rows, latent_noise
 from prior.model import init_cvae
@@ -290,3 +290,19 @@ def load_prior_run(run_dir, which: str = "best"):
     """(config, objective, params, record) of a finished prior run's ``best`` (or ``last``)."""
     kind, state, record = load_run(run_dir, KIND, prior_run_of, which)
     return kind.config, kind.objective, state["params"], record
+
+
+def prior_layers(config) -> list[DenseLayer]:
+    """The CVAE's layers. Encoder [visual ‖ condition] -> hidden -> hidden -> (mu, logvar): its
+    input is data. Decoder [z ‖ condition] -> hidden -> hidden -> visual: the gradient reaches
+    z through its first layer, never the condition."""
+    hidden, latent = config.hidden_dim, config.latent_dim
+    encoder = tower_layers([config.input_dim + config.condition_dim, hidden, hidden, 2 * latent])
+    first = DenseLayer(latent + config.condition_dim, hidden, latent)
+    rest = tower_layers([hidden, hidden, config.input_dim], input_needs_gradient=True)
+    return [*encoder, first, *rest]
+
+
+def prior_step_flops(config, batch_size: int) -> int:
+    """One CVAE step: ``prior_layers`` on the batch."""
+    return batch_size * sum(layer.flops() for layer in prior_layers(config))

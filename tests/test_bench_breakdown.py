@@ -15,9 +15,8 @@ from experiments.bench.breakdown import (
     products_program,
     seconds_of,
 )
-from jaxclip.train.work import prior_layers, prior_step_flops
 from prior.config import PriorConfig, PriorObjective, default_prior_train_config
-from prior.training import PriorRun
+from prior.training import PriorRun, prior_layers, prior_step_flops
 
 # Small, but no dimension of 1: XLA rewrites a product with a unit dimension into other ops.
 CONFIG = PriorConfig(input_dim=6, condition_dim=5, hidden_dim=8, latent_dim=3)

@@ -8,16 +8,14 @@ import sys
 import pytest
 
 from experiments.bench import gpu
-from experiments.bench.work import (
-    NATIVE_BF16_SHARE,
-    XLA_BF16_GAIN,
-    peak_line,
-    work_line,
-)
+from experiments.bench.work import NATIVE_BF16_SHARE, peak_line, work_line
 from experiments.cli.training import bf16_warning
+from jaxclip.clip.run import clip_step_flops
 from jaxclip.nn.mapping import MappingConfig
-from jaxclip.train.work import clip_step_flops, prior_step_flops, tower_products
+from jaxclip.parallel.product_rate import XLA_BF16_GAIN
+from jaxclip.train.work import tower_products
 from prior.config import PriorConfig
+from prior.training import prior_step_flops
 
 
 def test_a_tower_by_hand():

@@ -144,10 +144,16 @@ def test_a_wheel_holds_every_package_and_its_entry_point_runs_help(tmp_path):
     assert "build-dataset" in ran.stdout and "train-clip" in ran.stdout
 
 
-@pytest.mark.parametrize("package", ["jaxclip/train", "policy_bridge/dataset"])
+# Each package, and the first cell of the README's layout row that names its modules.
+LAYOUT_ROWS = {
+    "jaxclip/train": "| `jaxclip/train/` |",
+    "policy_bridge/dataset": "| `policy_bridge/` |",
+}
+
+
+@pytest.mark.parametrize("package", sorted(LAYOUT_ROWS))
 def test_the_readmes_layout_table_names_every_module_of_the_engine_and_the_builder(package):
-    readme = (ROOT / "README.md").read_text()
-    row = next(line for line in readme.splitlines() if line.startswith(f"| `{package.split('/')[0]}/"
-               + ("train/` |" if package.endswith("train") else "` |")))  # fmt: skip
+    lines = (ROOT / "README.md").read_text().splitlines()
+    (row,) = [line for line in lines if line.startswith(LAYOUT_ROWS[package])]
     modules = sorted(p.stem for p in (ROOT / package).glob("*.py") if p.stem != "__init__")
     assert [m for m in modules if f"`{m}`" not in row] == []

@@ -462,3 +462,24 @@ def test_only_the_main_process_shows_the_notes_and_finishes_the_run(tmp_path, mo
     small_prior_run(tmp_path, device_data_budget=400)  # A note: streamed from the host.
     assert "streamed" not in capsys.readouterr().err
     assert json.loads((tmp_path / "run" / "run.json").read_text())["finished"] is False
+
+
+def test_the_library_entry_refuses_what_the_command_line_refuses(tmp_path):
+    """``train_run`` from Python checks the data as ``train-prior`` does (``preflight``): a set
+    smaller than one batch under the default recipe, before any run directory is made."""
+    with pytest.raises(UserInputError) as refused:
+        train_run(PRIOR, tmp_path / "run", rows(3, 5, 6), None, epochs=1, checkpoint_every=1,
+                  resume=False)  # fmt: skip
+    assert str(refused.value) == (
+        "the training set: 3 samples is fewer than one batch of 4; lower batch_size or add data "
+        "(or recipe original, which trains a partial batch)"
+    )
+    assert not (tmp_path / "run").exists()
+    original = dataclasses.replace(
+        PRIOR, train_config=dataclasses.replace(PRIOR.train_config, recipe="original")
+    )
+    from jaxclip.train.run import preflight
+
+    assert preflight(original, rows(3, 5, 6), jax.local_devices()[:1]) == ()
+    with pytest.raises(UserInputError, match="0 samples; training needs at least 1"):
+        preflight(original, rows(0, 5, 6), jax.local_devices()[:1], source="x.npz")

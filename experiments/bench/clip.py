@@ -23,10 +23,9 @@ from experiments.bench.profile import print_epoch_profile
 from experiments.bench.timing import product_rates, spread, timed_run_epochs
 from experiments.bench.work import host_peak, peak_line, torch_bf16_probe, work_line
 from jaxclip.clip.config import ClipConfig
-from jaxclip.clip.run import ClipRun
+from jaxclip.clip.run import ClipRun, clip_step_flops
 from jaxclip.train.config import TrainConfig
 from jaxclip.train.recipe import make_epoch
-from jaxclip.train.work import clip_step_flops
 from policy_bridge.peers import torch_clip_trainer, torch_description
 
 

@@ -21,10 +21,9 @@ from experiments.bench.timing import spread, timed_run_epochs
 from experiments.bench.work import host_peak, peak_line, work_line
 from jaxclip.train.cpu_layout import row_groups_for, row_slices
 from jaxclip.train.recipe import make_epoch
-from jaxclip.train.work import prior_layers, prior_step_flops
 from policy_bridge.peers import torch_description, torch_prior_epoch
 from prior.config import PriorConfig, PriorObjective, default_prior_train_config
-from prior.training import PriorRun
+from prior.training import PriorRun, prior_layers, prior_step_flops
 
 
 def _jax_epoch(data, train_config):

@@ -6,48 +6,20 @@ The counts are of the products only (2 FLOPs a multiply-add); LayerNorms, activa
 optimizer and the host's share of a step are the time a rate below the peak leaves over.
 """
 
-import time
-
-import jax
-import jax.numpy as jnp
-import numpy as np
-
+from jaxclip.parallel.product_rate import PEAK_SECONDS, PEAK_SIZE, jax_product_rate, product_rate
 from policy_bridge.peers import torch_product, torch_threads
 
-PEAK_SIZE = 2048  # The square products the peak is taken on.
-PEAK_SECONDS = 0.5  # Per framework: enough repeats of a product to fill this.
 PROBE_SIZE = 256  # The quick product that tells whether torch's bf16 products are native.
 # torch's bf16 product at under this share of its float32 rate has no native support here
 # (a CPU without AVX-512 BF16 or AMX falls back to a slow path, 1/50 of float32 or less).
 NATIVE_BF16_SHARE = 0.5
 
 
-def _rate(run, flops: int, seconds: float) -> float:
-    """FLOP/s of ``run()`` (one product, blocking), repeated for about ``seconds``."""
-    run()
-    best, spent = 0.0, 0.0
-    while spent < seconds:
-        started = time.perf_counter()
-        run()
-        took = time.perf_counter() - started
-        spent += took
-        best = max(best, flops / took)
-    return best
-
-
-def jax_product_rate(dtype: str, size: int = PEAK_SIZE, seconds: float = PEAK_SECONDS) -> float:
-    """FLOP/s of ``jnp.dot`` on ``size``² operands of ``dtype`` (float32 accumulation)."""
-    kind = jnp.bfloat16 if dtype == "bf16" else jnp.float32
-    x = jnp.asarray(np.random.default_rng(0).standard_normal((size, size)), kind)
-    dot = jax.jit(lambda a, b: jnp.dot(a, b, preferred_element_type=jnp.float32))
-    return _rate(lambda: dot(x, x).block_until_ready(), 2 * size**3, seconds)
-
-
 def torch_product_rate(
     dtype: str, size: int = PEAK_SIZE, seconds: float = PEAK_SECONDS, device: str = "cpu"
 ) -> float:
     """FLOP/s of ``torch.mm`` on ``size``² operands of ``dtype``."""
-    return _rate(torch_product(dtype, size, device), 2 * size**3, seconds)
+    return product_rate(torch_product(dtype, size, device), 2 * size**3, seconds)
 
 
 def host_peak(precision: str, device: str = "cpu", torch_too: bool = True) -> dict:
@@ -96,16 +68,3 @@ def torch_bf16_probe(
             rates[dtype] = max(rates[dtype], rate(dtype, size, seconds))
     bf16, float32 = rates["bf16"], rates["float32"]
     return bf16 >= NATIVE_BF16_SHARE * float32, bf16, float32
-
-
-# XLA's bf16 products must beat float32's by this much for a bf16 run to gain: the run
-# also converts every layer's operands, which a product no faster than float32 cannot repay.
-XLA_BF16_GAIN = 1.2
-
-
-def xla_bf16_probe(size: int = 512, seconds: float = 0.1) -> tuple[bool, float, float]:
-    """(whether ``--precision bf16`` trains faster here, XLA's bf16 product FLOP/s,
-    float32's), from a short product of each on this backend."""
-    bf16 = jax_product_rate("bf16", size, seconds)
-    float32 = jax_product_rate("float32", size, seconds)
-    return bf16 >= XLA_BF16_GAIN * float32, bf16, float32

@@ -75,7 +75,7 @@ def bf16_warning(precision: str, probe=None) -> str | None:
 
     if precision != "bf16" or jax.default_backend() != "cpu":
         return None
-    from experiments.bench.work import xla_bf16_probe
+    from jaxclip.parallel.product_rate import xla_bf16_probe
 
     faster, bf16, float32 = (probe or xla_bf16_probe)()
     if faster:

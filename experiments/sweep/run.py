@@ -27,9 +27,8 @@ from experiments.sweep.spec import (
 from jaxclip.data.pairs import fingerprint
 from jaxclip.errors import UserInputError
 from jaxclip.fileio import check_out_dir, read_json, write_json_atomic, write_text_atomic
-from jaxclip.memory import check_fits
 from jaxclip.progress import progress
-from jaxclip.train.recipe import require_min_rows
+from jaxclip.train.run import TRAINING_SET, preflight
 from jaxclip.train.rundir import RUN_FILE, divergence_of, read_metrics
 from jaxclip.train.scalars import check_scalar_dir
 from jaxclip.train.trials import group_devices, train_trials, trial_dir
@@ -82,9 +81,6 @@ def run_sweep(args) -> int:
     kind = spec["kind"]
     train = load_kind_data(kind, _data_path(spec_path, spec["train"]))
     val = load_kind_data(kind, _data_path(spec_path, spec["val"])) if spec["val"] else None
-    largest = max(settings["batch_size"] for settings in spec["trials"].values())
-    first = kind_from_settings(kind, next(iter(spec["trials"].values())))
-    require_min_rows(train, largest, spec["train"], spec["base"]["recipe"], first.min_partial_rows)
     identity = {
         "spec": spec_record(spec),
         "train_fingerprint": fingerprint(train),
@@ -95,7 +91,10 @@ def run_sweep(args) -> int:
     chunk_size = args.max_parallel or max(len(names) for names in groups)
     for names in groups:  # Every group is checked before anything is written.
         check_group(
-            kind_from_settings(kind, spec["trials"][names[0]]), train, min(len(names), chunk_size)
+            kind_from_settings(kind, spec["trials"][names[0]]),
+            train,
+            min(len(names), chunk_size),
+            spec["train"],
         )
     out = Path(args.out)
     prepare_sweep_dir(out, identity, spec_path.read_text(), args.resume)
@@ -145,17 +144,19 @@ def run_sweep(args) -> int:
     return 0
 
 
-def check_group(kind, train: dict, trials: int) -> None:
+def check_group(kind, train: dict, trials: int, source: str = TRAINING_SET) -> None:
     """Refuses, before anything is built, a group (its first trial's ``kind``) whose
-    ``trials`` trained at once cannot train or fit its devices: each trial trains whole on one
-    device (CPU devices share the host)."""
+    ``trials`` trained at once cannot train or fit its devices, as a single run is refused
+    (``jaxclip.train.run.preflight``): each trial trains whole on one device, and CPU devices
+    share the host's memory."""
     devices = group_devices(jax.local_devices(), trials)
-    kind.check(train, 1)
     on_cpu = devices[0].platform == "cpu"
-    check_fits(
-        kind.step_estimate(),
+    preflight(
+        kind,
+        train,
         devices[:1],
         copies=trials if on_cpu else math.ceil(trials / len(devices)),
+        source=source,
         advice="shrink the trials' sizes, or train fewer at once with --max-parallel",
     )
 

@@ -29,7 +29,7 @@ from jaxclip.train.settings import (
     config_roots,
     kind_settings,
 )
-from jaxclip.train.work import clip_step_flops
+from jaxclip.train.work import tower_products
 
 KIND = "clip"
 
@@ -223,3 +223,11 @@ def small_variant(config: ClipConfig, **mapping_fields) -> ClipConfig:
         audio=dataclasses.replace(config.audio, **mapping_fields),
         video=dataclasses.replace(config.video, **mapping_fields),
     )
+
+
+def clip_step_flops(audio, video, batch_size: int) -> int:
+    """One AV-CLIP step: both mapping networks on the batch, and the B x B logits (forward
+    2·B²·D, their two gradients as much again each)."""
+    towers = tower_products(audio.widths()) + tower_products(video.widths())
+    logits = 3 * 2 * batch_size * batch_size * audio.out_dim
+    return batch_size * towers + logits

@@ -16,7 +16,7 @@ from jaxclip.train.epoch import samples_per_epoch
 from jaxclip.train.host_epoch import DEFAULT_DATA_ON
 from jaxclip.train.kind import RunKind
 from jaxclip.train.placement import plan_placement
-from jaxclip.train.recipe import make_epoch
+from jaxclip.train.recipe import make_epoch, require_min_rows
 from jaxclip.train.rundir import (
     NO_VALIDATION,
     configs_of,
@@ -85,6 +85,32 @@ def fit_spec(
     )
 
 
+TRAINING_SET = "the training set"  # How a refusal names the data where no path is known.
+
+
+def preflight(
+    kind: RunKind,
+    train_data: dict,
+    devices,
+    *,
+    copies: int = 1,
+    source: str = TRAINING_SET,
+    advice: str | None = None,
+) -> tuple[str, ...]:
+    """Refuses (``UserInputError``), before anything is built or written, what cannot train:
+    a training set too small for the recipe's batches (``source`` names it), what the kind
+    cannot train on ``devices``, and ``copies`` steps (a sweep group's trials on one device)
+    that do not fit its memory (``advice``: what to lower; default the kind's). Returns the
+    kind's warnings. ``train_run`` and a sweep's group check call it alike."""
+    train_config = kind.train_config
+    require_min_rows(
+        train_data, train_config.batch_size, source, train_config.recipe, kind.min_partial_rows
+    )
+    warnings = kind.check(train_data, len(devices))
+    check_fits(kind.step_estimate(), devices, copies=copies, advice=advice or kind.advice)
+    return warnings
+
+
 def train_run(
     kind: RunKind,
     run_dir,
@@ -112,9 +138,7 @@ def train_run(
     placement = plan_placement(
         kind.train_config, train_data, devices=devices, data_on=data_on, budget=device_data_budget
     )
-    devices_used = placement.mesh.devices.flatten()
-    warnings = kind.check(train_data, len(devices_used))
-    check_fits(kind.step_estimate(), devices_used, advice=kind.advice)
+    warnings = preflight(kind, train_data, placement.mesh.devices.flatten())
     record = run_record(kind, train_data, data_fingerprint, validation_fingerprint(val_data))
     spec = fit_spec(
         kind,
