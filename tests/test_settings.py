@@ -32,6 +32,7 @@ from jaxclip.train.settings import (
     SettingsTable,
     config_roots,
     kind_of,
+    kind_settings,
     read_path,
     replace_path,
     run_settings,
@@ -163,26 +164,35 @@ class StandInModel:
     momentum: float = 0.9
 
 
-@dataclasses.dataclass(frozen=True)
-class StandInKind(DeclaredSettings):
-    config: StandInModel
-    train_config: TrainConfig
+def stand_in_kind(table: SettingsTable):
+    """A kind of run of the stand-in model, declaring ``table``."""
+
+    @dataclasses.dataclass(frozen=True)
+    class StandInKind(DeclaredSettings):
+        config: StandInModel
+        train_config: TrainConfig
+        settings = table
+
+    return StandInKind
 
 
-STAND_IN = SettingsTable(
-    (
-        *schedule_settings("rows", sweep_epochs=True),
-        *run_settings(),
-        Setting("width", ("config.width",), int, POSITIVE, STATIC, True, "width"),
-        # The new traced setting: this one row, and the line of math that reads it.
-        Setting("momentum", ("config.momentum",), float, POSITIVE, TRACED, True, "momentum"),
-    ),
-    config_roots(config=StandInModel(), train_config=TrainConfig(), schedule=Schedule(3, 1)),
-)
-StandInKind.settings = STAND_IN
+def stand_in_table() -> SettingsTable:
+    """The stand-in kind's table, made in the test that uses it (not at import)."""
+    return SettingsTable(
+        (
+            *schedule_settings("rows", sweep_epochs=True),
+            *run_settings(),
+            Setting("width", ("config.width",), int, POSITIVE, STATIC, True, "width"),
+            # The new traced setting: this one row, and the line of math that reads it.
+            Setting("momentum", ("config.momentum",), float, POSITIVE, TRACED, True, "momentum"),
+        ),
+        config_roots(config=StandInModel(), train_config=TrainConfig(), schedule=Schedule(3, 1)),
+    )
 
 
 def test_a_new_traced_setting_is_one_row_in_the_cli_the_sweep_and_hyper_of(tmp_path):
+    STAND_IN = stand_in_table()
+    StandInKind = stand_in_kind(STAND_IN)
     parser = OneLineErrorParser(prog="stand-in")
     add_run_arguments(parser, STAND_IN)  # What train-clip and train-prior add.
     assert "--momentum MOMENTUM momentum (default: 0.9)" in build_help(parser)
@@ -312,6 +322,9 @@ def test_paths_read_and_replace_nested_dataclasses():
 
 def test_a_table_refuses_what_cannot_be_a_setting():
     roots = config_roots(config=StandInModel(), train_config=TrainConfig())
+    assert repr(roots).startswith("Configs(config=StandInModel(width=8")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        roots.config = None
     row = Setting("w", ("config.width",), int, POSITIVE, STATIC, True, "h")
     with pytest.raises(ValueError, match="declared twice"):
         SettingsTable((row, row), roots)
@@ -323,7 +336,7 @@ def test_a_table_refuses_what_cannot_be_a_setting():
         dataclasses.replace(row, paths=())
     table = SettingsTable((row,), roots)
     assert "w" in table and "v" not in table and table["w"] is row
-    with pytest.raises(KeyError):
+    with pytest.raises(KeyError, match="'v'"):
         table["v"]
     assert table.sweepable() == ("w",) and table.names() == ("w",)
 
@@ -337,3 +350,80 @@ def test_a_sweep_written_before_a_setting_existed_still_resumes():
     changed = {**older, "spec": {**older["spec"], "base": {**older["spec"]["base"], "lr": 1.0}}}
     assert _with_new_settings(changed, identity) != identity
     assert _with_new_settings({"spec": {}}, identity) == {"spec": {}}
+
+
+def test_the_rows_every_kind_shares_by_hand():
+    """Written out from ``train-clip --help`` before the table existed: the help, the checks
+    and what each row is to a program."""
+    rows = [
+        (s.name, s.paths, s.type, s.check.describe(), s.role, s.sweepable, s.help)
+        for s in kind_settings(
+            "pairs", "seeds it", config_roots(train_config=TrainConfig(), schedule=Schedule(7, 2)),
+            sweep_epochs=False,
+        )
+    ]  # fmt: skip
+    positive = f"a positive integer in [1, {2**31 - 1}]"
+    assert rows == [
+        ("epochs", ("schedule.epochs",), int, positive, STATE, False,
+         "passes over the training set"),
+        ("batch_size", ("train_config.batch_size",), int, positive, STATIC, True, "pairs per step"),
+        ("lr", ("train_config.optim.learning_rate",), float, "a positive number", TRACED, True,
+         "AdamW learning rate"),
+        ("weight_decay", ("train_config.optim.weight_decay",), float, ">= 0", TRACED, True,
+         "AdamW decoupled weight decay, on every parameter"),
+        ("seed", ("train_config.seed",), int, f"an integer seed in [0, {2**63 - 1}]", STATE, True,
+         "seeds it"),
+        ("recipe", ("train_config.recipe",), str, "default, original", STATIC, False,
+         "default: ours (see README); original: what the released training code did"),
+        ("precision", ("train_config.precision",), str, "float32, bf16", STATIC, False,
+         "what the training matmuls read: float32 (the recipe, default) or bf16 (bf16 "
+         "operands, float32 accumulation and master weights; reaches AMX on CPU)"),
+        ("matmul_precision", ("train_config.matmul_precision",), str, "highest, high, default",
+         STATIC, False, "precision of the training step's float32 matmuls: highest (default, "
+         "full float32 as torch), high or default (TF32-like on GPUs)"),
+        ("checkpoint_every", ("schedule.checkpoint_every",), int, positive, STATE, False,
+         "write checkpoints/last.npz every N epochs, and at the end"),
+        ("b1", ("train_config.optim.b1",), float, "in [0, 1)", STATIC, True,
+         "AdamW's first-moment decay rate (torch's betas[0])"),
+        ("b2", ("train_config.optim.b2",), float, "in [0, 1)", STATIC, True,
+         "AdamW's second-moment decay rate (torch's betas[1])"),
+    ]  # fmt: skip
+    first = Setting("x_first", ("train_config.seed",), int, POSITIVE, STATE, True, "h")
+    last = dataclasses.replace(first, name="x_last")
+    table = kind_settings(
+        "rows", "s", config_roots(train_config=TrainConfig(), schedule=Schedule(7, 2)),
+        sweep_epochs=True, model_first=(first,), model_last=(last,),
+    )  # fmt: skip
+    assert table.names()[:5] == ("epochs", "batch_size", "lr", "weight_decay", "x_first")
+    assert table.names()[5:7] == ("seed", "recipe") and table.names()[-3:] == ("x_last", "b1", "b2")
+    assert table["epochs"].sweepable and table["batch_size"].help == "rows per step"
+    assert table.default_values()["epochs"] == 7 and table.default_values()["checkpoint_every"] == 2
+
+
+@pytest.mark.parametrize("command", ["train-clip", "train-prior"])
+def test_the_training_commands_help_is_the_one_written_down(command, monkeypatch):
+    """Every flag, its help and its default, in order: the help before the settings table
+    existed, with the table's new flags (b1, b2, ...) after the old ones."""
+    monkeypatch.setenv("COLUMNS", "80")  # argparse wraps to the terminal's width.
+    (subparsers,) = [
+        a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)
+    ]
+    expected = (ROOT / "tests" / "fixtures" / "help" / f"{command}.txt").read_text()
+    assert subparsers.choices[command].format_help() == expected
+
+
+def test_a_bool_setting_is_a_switch_that_keeps_its_default():
+    from experiments.cli.settings_flags import add_setting_flag
+
+    parser = argparse.ArgumentParser()
+    off = Setting("quiet", ("config.width",), bool, AnyValue(), TRACED, True, "h")
+    add_setting_flag(parser, off, False)
+    add_setting_flag(parser, dataclasses.replace(off, name="loud"), True)
+    assert vars(parser.parse_args([])) == {"quiet": False, "loud": True}
+    assert vars(parser.parse_args(["--quiet", "--no-loud"])) == {"quiet": True, "loud": False}
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--no-quiet"])  # A switch that is off by default has no --no-.
+    args = build_parser().parse_args(["train-clip", "--train", "t", "--out", "o"])
+    assert (args.resume, args.drop_nonfinite, args.clamp_logit_scale) == (False, False, False)
+    args = build_parser().parse_args(["train-clip", "--train", "t", "--out", "o", "--resume"])
+    assert args.resume is True

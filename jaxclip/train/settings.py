@@ -124,7 +124,8 @@ class Setting:
         try:
             value = self.type(text)
         except ValueError:
-            what = {int: "an integer", float: "a number"}.get(self.type, self.type.__name__)
+            # Only int() and float() refuse a text: bool() and str() take any.
+            what = "an integer" if self.type is int else "a number"
             raise SettingError(f"must be {what}, got {text}") from None
         return self.checked(value)
 
