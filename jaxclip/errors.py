@@ -7,8 +7,16 @@ _FIELD = re.compile("\x1f(\\w+)\x1f")
 
 def field(name: str) -> str:
     """A setting's place in a ``UserInputError`` message: the library names the field
-    (``batch_size``), the command line renders it as its flag (``--batch-size``)."""
+    (``batch_size``, a row of a kind's ``jaxclip.train.settings`` table), the command line
+    renders it as its flag (``--batch-size``)."""
     return f"\x1f{name}\x1f"
+
+
+def option(name: str) -> str:
+    """A command's other inputs in a ``UserInputError`` message: a path (``out``), a switch
+    (``resume``), where and how a run trains (``devices``). Named by the library as its
+    parameter, rendered by the command line as its flag, as ``field`` is."""
+    return field(name)
 
 
 class UserInputError(Exception):

@@ -6,7 +6,7 @@ shape is asserted, and a base checkpoint with missing or unknown keys is refused
 
 import numpy as np
 
-from jaxclip.errors import UserInputError
+from jaxclip.errors import UserInputError, option
 
 PROJECTIONS = {"audio": "audio_projection", "video": "video_projection"}
 # Top-level modules of the original's full ``ClipModel`` state_dict; the encoders are frozen.
@@ -90,7 +90,7 @@ def merge_into_base(base: dict, projections: dict, source: str) -> dict:
     absent_encoders = [part for part in ORIGINAL_ENCODER_PARTS if part not in top_level]
     if absent_encoders:
         raise UserInputError(
-            f"{source}: has no {absent_encoders[0]}.* keys; --base-checkpoint takes the "
+            f"{source}: has no {absent_encoders[0]}.* keys; {option('base_checkpoint')} takes the "
             "original's full checkpoint, encoders included"
         )
     prefixes = tuple(f"{p}." for p in PROJECTIONS.values()) + ("logit_scale",)

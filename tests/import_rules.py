@@ -52,7 +52,7 @@ LAZY_TORCH_READERS = ("jaxclip.data.arrays", "jaxclip.fileio")
 TORCH_MODULES = ("torch", "transformers")
 # The libraries name a setting by its field (``jaxclip.errors.field``); only the command line
 # knows its flag. Docstrings may still say which flag sets what.
-FIELD_NAMING = ("jaxclip", "prior")
+FIELD_NAMING = ("jaxclip", "prior", "policy_bridge")
 FLAG = re.compile(r"(?<![\w-])--[a-z][a-z0-9-]*")
 
 

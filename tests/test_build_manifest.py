@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from experiments.cli.arguments import flag_of
 from jaxclip.data.dataset_dir import shard_path
 from jaxclip.errors import UserInputError
 from policy_bridge.dataset import manifest as m
@@ -61,7 +62,7 @@ def test_a_rerun_with_other_settings_or_encoders_is_refused_naming_the_differenc
     there = build(sources, settings={"overlap": 0.5})
     with pytest.raises(UserInputError) as raised:
         m.check_resumable(there, NOW, {"ast": "a"}, sources, tmp_path)
-    assert str(raised.value) == (
+    assert raised.value.render(flag_of) == (
         f"{tmp_path}: was built with other settings (overlap is 0.5 there, 0.75 now); "
         "use a new --out or the same settings"
     )
@@ -80,7 +81,7 @@ def test_a_rerun_from_other_videos_names_the_first_of_each_kind_and_how_many_mor
     now = [source(0, content="new"), source(2), source(5), source(6), source(7)]
     with pytest.raises(UserInputError) as raised:
         m.check_resumable(there, NOW, {"ast": "a"}, now, tmp_path)
-    assert str(raised.value) == (
+    assert raised.value.render(flag_of) == (
         f"{tmp_path}: was built from other videos (new: /v/5.mp4 and 2 more; gone: /v/1.mp4 "
         f"and 1 more; changed: /v/0.mp4); use a new --out, or delete {tmp_path} to build it "
         "again from these"
@@ -156,7 +157,7 @@ def test_a_new_build_refuses_a_folder_that_holds_something_else(tmp_path):
     (tmp_path / "notes.txt").write_text("x")
     with pytest.raises(UserInputError) as raised:
         m.start_manifest(tmp_path, build([source(0)]), [0], None)
-    assert str(raised.value) == (
+    assert raised.value.render(flag_of) == (
         f"{tmp_path}: exists, is not empty and holds no build manifest; use a new --out"
     )
 
@@ -191,7 +192,7 @@ def test_a_rerun_of_a_shard_is_the_same_shard_of_the_same_videos(tmp_path):
     moved = [VIDEO_LIST[0], ["/v/1.mp4", 21, 2]]
     with pytest.raises(UserInputError) as raised:
         m.check_same_shard(path, {"shard": shard_record(video_list=moved)}, now)
-    assert str(raised.value) == (
+    assert raised.value.render(flag_of) == (
         f"{path}: was built from another video list (/v/1.mp4 has size 21 there, 20 now); use "
         "a new --out, or the videos it was built from"
     )
@@ -200,7 +201,7 @@ def test_a_rerun_of_a_shard_is_the_same_shard_of_the_same_videos(tmp_path):
 def refusal_of_shard_0(folder, own: dict) -> str:
     with pytest.raises(UserInputError) as raised:
         m.refuse_other_builds(folder, own, "manifest.shard-0-of-2.json")
-    return str(raised.value)
+    return raised.value.render(flag_of)  # As the command line shows it.
 
 
 def test_a_shard_refuses_a_folder_of_another_builds_shards(tmp_path):

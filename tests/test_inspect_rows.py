@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from experiments.cli.arguments import flag_of
 from tests.test_inspect import write_ds
 
 
@@ -30,7 +31,7 @@ def test_the_rows_a_report_reads(named_videos, tmp_path):
     def refusal(data, *args):
         with pytest.raises(UserInputError) as error:
             load_window_rows(data, *args)
-        return str(error.value)
+        return error.value.render(flag_of)  # As the command line shows it.
 
     expected = "expected (N, D) with N > 0"
     cases = {

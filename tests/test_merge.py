@@ -8,6 +8,7 @@ import os
 import numpy as np
 import pytest
 
+from experiments.cli.arguments import flag_of
 from jaxclip import __version__
 from jaxclip.data.dataset_dir import shard_path
 from jaxclip.errors import UserInputError
@@ -75,7 +76,7 @@ def write_shard(folder, episode, rows):
 def refusal(call):
     with pytest.raises(UserInputError) as error:
         call()
-    return str(error.value)
+    return error.value.render(flag_of)  # As the command line shows it.
 
 
 def test_shards_join_in_episode_order_into_the_one_process_manifest(tmp_path):

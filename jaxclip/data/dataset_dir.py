@@ -12,7 +12,7 @@ import numpy as np
 
 from jaxclip.data.arrays import load_npz, memmap_npz
 from jaxclip.data.row_shards import RowShards
-from jaxclip.errors import UserInputError, field
+from jaxclip.errors import UserInputError, option
 from jaxclip.fileio import read_json
 
 MANIFEST_FILE = "manifest.json"
@@ -80,7 +80,7 @@ def read_manifest(dataset_dir, name: str = MANIFEST_FILE, episodes=None) -> dict
 
 def _damaged(path: Path, what: str) -> UserInputError:
     return UserInputError(
-        f"{path}: damaged manifest: {what}; build the videos again into a new {field('out')}"
+        f"{path}: damaged manifest: {what}; build the videos again into a new {option('out')}"
     )
 
 

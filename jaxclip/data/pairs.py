@@ -15,7 +15,7 @@ from jaxclip.data.arrays import (
     load_torch_tensors,
     release_memmap,
 )
-from jaxclip.errors import UserInputError, field
+from jaxclip.errors import UserInputError, option
 from jaxclip.fileio import TORCH_SUFFIXES
 
 AST_LOGITS_DIM = 527
@@ -74,7 +74,7 @@ def validate_embeddings(
         if not drop_nonfinite:
             raise UserInputError(
                 f"{source}: {bad} of {n} rows contain NaN or Inf; "
-                f"pass {field('drop_nonfinite')} to skip them"
+                f"pass {option('drop_nonfinite')} to skip them"
             )
         print(f"warning: {source}: dropped {bad} of {n} rows with NaN or Inf", file=sys.stderr)
         checked = {key: array[finite] for key, array in checked.items()}
@@ -193,7 +193,7 @@ def load_arrays(path, mapped: bool = False) -> dict[str, np.ndarray]:
     if is_npy_dir(path):
         return load_npy_dir(path)
     if path.is_dir() and any(path.glob(SHARD_MANIFEST_GLOB)):
-        merge = f"steve-audio merge-dataset {path} {field('out')} {path}"
+        merge = f"steve-audio merge-dataset {path} {option('out')} {path}"
         unfinished = unfinished_shards(path)
         if unfinished:
             raise UserInputError(

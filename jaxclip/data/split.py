@@ -5,7 +5,7 @@ import sys
 
 import numpy as np
 
-from jaxclip.errors import UserInputError, field
+from jaxclip.errors import UserInputError, option
 
 
 def split_episodes(episodes: np.ndarray, val: float, test: float, seed: int) -> dict:
@@ -44,9 +44,9 @@ def check_shares(rows: dict[str, int], asked: dict[str, float], tolerance: float
         if abs(rows[name] / total - share) > tolerance:
             raise UserInputError(
                 f"split: {name} would get {rows[name] / total:.0%} of the rows, not "
-                f"{share:.0%} within {field('tolerance')} {tolerance:g} ({line}); whole episodes "
-                f"are too coarse here: add episodes, change {field('val')}/{field('test')} or "
-                f"widen {field('tolerance')}"
+                f"{share:.0%} within {option('tolerance')} {tolerance:g} ({line}); whole episodes "
+                f"are too coarse here: add episodes, change {option('val')}/{option('test')} or "
+                f"widen {option('tolerance')}"
             )
     return line
 

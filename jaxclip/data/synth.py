@@ -22,7 +22,7 @@ import dataclasses
 import numpy as np
 
 from jaxclip.data.pairs import AST_LOGITS_DIM, MINECLIP_DIM
-from jaxclip.errors import UserInputError, field
+from jaxclip.errors import UserInputError, option
 from jaxclip.memory import available_memory_bytes
 
 
@@ -53,8 +53,8 @@ def check_fits_in_memory(n: int, config: SynthConfig = SynthConfig()) -> None:
     needed, available = n * peak_bytes_per_row(config), available_memory_bytes()
     if available is not None and needed > available:
         raise UserInputError(
-            f"{field('n')} {n} needs about {needed / 2**30:.1f} GiB, more than the "
-            f"{available / 2**30:.1f} GiB of memory available; lower {field('n')}"
+            f"{option('n')} {n} needs about {needed / 2**30:.1f} GiB, more than the "
+            f"{available / 2**30:.1f} GiB of memory available; lower {option('n')}"
         )
 
 

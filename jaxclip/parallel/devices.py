@@ -12,7 +12,7 @@ import os
 import jax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxclip.errors import UserInputError, field
+from jaxclip.errors import UserInputError, field, option
 
 DATA_AXIS = "data"
 
@@ -23,7 +23,7 @@ def data_mesh(num_devices: int | None = None) -> Mesh:
     if jax.process_count() > 1:
         if num_devices is not None:
             raise UserInputError(
-                f"{field('devices')} applies to one process; with several processes every "
+                f"{option('devices')} applies to one process; with several processes every "
                 "device of every process is used"
             )
         return Mesh(jax.devices(), (DATA_AXIS,))
@@ -32,7 +32,7 @@ def data_mesh(num_devices: int | None = None) -> Mesh:
         num_devices = len(devices)
     if num_devices > len(devices):
         raise UserInputError(
-            f"{field('devices')} {num_devices}: only {len(devices)} {devices[0].platform} device"
+            f"{option('devices')} {num_devices}: only {len(devices)} {devices[0].platform} device"
             f"{'s are' if len(devices) > 1 else ' is'} present"
         )
     return Mesh(devices[:num_devices], (DATA_AXIS,))
@@ -57,7 +57,7 @@ def check_batch_divisible(batch_size: int, mesh: Mesh) -> None:
         options = f"{below} or {above}" if below else f"{above}"
         raise UserInputError(
             f"{field('batch_size')} {batch_size} is not divisible by the {count} devices; use a "
-            f"multiple of {count}, such as {options} (or fewer {field('devices')})"
+            f"multiple of {count}, such as {options} (or fewer {option('devices')})"
         )
 
 

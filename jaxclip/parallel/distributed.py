@@ -16,7 +16,7 @@ import time
 import jax
 import numpy as np
 
-from jaxclip.errors import UserInputError, field
+from jaxclip.errors import UserInputError, option
 
 # Environments in which ``jax.distributed.initialize()`` finds its cluster by itself.
 CLUSTER_HINTS = ("SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE", "JAX_COORDINATOR_ADDRESS")
@@ -66,27 +66,27 @@ def start_distributed(options: DistributedOptions, agreement: dict | None = None
     if coordinator is None:
         if count is not None or process_id is not None:
             raise UserInputError(
-                f"{field('num_processes')} and {field('process_id')} need "
-                f"{field('coordinator')} HOST:PORT"
+                f"{option('num_processes')} and {option('process_id')} need "
+                f"{option('coordinator')} HOST:PORT"
             )
         if _cluster_size() > 1:
             _initialize(timeout)
         return
     host, _, port = coordinator.rpartition(":")
     if not host or not port.isdigit():
-        raise UserInputError(f"{field('coordinator')} {coordinator!r}: expected HOST:PORT")
+        raise UserInputError(f"{option('coordinator')} {coordinator!r}: expected HOST:PORT")
     if not 1 <= int(port) <= 65535:
         raise UserInputError(
-            f"{field('coordinator')} {coordinator!r}: port {port} is not in 1-65535"
+            f"{option('coordinator')} {coordinator!r}: port {port} is not in 1-65535"
         )
     if count is None or process_id is None:
         raise UserInputError(
-            f"{field('coordinator')} needs {field('num_processes')} and {field('process_id')}"
+            f"{option('coordinator')} needs {option('num_processes')} and {option('process_id')}"
         )
     if not 0 <= process_id < count:
         raise UserInputError(
-            f"{field('process_id')} {process_id} is out of range for "
-            f"{field('num_processes')} {count} (0 .. {count - 1})"
+            f"{option('process_id')} {process_id} is out of range for "
+            f"{option('num_processes')} {count} (0 .. {count - 1})"
         )
     # As JSON, so process 0's own record compares equal to what its peers send.
     agreement = json.loads(json.dumps({**(agreement or {}), PROCESS_COUNT: count}, default=str))
@@ -147,7 +147,7 @@ def _gather_processes(port: int, count: int, timeout: int, agreement: dict) -> N
                     continue
                 difference = describe_difference(agreement, theirs, peer)
                 if difference is None and peer in joined:
-                    difference = f"two processes were started with {field('process_id')} {peer}"
+                    difference = f"two processes were started with {option('process_id')} {peer}"
                 if difference is None:
                     joined[peer] = connection
                 else:

@@ -14,7 +14,7 @@ import numpy as np
 from jax.sharding import PartitionSpec
 
 from jaxclip.data.arrays import read_rows
-from jaxclip.errors import UserInputError, field
+from jaxclip.errors import UserInputError, option
 from jaxclip.memory import format_size
 from jaxclip.parallel.distributed import host_copy, is_multi_process
 from jaxclip.train.epoch import epoch_order, partial_batch_rows
@@ -63,7 +63,7 @@ def chunk_steps(data: dict, batch_size: int, budget: int | None, num_batches: in
     steps = budget // (2 * one_step)
     if steps < 1:
         raise UserInputError(
-            f"{field('device_data_budget')} {format_size(budget)} is too small for one step's "
+            f"{option('device_data_budget')} {format_size(budget)} is too small for one step's "
             f"batch: streaming needs two batches of {format_size(one_step)} ({batch_size} rows), "
             f"at least {format_size(2 * one_step)}"
         )

@@ -4,7 +4,7 @@ import dataclasses
 
 from jax.sharding import Mesh
 
-from jaxclip.errors import UserInputError, field
+from jaxclip.errors import UserInputError, option
 from jaxclip.memory import (
     format_size,
 )
@@ -37,8 +37,8 @@ def plan_placement(
     if is_multi_process():
         if data_on == "device":
             raise UserInputError(
-                f"{field('data_on')} device needs one process; with several, each process "
-                f"streams its own rows of each batch from the host ({field('data_on')} host or "
+                f"{option('data_on')} device needs one process; with several, each process "
+                f"streams its own rows of each batch from the host ({option('data_on')} host or "
                 "auto)"
             )
         data_on = "host"

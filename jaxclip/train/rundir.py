@@ -13,7 +13,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from jaxclip.errors import UserInputError, field
+from jaxclip.errors import UserInputError, option
 from jaxclip.fileio import (
     check_out_dir,
     first_difference,
@@ -50,8 +50,8 @@ def check_new_run_dir(run_dir) -> None:
         raise_if_locked(run_dir)
         if any(run_dir.iterdir()):
             raise UserInputError(
-                f"{run_dir}: already exists and is not empty; pass {field('resume')} to continue "
-                f"it or choose a new {field('out')}"
+                f"{run_dir}: already exists and is not empty; pass {option('resume')} to continue "
+                f"it or choose a new {option('out')}"
             )
         run_dir.rmdir()
 
@@ -101,7 +101,7 @@ def prepare_resume(run_dir, record: dict) -> dict:
     run_dir = check_out_dir(run_dir)
     if not (run_dir / RUN_FILE).is_file() or not checkpoint_path(run_dir).is_file():
         raise UserInputError(
-            f"{run_dir}: {field('resume')} needs a run directory with a checkpoint"
+            f"{run_dir}: {option('resume')} needs a run directory with a checkpoint"
         )
     stored = read_run_record(run_dir)
     if stored["kind"] != record["kind"]:
@@ -109,21 +109,21 @@ def prepare_resume(run_dir, record: dict) -> dict:
     if stored["config"] != record["config"]:
         where, then, now = first_difference(stored["config"], record["config"])
         raise UserInputError(
-            f"{run_dir}: {field('resume')} config differs from the checkpoint's ({where}: "
+            f"{run_dir}: {option('resume')} config differs from the checkpoint's ({where}: "
             f"checkpoint {then!r}, now {now!r})"
         )
     if stored["data_fingerprint"] != record["data_fingerprint"]:
         raise UserInputError(
-            f"{run_dir}: {field('resume')} training data differs from the checkpoint's "
+            f"{run_dir}: {option('resume')} training data differs from the checkpoint's "
             "(data fingerprint mismatch)"
         )
     # Runs written before validation was fingerprinted have no val_fingerprint: not checked.
     stored_val, val = stored.get("val_fingerprint"), record.get("val_fingerprint")
     if stored_val is not None and val is not None and stored_val != val:
         raise UserInputError(
-            f"{run_dir}: {field('resume')} validation data differs from the run's "
+            f"{run_dir}: {option('resume')} validation data differs from the run's "
             f"({_validation_name(stored_val)} then, {_validation_name(val)} now); its curve "
-            f"and best epoch would mix two sets: resume with the same {field('val')}"
+            f"and best epoch would mix two sets: resume with the same {option('val')}"
         )
     return stored
 
@@ -188,7 +188,7 @@ def load_finished_run(run_dir, kind: str) -> dict:
         raise UserInputError(diverged_message(run_dir, divergence))
     if not record.get("finished"):
         raise UserInputError(
-            f"{run_dir}: the run has not finished; resume it with {field('resume')} first"
+            f"{run_dir}: the run has not finished; resume it with {option('resume')} first"
         )
     if not checkpoint_path(run_dir).is_file():
         raise UserInputError(f"{run_dir}: the run's checkpoint is missing")

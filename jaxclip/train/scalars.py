@@ -7,7 +7,7 @@ one scalar, tagged with the field's name, at the epoch as its step.
 
 import contextlib
 
-from jaxclip.errors import UserInputError, field
+from jaxclip.errors import UserInputError, option
 from jaxclip.fileio import check_out_dir
 
 INSTALL_HINT = "pip install 'steve-audio[tensorboard]' (or pip install tensorboardX)"
@@ -21,8 +21,10 @@ def check_scalar_dir(log_dir) -> None:
     try:
         import tensorboardX  # noqa: F401
     except ImportError:
-        raise UserInputError(f"{field('tensorboard')} needs tensorboardX: {INSTALL_HINT}") from None
-    check_out_dir(log_dir, name=field("tensorboard"))
+        raise UserInputError(
+            f"{option('tensorboard')} needs tensorboardX: {INSTALL_HINT}"
+        ) from None
+    check_out_dir(log_dir, name=option("tensorboard"))
 
 
 def purge_step(first_epoch: int) -> int | None:

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxclip.crash_hook import crash_point
-from jaxclip.errors import TrainingDivergedError, UserInputError, field
+from jaxclip.errors import TrainingDivergedError, UserInputError, field, option
 from jaxclip.parallel.distributed import (
     host_copy,
     is_main_process,
@@ -165,7 +165,7 @@ def _create_run_dir(run_dir: Path, record: dict, state: dict, epochs: int):
             if run_dir.exists():
                 raise UserInputError(
                     f"{run_dir}: another process created this run meanwhile; "
-                    f"pass {field('resume')} to continue it or choose a new {field('out')}"
+                    f"pass {option('resume')} to continue it or choose a new {option('out')}"
                 ) from None
             raise
     except OSError as error:

@@ -21,7 +21,7 @@ from tqdm import tqdm
 from jaxclip import __version__
 from jaxclip.crash_hook import crash_point
 from jaxclip.data.dataset_dir import DONE, MANIFEST_FILE, SKIPPED, shard_path
-from jaxclip.errors import UserInputError
+from jaxclip.errors import UserInputError, option
 from jaxclip.fileio import check_out_dir, save_npz_atomic, write_json_atomic
 from jaxclip.progress import progress
 from jaxclip.runlock import LOCK_FILE, lock_run_dir
@@ -106,7 +106,7 @@ def build_dataset(
     A build where no video gives a window leaves no ``out`` (a shard's build keeps its
     manifest: the merge decides). A shard refuses a DS/ that holds another build's shards
     before it writes anything."""
-    out = check_out_dir(out, "use a new --out")
+    out = check_out_dir(out, f"use a new {option('out')}")
     found = videos if isinstance(videos, VideoList) else VideoList(list(videos))
     paths = found.videos
     episodes = shard.episodes(len(paths)) if shard else list(range(len(paths)))

@@ -3,7 +3,7 @@ them, the device they run on, and random-init stand-ins in the official layouts.
 
 from pathlib import Path
 
-from jaxclip.errors import UserInputError
+from jaxclip.errors import UserInputError, option
 from jaxclip.fileio import check_out_dir, file_digest, write_text_atomic
 from policy_bridge.models.ast_model import hf_without_bars, load_ast
 from policy_bridge.models.mineclip_checkpoint import load_mineclip, official_attn_state_dict
@@ -42,7 +42,7 @@ def pick_device(name: str) -> str:
     if name == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
     if name == "cuda" and not torch.cuda.is_available():
-        raise UserInputError("--device cuda: torch sees no CUDA device")
+        raise UserInputError(f"{option('device')} cuda: torch sees no CUDA device")
     return name
 
 
@@ -51,12 +51,17 @@ def load_dataset_encoders(encoders=None, mineclip=None, ast=None):
     (both in one file) or from MineCLIP's attn.pth plus an AST (HF directory or .pth)."""
     if encoders:
         if mineclip or ast:
-            raise UserInputError("give --encoders, or --mineclip with --ast, not both")
+            raise UserInputError(
+                f"give {option('encoders')}, or {option('mineclip')} with {option('ast')}, not both"
+            )
         files = {"avclip": Path(encoders)}
     elif mineclip and ast:
         files = {"mineclip": Path(mineclip), "ast": Path(ast)}
     else:
-        raise UserInputError("the encoders: give --encoders avclip.pth, or --mineclip and --ast")
+        raise UserInputError(
+            f"the encoders: give {option('encoders')} avclip.pth, or {option('mineclip')} and "
+            f"{option('ast')}"
+        )
     for path in files.values():
         if not path.exists():
             raise UserInputError(f"{path}: file not found")
@@ -93,7 +98,7 @@ def write_random_encoders(out, size: str = "small", seed: int = 0) -> dict[str, 
     out = check_out_dir(out)
     for taken in (out / "mineclip_attn.pth", out / "ast"):
         if taken.exists():
-            raise UserInputError(f"{taken}: already exists; choose a new --out")
+            raise UserInputError(f"{taken}: already exists; choose a new {option('out')}")
     torch.manual_seed(seed)
     video = MineClipVideoEncoder(
         VisionTransformer(width=sizes["vision_width"], layers=sizes["vision_layers"]),

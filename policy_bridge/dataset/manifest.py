@@ -23,7 +23,7 @@ from jaxclip.data.dataset_dir import (
     shard_manifest_name,
     shard_problem,
 )
-from jaxclip.errors import UserInputError
+from jaxclip.errors import UserInputError, option
 from jaxclip.fileio import read_json
 from jaxclip.progress import progress
 from jaxclip.runlock import LOCK_FILE
@@ -34,6 +34,8 @@ from policy_bridge.dataset.build_identity import (
     video_list_difference,
 )
 from policy_bridge.dataset.sources import mark_duplicates
+
+NEW_OUT = f"use a new {option('out')}"  # The way out of a refusal: another DS/.
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,7 +67,7 @@ def check_resumable(manifest: dict, settings: dict, encoders: dict, sources: lis
         detail = difference_detail(stored, now)
         if detail:
             raise UserInputError(
-                f"{out}: was built with other {what} ({detail}); use a new --out or the same {what}"
+                f"{out}: was built with other {what} ({detail}); {NEW_OUT} or the same {what}"
             )
     previous = {s["path"]: s["hash"] for s in manifest["sources"]}
     now = {s["path"]: s["hash"] for s in sources}
@@ -78,7 +80,7 @@ def check_resumable(manifest: dict, settings: dict, encoders: dict, sources: lis
             if paths
         )
         raise UserInputError(
-            f"{out}: was built from other videos ({what}); use a new --out, or delete {out} "
+            f"{out}: was built from other videos ({what}); {NEW_OUT}, or delete {out} "
             "to build it again from these"
         )
 
@@ -133,9 +135,7 @@ def start_manifest(out: Path, manifest: dict, episodes: list[int], shard: Shard 
             check_same_shard(out / name, previous, manifest["shard"])
         return previous, True
     if out.is_dir() and not may_start_in(out, shard):
-        raise UserInputError(
-            f"{out}: exists, is not empty and holds no build manifest; use a new --out"
-        )
+        raise UserInputError(f"{out}: exists, is not empty and holds no build manifest; {NEW_OUT}")
     for source in manifest["sources"]:
         if source["status"] == SKIPPED:
             print(f"warning: {source['path']}: skipped: {source['reason']}", file=sys.stderr)
@@ -158,7 +158,7 @@ def check_same_shard(path: Path, previous: dict, record: dict) -> None:
     detail = video_list_difference(stored["video_list"], record["video_list"])
     if detail:
         raise UserInputError(
-            f"{path}: was built from another video list ({detail}); use a new --out, or the "
+            f"{path}: was built from another video list ({detail}); {NEW_OUT}, or the "
             "videos it was built from"
         )
 
@@ -174,12 +174,12 @@ def refuse_other_builds(out: Path, manifest: dict, own_name: str) -> None:
         if not isinstance(shard, dict) or not all(
             isinstance(other.get(field), dict) for field in ("settings", "encoders")
         ):
-            raise UserInputError(f"{path}: not a shard manifest of a build; use a new --out")
+            raise UserInputError(f"{path}: not a shard manifest of a build; {NEW_OUT}")
         detail = build_difference(other, manifest)
         if detail:
             raise UserInputError(
                 f"{out}: holds {path.name}, a shard of another build ({detail}); nothing was "
-                "written; use a new --out, or the same settings, encoders, videos and shard "
+                f"written; {NEW_OUT}, or the same settings, encoders, videos and shard "
                 "count"
             )
 

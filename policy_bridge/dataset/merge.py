@@ -30,7 +30,7 @@ from jaxclip.data.dataset_dir import (
     shard_path,
     shard_problem,
 )
-from jaxclip.errors import UserInputError
+from jaxclip.errors import UserInputError, option
 from jaxclip.fileio import atomic_path, check_out_dir, read_json, write_json_atomic
 from jaxclip.runlock import lock_run_dir
 from policy_bridge.dataset.build_identity import build_difference
@@ -178,13 +178,13 @@ def merge_datasets(inputs, out) -> dict:
         problem = shard_problem(holder[source["episode"]], source)
         if problem:
             raise UserInputError(f"{source['path']}: {problem}; rerun the shard that built it")
-    check_out_dir(out, "use a new --out")
+    check_out_dir(out, f"use a new {option('out')}")
     if out.is_dir():
         foreign = foreign_entry(out, is_input=any(out.samefile(p) for p in map(Path, inputs)))
         if foreign:
             raise UserInputError(
                 f"{out}: is not empty and holds files the merge does not write (such as "
-                f"{foreign}); use a new --out"
+                f"{foreign}); use a new {option('out')}"
             )
     if (out / MANIFEST_FILE).is_file() and read_json(out / MANIFEST_FILE) != manifest:
         raise UserInputError(f"{out}: already holds another build's {MANIFEST_FILE}")

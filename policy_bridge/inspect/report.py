@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxclip import __version__
-from jaxclip.errors import UserInputError, field
+from jaxclip.errors import UserInputError, option
 from jaxclip.fileio import (
     atomic_path,
     check_out_dir,
@@ -78,7 +78,7 @@ def check_inputs(goals: dict, rows: WindowRows, k: int, goals_path, data_path) -
         )
     if k > len(rows):
         raise UserInputError(
-            f"{field('top_k')} {k} is more than the {len(rows)} rows of {data_path}"
+            f"{option('top_k')} {k} is more than the {len(rows)} rows of {data_path}"
         )
     zero = np.flatnonzero(~goals["goal"].any(axis=1))
     if zero.size:
@@ -256,7 +256,7 @@ def _check_out(out: Path) -> None:
     """``out`` may be new, empty, or an earlier report, which the new one replaces."""
     if not out.exists():
         return
-    check_out_dir(out, "give a new --out")
+    check_out_dir(out, f"give a new {option('out')}")
     if not any(out.iterdir()):
         return
     marker = out / "summary.json"
@@ -266,7 +266,7 @@ def _check_out(out: Path) -> None:
             earlier = read_json(marker)
     if not (isinstance(earlier, dict) and earlier.get("report") == REPORT_KIND):
         raise UserInputError(
-            f"{out}: is not empty and holds no earlier inspect report; give a new --out"
+            f"{out}: is not empty and holds no earlier inspect report; give a new {option('out')}"
         )
 
 

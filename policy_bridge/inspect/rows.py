@@ -9,7 +9,7 @@ import numpy as np
 
 from jaxclip.data.dataset_dir import DONE, PENDING, is_dataset_dir, read_manifest
 from jaxclip.data.pairs import load_arrays
-from jaxclip.errors import UserInputError
+from jaxclip.errors import UserInputError, option
 from policy_bridge.dataset.build_identity import stored_settings
 from policy_bridge.dataset.sources import collect_videos
 from policy_bridge.inspect.videos import (
@@ -144,6 +144,6 @@ def _numbered_videos(root, episodes, data: Path) -> list[Path]:
     if last >= len(found):
         raise UserInputError(
             f"{root}: holds {len(found)} videos, but {data} has rows of episode {last}; give "
-            "the --videos that built it"
+            f"the {option('videos')} that built it"
         )
     return found

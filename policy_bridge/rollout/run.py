@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxclip.data.pairs import load_arrays
-from jaxclip.errors import UserInputError
+from jaxclip.errors import UserInputError, option
 from jaxclip.fileio import write_json_atomic, write_text_atomic
 from jaxclip.progress import progress
 from policy_bridge.rollout.metrics import ITEM_WORDS, EpisodeMetrics, task_metric
@@ -89,7 +89,7 @@ def load_goals(path) -> dict:
 
 def load_steve1(weights, vpt_model, cond_scale: float):
     """(env, agent) of the real STEVE-1 stack; imported only here, so the rest runs without."""
-    for path, flag in ((weights, "--steve1-weights"), (vpt_model, "--vpt-model")):
+    for path, flag in ((weights, option("steve1_weights")), (vpt_model, option("vpt_model"))):
         if not Path(path).is_file():
             raise UserInputError(f"{path}: file not found ({flag})")
     try:
