@@ -25,7 +25,10 @@ EQUIVALENT = ROOT / "tests" / "mutmut_equivalent.txt"
 # Mutants only a test in another process catches (several devices or processes): mutmut, which
 # runs a mutant against the tests that executed it in-process, never picks those tests.
 ELSEWHERE = ROOT / "tests" / "mutmut_caught_elsewhere.txt"
-CAUGHT = {"killed", "timeout", "segfault"}  # A mutant whose tests fail, hang or crash.
+# A mutant whose tests fail, hang or crash. "suspicious" is mutmut's word for a test run that
+# ended with an exit code it does not know: a test module that cannot even be imported under
+# the mutant (a settings table that the mutant breaks is built at import).
+CAUGHT = {"killed", "timeout", "segfault", "suspicious"}
 RESULT_LINE = re.compile(r"^\s*(\S+): (.+)$")
 
 

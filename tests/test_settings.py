@@ -323,6 +323,7 @@ def test_paths_read_and_replace_nested_dataclasses():
 def test_a_table_refuses_what_cannot_be_a_setting():
     roots = config_roots(config=StandInModel(), train_config=TrainConfig())
     assert repr(roots).startswith("Configs(config=StandInModel(width=8")
+    assert [f.type for f in dataclasses.fields(roots)] == [StandInModel, TrainConfig]
     with pytest.raises(dataclasses.FrozenInstanceError):
         roots.config = None
     row = Setting("w", ("config.width",), int, POSITIVE, STATIC, True, "h")
@@ -398,6 +399,10 @@ def test_the_rows_every_kind_shares_by_hand():
     assert table.names()[5:7] == ("seed", "recipe") and table.names()[-3:] == ("x_last", "b1", "b2")
     assert table["epochs"].sweepable and table["batch_size"].help == "rows per step"
     assert table.default_values()["epochs"] == 7 and table.default_values()["checkpoint_every"] == 2
+    seed = table["seed"].check
+    assert seed.complaint(0) is None and seed.complaint(2**63 - 1) is None
+    assert seed.complaint(-1) == f"must be an integer seed in [0, {2**63 - 1}], got -1"
+    assert seed.complaint(2**63) == f"must be an integer seed in [0, {2**63 - 1}], got {2**63}"
 
 
 @pytest.mark.parametrize("command", ["train-clip", "train-prior"])
