@@ -162,9 +162,14 @@ def check_device_report(args) -> None:
     the precision, the profile nor the bf16 peer; ``--devices`` belongs to it alone."""
     if args.target != "clip":
         return
-    defaults = {"precision": "float32", "profile": False, "torch_bf16": False}
     if args.device:
-        typed = [name for name in NOT_IN_DEVICE_REPORT if getattr(args, name) != defaults[name]]
+        defaults = [CLIP_SETTINGS.default_values()["precision"], False, False]
+        values = [getattr(args, name) for name in NOT_IN_DEVICE_REPORT]
+        typed = [
+            name
+            for name, value, default in zip(NOT_IN_DEVICE_REPORT, values, defaults, strict=True)
+            if value != default
+        ]
         if typed:
             flag = "--" + typed[0].replace("_", "-")
             raise UserInputError(f"bench clip --device does not use {flag}")
