@@ -162,6 +162,7 @@ def test_the_same_check_refuses_a_spec_value_in_the_same_words(tmp_path):
 class StandInModel:
     width: int = 8
     momentum: float = 0.9
+    switch: bool = False
 
 
 def stand_in_kind(table: SettingsTable):
@@ -231,6 +232,7 @@ def test_settings_markdown_by_hand():
             Setting("a_b", ("config.width",), int, Interval(1, 4), STATIC, False, "h"),
             Setting("c", ("config.momentum",), float, AnyValue(), STATE, True, "h"),
             Setting("d", ("train_config.recipe",), str, Choices(("x", "y")), TRACED, True, "h"),
+            Setting("e", ("config.switch",), bool, AnyValue(), TRACED, True, "h"),
         ),
         config_roots(config=StandInModel(), train_config=TrainConfig()),
     )
@@ -238,6 +240,7 @@ def test_settings_markdown_by_hand():
         "| `--a-b` | `a_b` | `8` | in [1, 4] | fixes the program (a sweep group) | no |",
         "| `--c` | `c` | `0.9` | any float | per trial (initial state, schedule) | yes |",
         "| `--d` | `d` | `default` | x, y | a program input | yes |",
+        "| `--e` | `e` | `false` | true, false | a program input | yes |",  # As TOML writes it.
     ]
 
 

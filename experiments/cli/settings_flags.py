@@ -101,7 +101,12 @@ def settings_markdown(table: SettingsTable) -> str:
         if values == "any":
             values = f"any {setting.type.__name__}"
         lines.append(
-            f"| `{flag_of(setting.name)}` | `{setting.name}` | `{defaults[setting.name]}` "
+            f"| `{flag_of(setting.name)}` | `{setting.name}` | `{_shown(defaults[setting.name])}` "
             f"| {values} | {ROLE_WORDS[setting.role]} | {'yes' if setting.sweepable else 'no'} |"
         )
     return "\n".join(lines)
+
+
+def _shown(value) -> str:
+    """A default as a spec writes it: TOML's ``true``/``false`` for a switch."""
+    return str(value).lower() if isinstance(value, bool) else str(value)
