@@ -163,6 +163,7 @@ class StandInModel:
     width: int = 8
     momentum: float = 0.9
     switch: bool = False
+    label: str = "Mixed"
 
 
 def stand_in_kind(table: SettingsTable):
@@ -233,6 +234,7 @@ def test_settings_markdown_by_hand():
             Setting("c", ("config.momentum",), float, AnyValue(), STATE, True, "h"),
             Setting("d", ("train_config.recipe",), str, Choices(("x", "y")), TRACED, True, "h"),
             Setting("e", ("config.switch",), bool, AnyValue(), TRACED, True, "h"),
+            Setting("f", ("config.label",), str, Choices(("Mixed",)), STATIC, True, "h"),
         ),
         config_roots(config=StandInModel(), train_config=TrainConfig()),
     )
@@ -241,6 +243,7 @@ def test_settings_markdown_by_hand():
         "| `--c` | `c` | `0.9` | any float | per trial (initial state, schedule) | yes |",
         "| `--d` | `d` | `default` | x, y | a program input | yes |",
         "| `--e` | `e` | `false` | true, false | a program input | yes |",  # As TOML writes it.
+        "| `--f` | `f` | `Mixed` | Mixed | fixes the program (a sweep group) | yes |",  # As is.
     ]
 
 
