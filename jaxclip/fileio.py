@@ -1,10 +1,12 @@
 """Atomic writes (a temporary file, then a rename: nothing half-written) and JSON reads."""
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
 import re
+import shutil
 import tempfile
 import zipfile
 from pathlib import Path
@@ -43,6 +45,53 @@ def atomic_path(path: str | os.PathLike, suffix: str = ".tmp", before_rename=Non
             os.unlink(tmp)
         if isinstance(error, OSError) and (not error.filename or str(error.filename) == tmp):
             raise OSError(error.errno, error.strerror or str(error), str(path)) from None
+        raise
+
+
+STAGING_MARK = ".new-"  # A folder ``atomic_dir`` builds is ``.NAME.new-XXXXXX`` beside NAME.
+
+
+@contextlib.contextmanager
+def atomic_dir(path: str | os.PathLike, *, replace: bool = False):
+    """Yields a new hidden folder beside ``path`` to fill; on success it is renamed to
+    ``path`` in one step, so readers see no folder (or the old one) or the whole new one,
+    never a half-made one.
+
+    ``path`` must be missing, unless ``replace``: then an existing folder is swapped out and
+    removed once the new one is in place. A ``path`` that another process made meanwhile
+    raises FileExistsError. On error the hidden folder goes, ``path`` is untouched, and an
+    OSError naming the hidden folder is re-raised naming ``path``.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix=f".{path.name}{STAGING_MARK}", dir=path.parent))
+    try:
+        yield work
+        os.chmod(work, 0o777 & ~current_umask())  # mkdtemp's 0700 would surprise readers.
+        if replace and path.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old-", dir=path.parent))
+            os.rename(path, old / path.name)
+            os.rename(work, path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            _rename_new(work, path)
+    except BaseException as error:
+        shutil.rmtree(work, ignore_errors=True)
+        if isinstance(error, OSError) and not isinstance(error, FileExistsError):
+            # Name the caller's path, not the hidden folder it never made.
+            where = str(error.filename or path).replace(str(work), str(path))
+            raise OSError(error.errno, error.strerror or str(error), where) from None
+        raise
+
+
+def _rename_new(work: Path, path: Path) -> None:
+    try:
+        os.rename(work, path)
+    except OSError:
+        if path.exists():
+            raise FileExistsError(
+                errno.EEXIST, "made by another process meanwhile", str(path)
+            ) from None
         raise
 
 
@@ -142,16 +191,25 @@ def read_json(path):
         raise UserInputError(f"{path}: not valid JSON ({error})") from None
 
 
-def check_out_dir(path, advice: str = "", name: str = "") -> Path:
+def check_out_dir(path, advice: str = "", name: str = "", may_hold=None) -> Path:
     """``path`` as a folder a command may write into: missing or a directory. Anything else
-    is the one refusal, ``NAME PATH: exists and is not a directory; ADVICE``."""
+    is the one refusal, ``NAME PATH: exists and is not a directory; ADVICE``. With
+    ``may_hold`` (``folder -> bool``, e.g. ``nothing``), a folder that is not empty must pass
+    it: ``NAME PATH: already exists and is not empty; ADVICE`` otherwise."""
     path = Path(path)
+    named = f"{name} " if name else ""
+    then = f"; {advice}" if advice else ""
     if path.exists() and not path.is_dir():
-        named = f"{name} " if name else ""
-        raise UserInputError(
-            f"{named}{path}: exists and is not a directory" + (f"; {advice}" if advice else "")
-        )
+        raise UserInputError(f"{named}{path}: exists and is not a directory{then}")
+    if may_hold and path.is_dir() and any(path.iterdir()) and not may_hold(path):
+        raise UserInputError(f"{named}{path}: already exists and is not empty{then}")
     return path
+
+
+def nothing(folder: Path) -> bool:
+    """``check_out_dir``'s ``may_hold`` for a folder that must be missing or empty."""
+    del folder
+    return False
 
 
 def first_difference(there, now, where: str = ""):

@@ -21,11 +21,11 @@ def available_memory_bytes(meminfo_path: str = "/proc/meminfo") -> int | None:
     return pages * os.sysconf("SC_PAGE_SIZE") if pages else None
 
 
-def device_memory_bytes(device) -> int | None:
+def device_memory_bytes(device, host_available=available_memory_bytes) -> int | None:
     """What one device may allocate: an accelerator's limit, or the host's available memory
-    for a CPU device (every CPU device of a process shares it)."""
+    (``host_available()``) for a CPU device (every CPU device of a process shares it)."""
     if device.platform == "cpu":
-        return available_memory_bytes()
+        return host_available()
     stats = device.memory_stats() or {}
     return stats.get("bytes_limit")
 
@@ -55,15 +55,22 @@ def step_estimate(
     }
 
 
-def check_fits(estimate: dict[str, int], devices, *, copies: int = 1, advice: str) -> None:
+def check_fits(
+    estimate: dict[str, int],
+    devices,
+    *,
+    copies: int = 1,
+    advice: str,
+    host_available=available_memory_bytes,
+) -> None:
     """Refuses ``copies`` runs of ``estimate`` (a sweep group's trials) data parallel over
     ``devices`` when they exceed a device's memory: each device holds the whole state and
-    its share of the batch; CPU devices share the host's memory."""
+    its share of the batch; CPU devices share the host's memory (``host_available()``)."""
     devices = list(devices)
     local = [d for d in devices if d.process_index == jax.process_index()] or devices
     on_cpu = local[0].platform == "cpu"
     needed = needed_bytes(estimate, len(devices), len(local) if on_cpu else 1, copies)
-    available = device_memory_bytes(local[0])
+    available = device_memory_bytes(local[0], host_available)
     if available is None or needed <= available:
         return
     parts = ", ".join(f"{name} {format_size(copies * value)}" for name, value in estimate.items())

@@ -4,7 +4,7 @@ The names a script uses::
 
     from prior import PriorConfig, PriorObjective, init_cvae, cvae_loss, sample_goal
     from prior import PriorRun, init_prior_train_state, prior_train_step, train_prior_run
-    from jaxclip.train.recipe import make_epoch  # make_epoch(PriorRun(config, objective, train))
+    from jaxclip.train.runners import make_epoch  # make_epoch(PriorRun(config, objective, train))
 """
 
 from prior.config import PriorConfig, PriorObjective, default_prior_train_config

@@ -8,7 +8,7 @@ from jaxclip.train.config import TrainConfig
 
 @dataclasses.dataclass(frozen=True)
 class StepKind:
-    """What ``jaxclip.train.recipe`` asks of a kind, around ``step`` and no hyperparameters."""
+    """What ``jaxclip.train.epoch`` asks of a kind, around ``step`` and no hyperparameters."""
 
     step: Callable
     train_config: TrainConfig

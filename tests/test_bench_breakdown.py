@@ -149,7 +149,7 @@ def test_a_call_is_timed_until_what_it_returns_is_ready():
     assert 0.05 <= seconds_of(Pending) < 5 and Pending.waited
 
 
-def test_the_prior_bench_times_a_step_of_each_on_the_steps_row_slices(monkeypatch):
+def test_the_prior_bench_times_a_step_of_each_on_the_steps_row_slices():
     """Every timing a stand-in second: the products' round is ``steps`` calls of the products
     program, the epoch's one call of an epoch of ``steps`` steps; the products on the slices
     the step runs side by side (two on a CPU device), at the run's precisions."""
@@ -169,8 +169,6 @@ def test_the_prior_bench_times_a_step_of_each_on_the_steps_row_slices(monkeypatc
             seen["epochs"].append(out["loss"].shape)
         return 1.0
 
-    monkeypatch.setattr(bench_prior, "products_program", program)
-    monkeypatch.setattr(bench_prior, "seconds_of", one_second)
     train_config = dataclasses.replace(
         default_prior_train_config(), batch_size=BATCH, precision="bf16", matmul_precision="high"
     )
@@ -180,7 +178,7 @@ def test_the_prior_bench_times_a_step_of_each_on_the_steps_row_slices(monkeypatc
         "audio": rng.standard_normal((4 * BATCH, CONFIG.condition_dim), np.float32),
         "video": rng.standard_normal((4 * BATCH, CONFIG.input_dim), np.float32),
     }
-    products, epoch = bench_prior._breakdown_rounds(kind, data, steps=4)
+    products, epoch = bench_prior._breakdown_rounds(kind, data, 4, program, one_second)
     assert seen["slices"] == [BATCH // 2, BATCH // 2]
     assert seen["precisions"] == ("bf16", "high")
     assert (products(), seen["calls"]) == (4.0, 4)
@@ -188,7 +186,7 @@ def test_the_prior_bench_times_a_step_of_each_on_the_steps_row_slices(monkeypatc
     assert seen["epochs"] == [(4,), (4,)]  # Each a whole epoch, the state carried on.
 
 
-def test_the_prior_bench_prints_its_ratios_work_and_breakdown(monkeypatch, capsys):
+def test_the_prior_bench_prints_its_ratios_work_and_breakdown(capsys):
     """Stand-in contenders of known seconds: 2 steps of 2048 rows an epoch, JAX 0.1 s (40,960
     samples/s, 50 ms a step of its loop), torch 0.2 s and 0.125 s; the breakdown's rounds
     60 and 80 ms, and every timing in the same alternating rounds."""
@@ -201,21 +199,20 @@ def test_the_prior_bench_prints_its_ratios_work_and_breakdown(monkeypatch, capsy
         return lambda: order.append(name) or seconds
 
     torch_seconds = {2: 0.2, 0: 0.125}
-    monkeypatch.setattr(bench_prior, "_jax_epoch", lambda data, config: timing("jax", 0.1))
-    monkeypatch.setattr(
-        bench_prior,
-        "torch_prior_epoch",
-        lambda data, batch, workers, device: timing(f"torch {workers}", torch_seconds[workers]),
-    )
     peak = {"rates": {"jnp.dot": 400e9}, "best": "jnp.dot", "peak": 400e9, "threads": 2}
-    monkeypatch.setattr(bench_prior, "host_peak", lambda precision, device: peak)
-    monkeypatch.setattr(
-        bench_prior,
-        "_breakdown_rounds",
-        lambda kind, data, steps: (timing("products", 0.060), timing("epoch", 0.080)),
+    measures = bench_prior.PriorMeasures(
+        jax_epoch=lambda data, config: timing("jax", 0.1),
+        torch_epoch=lambda data, batch, workers, device: timing(
+            f"torch {workers}", torch_seconds[workers]
+        ),
+        host_peak=lambda precision, device: peak,
+        breakdown_rounds=lambda kind, data, steps: (
+            timing("products", 0.060),
+            timing("epoch", 0.080),
+        ),
     )
     args = build_parser().parse_args(["bench", "prior", "--steps", "2", "--rounds", "3"])
-    assert bench_prior.run_bench_prior(args) == 0
+    assert bench_prior.run_bench_prior(args, measures) == 0
     out = capsys.readouterr().out
     assert "jax float32 (train-prior)          40960–40960–40960 samples/s" in out
     assert "jax / num_workers=2: 2.00x  (target >= 2x)" in out

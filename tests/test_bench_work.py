@@ -90,31 +90,33 @@ def test_the_thresholds():
     assert NATIVE_BF16_SHARE == 0.5 and XLA_BF16_GAIN == 1.2
 
 
-def test_the_torch_bf16_peer_is_skipped_with_a_reason(monkeypatch, capsys):
+def test_the_torch_bf16_peer_is_skipped_with_a_reason(capsys):
     """bench clip on a host without native bf16 products: one line, and no bf16 peer."""
     from experiments.bench import clip
     from experiments.cli.parser import build_parser
 
-    monkeypatch.setattr(clip, "torch_bf16_probe", lambda: (False, 1.2e9, 70e9))
     built = []
 
     def trainer(data, batch_size, steps, seed, autocast, device="cpu"):
         built.append(autocast)
         return lambda: 100.0
 
-    monkeypatch.setattr(clip, "torch_clip_trainer", trainer)
-    monkeypatch.setattr(clip, "_jax_trainer", lambda *a: lambda: 200.0)
-    monkeypatch.setattr(clip, "product_rates", lambda: {})
     peaks_asked = []
 
     def peak(precision, torch_too=True):
         peaks_asked.append((precision, torch_too))
         return {"rates": {"jnp.dot": 1e11}, "best": "jnp.dot", "peak": 1e11, "threads": 2}
 
-    monkeypatch.setattr(clip, "host_peak", peak)
+    measures = clip.ClipMeasures(
+        jax_trainer=lambda *a: lambda: 200.0,
+        torch_trainer=trainer,
+        torch_bf16_probe=lambda: (False, 1.2e9, 70e9),
+        host_peak=peak,
+        product_rates=lambda: {},
+    )
     args = build_parser().parse_args(["bench", "clip", "--batch-size", "8", "--steps", "1",
                                       "--rounds", "2"])  # fmt: skip
-    assert clip.run_bench_clip(args) == 0
+    assert clip.run_bench_clip(args, measures) == 0
     out = capsys.readouterr().out
     assert built == [False]
     assert (
@@ -126,7 +128,7 @@ def test_the_torch_bf16_peer_is_skipped_with_a_reason(monkeypatch, capsys):
     # The float32 peak still measures torch's float32 products: only its bf16 ones are slow.
     assert peaks_asked == [("float32", True)]
     args.torch_bf16 = True
-    clip.run_bench_clip(args)
+    clip.run_bench_clip(args, measures)
     assert built == [False, False, True]
     assert peaks_asked[1:] == [("float32", True), ("bf16", False)]
 

@@ -45,11 +45,8 @@ def test_every_default_is_shown_once():
             text = shown_help(action)
             assert text.count("(default") <= 1, (name, action.dest, text)
             default = action.default
-            if name == "build-dataset" and build_defaults().get(action.dest, False) is not False:
-                # No argparse default (the merge refuses any of them typed): the help shows
-                # the one run_build_dataset fills in, from BuildSettings.
-                default = build_defaults()[action.dest]
-                assert f"(default: {default}" in text, (name, action.dest, text)
+            if name == "build-dataset" and action.dest in build_defaults():
+                assert default == build_defaults()[action.dest], (action.dest, default)
             if action.required or default is None or default is False or default == []:
                 continue
             assert str(default) in text or "default" in text, (name, action.dest, text)

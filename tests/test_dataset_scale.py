@@ -178,7 +178,7 @@ def test_the_merge_refuses_an_incomplete_or_mixed_build(cli, media, videos, shar
     ("extra", "fragment"),
     [
         (["--num-shards", "2", "--shard-index", "2"], "--shard-index 2 is not below"),
-        (["--merge", "X"], "it takes no --videos"),
+        (["--merge", "X"], "merge-dataset: unrecognized arguments: --videos"),
     ],
 )
 def test_bad_shard_options_are_one_line(cli, media, videos, tmp_path, extra, fragment):
@@ -540,7 +540,9 @@ def test_a_stalled_encoder_leaves_each_worker_queue_bounded(media):
 )
 def test_the_merge_refuses_options_only_a_build_reads(cli, sharded, tmp_path, extra):
     result = cli("build-dataset", "--merge", sharded, "--out", tmp_path / "m", *extra)
-    assert_clean_failure(result, f"it takes no {extra[0]}")
+    assert_clean_failure(
+        result, f"error: steve-audio merge-dataset: unrecognized arguments: {' '.join(extra)}"
+    )
     assert not (tmp_path / "m").exists()
 
 

@@ -43,10 +43,9 @@ def drained(messages: queue.Queue) -> list:
     return out
 
 
-def test_a_worker_sends_the_prepared_video_its_frames_in_chunks_and_the_end(video, monkeypatch):
-    monkeypatch.setattr(decode, "FRAME_CHUNK", 20)
+def test_a_worker_sends_the_prepared_video_its_frames_in_chunks_and_the_end(video):
     sent = queue.Queue()
-    decode._work([(7, str(video))], settings(), sent)
+    decode._work([(7, str(video))], settings(), sent, frame_chunk=20)
     messages = drained(sent)
     kinds = [kind for kind, _, _ in messages]
     ticks = hand_ticks()
@@ -66,10 +65,9 @@ def test_a_worker_sends_the_prepared_video_its_frames_in_chunks_and_the_end(vide
     assert messages[-1][2] is None
 
 
-def test_a_worker_of_exactly_whole_chunks_sends_no_empty_chunk(video, monkeypatch):
-    monkeypatch.setattr(decode, "FRAME_CHUNK", 14)
+def test_a_worker_of_exactly_whole_chunks_sends_no_empty_chunk(video):
     sent = queue.Queue()
-    decode._work([(0, str(video))], settings(), sent)
+    decode._work([(0, str(video))], settings(), sent, frame_chunk=14)
     frames = [p for kind, _, p in drained(sent) if kind == "frames"]
     assert [len(t) for t, _ in frames] == [14, 14, 14, 14]
 
@@ -112,7 +110,7 @@ class FakeProcess:
         self.log.append(("join", self.number))
 
 
-def test_worker_k_decodes_every_kth_video_and_unread_frames_are_drained(video, monkeypatch):
+def test_worker_k_decodes_every_kth_video_and_unread_frames_are_drained(video):
     log, started = [], {}
 
     def start_workers(jobs, chosen, count):
@@ -124,13 +122,13 @@ def test_worker_k_decodes_every_kth_video_and_unread_frames_are_drained(video, m
             queues.append(sent)
         return queues, [FakeProcess(log, n) for n in range(count)]
 
-    monkeypatch.setattr(decode, "start_workers", start_workers)
-    monkeypatch.setattr(decode, "WORKER_POLL_SECONDS", 0.01)
     broken = video.parent / "broken.mkv"
     broken.write_bytes(b"not a video")
     jobs = [(10, video), (11, broken), (12, video)]
     seen = []
-    for episode, prepared, frames in decode.decoded_videos(jobs, settings(), 5):
+    for episode, prepared, frames in decode.decoded_videos(
+        jobs, settings(), 5, start_workers, 0.01
+    ):
         first = next(frames, None)  # The encoder reads one frame and leaves the rest.
         seen.append((episode, type(prepared).__name__, None if first is None else first[0]))
         if episode == 11:
@@ -140,7 +138,7 @@ def test_worker_k_decodes_every_kth_video_and_unread_frames_are_drained(video, m
     assert sorted(log) == [("join", n) for n in range(3)] + [("terminate", n) for n in range(3)]
 
 
-def test_start_workers_bounds_each_queue_and_deals_the_videos_round(monkeypatch):
+def test_start_workers_bounds_each_queue_and_deals_the_videos_round():
     made = []
 
     class Context:
@@ -152,12 +150,8 @@ def test_start_workers_bounds_each_queue_and_deals_the_videos_round(monkeypatch)
             made.append(("process", target, args, daemon))
             return types.SimpleNamespace(start=lambda: made.append("start"))
 
-    kinds = []
-    monkeypatch.setattr(
-        decode.multiprocessing, "get_context", lambda kind: kinds.append(kind) or Context()
-    )
     jobs = [(e, Path(f"/v/{e}.mkv")) for e in range(5)]
-    queues, processes = decode.start_workers(jobs, "S", 2)
+    queues, processes = decode.start_workers(jobs, "S", 2, Context())
     assert made[:2] == [("queue", decode.QUEUE_MESSAGES)] * 2
     assert decode.QUEUE_MESSAGES == 8
     first = [(0, "/v/0.mkv"), (2, "/v/2.mkv"), (4, "/v/4.mkv")]
@@ -165,7 +159,18 @@ def test_start_workers_bounds_each_queue_and_deals_the_videos_round(monkeypatch)
     second = [(1, "/v/1.mkv"), (3, "/v/3.mkv")]
     assert made[3] == ("process", decode._work, (second, "S", "queue 2"), True)
     assert made[4:] == ["start", "start"] and len(queues) == len(processes) == 2
-    assert kinds == ["spawn"]  # A forked child of a process holding torch's threads hangs.
+    assert decode.START_METHOD == "spawn"  # A forked child of a process holding torch hangs.
+
+
+def test_start_workers_starts_spawned_processes_by_default(video):
+    queues, processes = decode.start_workers([(0, video)], settings(), 1)
+    try:
+        assert processes[0].daemon and type(processes[0]).__name__ == "SpawnProcess"
+        messages = decode._Messages(queues[0], processes[0], 0, 0.05)
+        assert messages.next()[0] == "prepared"
+    finally:
+        processes[0].terminate()
+        processes[0].join()
 
 
 def test_a_waiting_encoder_polls_a_live_worker_until_its_message_comes():
@@ -183,54 +188,54 @@ def test_a_waiting_encoder_polls_a_live_worker_until_its_message_comes():
     alive = types.SimpleNamespace(is_alive=lambda: True, exitcode=None)
     assert decode._Messages(slow, alive, 1).next() == ("end", None)
     assert slow.asked == [decode.WORKER_POLL_SECONDS] * 3
+    assert decode.WORKER_POLL_SECONDS == 5.0
 
 
-def test_a_worker_exits_once_the_process_that_started_it_is_gone(monkeypatch):
+def test_a_worker_exits_once_the_process_that_started_it_is_gone():
     reader, writer = Pipe(duplex=False)
     exits = []
-    monkeypatch.setattr(decode.multiprocessing, "parent_process", lambda: types.SimpleNamespace(
-        sentinel=reader))  # fmt: skip
-    monkeypatch.setattr(decode.os, "_exit", exits.append)
-    watcher = threading.Thread(target=decode._exit_with_parent)
+    parent = types.SimpleNamespace(sentinel=reader)
+    watcher = threading.Thread(target=decode._exit_with_parent, args=(lambda: parent, exits.append))
     watcher.start()
     watcher.join(0.2)
     assert watcher.is_alive() and exits == []  # The parent lives: the worker waits.
     writer.close()
     watcher.join(5)
     assert not watcher.is_alive() and exits == [1]
-    monkeypatch.setattr(decode.multiprocessing, "parent_process", lambda: None)
-    decode._exit_with_parent()  # Not a worker: returns at once.
+    decode._exit_with_parent(lambda: None, exits.append)  # Not a worker: returns at once.
     assert exits == [1]
+    decode._exit_with_parent()  # This process is no worker: its defaults return at once.
 
 
-def test_why_a_video_gives_no_window(monkeypatch, tmp_path):
+def test_why_a_video_gives_no_window(tmp_path):
     held_asked = []
 
     def tracks(audio, video, holes=()):
+        """The readers of ``prepare_video`` for stand-in streams of these spans."""
         audio_track = types.SimpleNamespace(
             span=StreamSpan(*audio, holes), origin_s=0.0, waveform=np.zeros(4), record=dict
         )
         video_track = types.SimpleNamespace(span=StreamSpan(*video), origin_s=0.0, record=dict)
-        monkeypatch.setattr(decode, "decode_audio", lambda path, stream: audio_track)
-        monkeypatch.setattr(
-            decode, "probe_video", lambda path, held: held_asked.append(held) or video_track
-        )
+        return {
+            "read_audio": lambda path, stream: audio_track,
+            "read_video": lambda path, held: held_asked.append(held) or video_track,
+        }
 
-    tracks((0.0, 2.5), (0.25, 1.75))
+    readers = tracks((0.0, 2.5), (0.25, 1.75))
     with pytest.raises(MediaError) as raised:
-        decode.prepare_video(tmp_path / "v.mkv", settings())
+        decode.prepare_video(tmp_path / "v.mkv", settings(), **readers)
     assert str(raised.value) == (
         "too short: audio and frames together cover 0.25-1.75 s, no 1 s window after the 1 s skip"
     )
-    tracks((0.0, 2.4), (0.0, 2.4), holes=((1.2, 1.3),))  # Windows at 1.0 and 1.25 s.
+    readers = tracks((0.0, 2.4), (0.0, 2.4), holes=((1.2, 1.3),))  # Windows at 1.0, 1.25 s.
     with pytest.raises(MediaError, match=r"^every window \(2\) overlaps a hole in a stream$"):
-        decode.prepare_video(tmp_path / "v.mkv", settings())
-    tracks((0.0, 2.4), (0.0, 2.4), holes=((2.1, 2.2),))
-    audio_track = decode.decode_audio(None, 0)
+        decode.prepare_video(tmp_path / "v.mkv", settings(), **readers)
+    readers = tracks((0.0, 2.4), (0.0, 2.4), holes=((2.1, 2.2),))
+    audio_track = readers["read_audio"](None, 0)
     audio_track.origin_s = 1.23456789  # To the microsecond in the manifest.
-    decode.probe_video(None, 0).origin_s = 0.5
+    readers["read_video"](None, 0).origin_s = 0.5
     prepared = decode.prepare_video(
-        tmp_path / "v.mkv", settings(audio_stream=1, held_frame_seconds=0.75)
+        tmp_path / "v.mkv", settings(audio_stream=1, held_frame_seconds=0.75), **readers
     )
     assert held_asked[-1] == 0.75  # The build's own threshold reaches the probe.
     assert prepared.starts.tolist() == [1.0]
@@ -264,24 +269,26 @@ def test_a_decode_worker_imports_neither_torch_nor_jax(video):
     assert report == {"loaded": [], "last": "end"}
 
 
-def test_a_dead_worker_is_an_error_not_a_wait(monkeypatch):
+def test_a_dead_worker_is_an_error_not_a_wait():
     log = []
     dead = types.SimpleNamespace(is_alive=lambda: False, exitcode=3)
     dead.terminate, dead.join = (lambda: log.append("terminate")), (lambda: log.append("join"))
-    monkeypatch.setattr(decode, "start_workers", lambda jobs, chosen, count: ([queue.Queue()],
-                                                                            [dead]))  # fmt: skip
-    monkeypatch.setattr(decode, "WORKER_POLL_SECONDS", 0.01)
+
+    def start(jobs, chosen, count):
+        return [queue.Queue()], [dead]
+
     with pytest.raises(RuntimeError, match=r"^decode worker stopped \(exit code 3\)$"):
-        next(decode.decoded_videos([(0, Path("/v/0.mkv"))], settings(), 1))
+        next(decode.decoded_videos([(0, Path("/v/0.mkv"))], settings(), 1, start, 0.01))
     assert log == ["terminate", "join"]
 
 
-def test_a_worker_watches_its_parent_from_a_daemon_thread(video, monkeypatch):
+def test_a_worker_watches_its_parent_from_a_daemon_thread(video):
     watched = []
-    monkeypatch.setattr(
-        decode, "_exit_with_parent", lambda: watched.append(threading.current_thread().daemon)
-    )
-    decode._work([], settings(), queue.Queue())
+
+    def watch():
+        watched.append(threading.current_thread().daemon)
+
+    decode._work([], settings(), queue.Queue(), watch=watch)
     for _ in range(100):
         if watched:
             break
@@ -289,17 +296,16 @@ def test_a_worker_watches_its_parent_from_a_daemon_thread(video, monkeypatch):
     assert watched == [True]  # A daemon: it never keeps a finished worker alive.
 
 
-def test_decode_workers_default_to_the_spare_cores_only_beside_a_gpu(monkeypatch):
-    import jaxclip.parallel.devices
+def test_decode_workers_default_to_the_spare_cores_only_beside_a_gpu():
+    from jaxclip.parallel.devices import usable_cores
     from policy_bridge.dataset.decode import default_decode_workers
 
-    monkeypatch.setattr(jaxclip.parallel.devices, "usable_cores", lambda: 16)
-    assert default_decode_workers("cuda") == 15
-    assert default_decode_workers() == 15  # Asked with no device: beside a GPU.
-    assert default_decode_workers("cuda:1") == 15
-    assert default_decode_workers("cpu") == 0  # The CPU encoders use every core already.
-    monkeypatch.setattr(jaxclip.parallel.devices, "usable_cores", lambda: 1)
-    assert default_decode_workers("cuda") == 0  # One core: the encoder's, no worker beside it.
+    assert default_decode_workers("cuda", 16) == 15
+    assert default_decode_workers(cores=16) == 15  # Asked with no device: beside a GPU.
+    assert default_decode_workers("cuda:1", 16) == 15
+    assert default_decode_workers("cpu", 16) == 0  # The CPU encoders use every core already.
+    assert default_decode_workers("cuda", 1) == 0  # One core: the encoder's, none beside it.
+    assert default_decode_workers("cuda") == max(usable_cores() - 1, 0)  # This host's cores.
 
 
 def test_a_chunk_of_unequal_ticks_and_frames_is_an_error_not_a_short_video():

@@ -142,7 +142,7 @@ import jax.numpy as jnp
 from jaxclip.clip.run import small_variant
 from jaxclip.clip.training import init_clip_train_state
 from jaxclip.clip.run import ClipRun
-from jaxclip.train.recipe import make_epoch
+from jaxclip.train.runners import make_epoch
 from jaxclip.clip.config import ClipConfig
 from jaxclip.train.config import TrainConfig
 from jaxclip.parallel.devices import batch_sharding, data_mesh

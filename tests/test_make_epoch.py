@@ -1,6 +1,7 @@
-"""``jaxclip.train.recipe``'s two epoch constructors on small kinds, in milliseconds: the recipe's
-minimum rows, the partial batch, the hyperparameters as the program's inputs (on device and
-streamed from the host alike), and what the kind's step is handed."""
+"""The two epoch constructors (``jaxclip.train.epoch.epoch_body`` and
+``jaxclip.train.runners.make_epoch``) on small kinds, in milliseconds: the recipe's minimum
+rows, the partial batch, the hyperparameters as the program's inputs (on device and streamed
+from the host alike), and what the kind's step is handed."""
 
 import dataclasses
 import re
@@ -13,7 +14,8 @@ import pytest
 from experiments.cli.arguments import flag_of
 from jaxclip.clip.run import ClipRun
 from jaxclip.errors import UserInputError
-from jaxclip.train.recipe import epoch_body, make_epoch, require_min_rows
+from jaxclip.train.epoch import epoch_body, require_min_rows
+from jaxclip.train.runners import make_epoch
 from tests.test_run_kind import CLIP, PRIOR, rows
 
 

@@ -287,7 +287,7 @@ def test_a_merge_into_a_new_out_links_every_shard_file(tmp_path):
     out = tmp_path / "out"
     manifest = merge_datasets(folders, out)
     assert json.loads((out / "manifest.json").read_text()) == manifest
-    assert sorted(p.name for p in out.iterdir()) == [".lock", "manifest.json", "shards"]
+    assert sorted(p.name for p in out.iterdir()) == ["manifest.json", "shards"]  # Made whole.
     assert sorted(p.name for p in (out / "shards").iterdir()) == [
         "00000.npz",
         "00001.npz",

@@ -2,6 +2,7 @@
 the split, each against numbers worked out by hand, so that a mutation tool's every change
 to them fails here in milliseconds rather than in a whole training run."""
 
+import inspect
 import os
 import types
 
@@ -51,23 +52,24 @@ def cpu(index=0):
     return types.SimpleNamespace(platform="cpu", process_index=index)
 
 
-def test_check_fits_sums_the_cpu_devices_of_this_process_only(monkeypatch):
-    monkeypatch.setattr(memory, "available_memory_bytes", lambda: 420)
-    memory.check_fits(ESTIMATE, [cpu(), cpu(), cpu()], advice="x")  # Exactly 420: fits.
-    monkeypatch.setattr(memory, "available_memory_bytes", lambda: 419)
-    with pytest.raises(UserInputError) as refused:
-        memory.check_fits(ESTIMATE, [cpu(), cpu(), cpu()], advice="use fewer")
+def test_check_fits_sums_the_cpu_devices_of_this_process_only():
+    def host(free):
+        return lambda: free
+
+    memory.check_fits(ESTIMATE, [cpu(), cpu(), cpu()], advice="x", host_available=host(420))
+    with pytest.raises(UserInputError) as refused:  # Exactly 420 fits; 419 does not.
+        memory.check_fits(
+            ESTIMATE, [cpu(), cpu(), cpu()], advice="use fewer", host_available=host(419)
+        )
     assert str(refused.value) == (
         "training needs about 420 B (state 100 B, gradients 20 B, activations 60 B), more than "
         "the host's available memory (419 B); use fewer"
     )
     # Devices of another process: the batch splits over all 4, the host holds this one's 3.
     mixed = [cpu(0), cpu(1), cpu(0), cpu(0)]
-    monkeypatch.setattr(memory, "available_memory_bytes", lambda: 3 * 135)
-    memory.check_fits(ESTIMATE, mixed, advice="x")
-    monkeypatch.setattr(memory, "available_memory_bytes", lambda: 3 * 135 - 1)
+    memory.check_fits(ESTIMATE, mixed, advice="x", host_available=host(3 * 135))
     with pytest.raises(UserInputError, match="needs about 405 B"):
-        memory.check_fits(ESTIMATE, mixed, advice="x")
+        memory.check_fits(ESTIMATE, mixed, advice="x", host_available=host(3 * 135 - 1))
 
 
 def test_check_fits_for_trials_and_an_accelerator(monkeypatch):
@@ -88,9 +90,11 @@ def test_check_fits_for_trials_and_an_accelerator(monkeypatch):
     memory.check_fits(ESTIMATE, [unknown], copies=10**9, advice="x")  # No limit known: go.
 
 
-def test_device_memory_bytes(monkeypatch):
-    monkeypatch.setattr(memory, "available_memory_bytes", lambda: 77)
-    assert memory.device_memory_bytes(cpu()) == 77
+def test_device_memory_bytes():
+    assert memory.device_memory_bytes(cpu(), lambda: 77) == 77
+    for function in (memory.device_memory_bytes, memory.check_fits):  # This host's, by default.
+        default = inspect.signature(function).parameters["host_available"].default
+        assert default is memory.available_memory_bytes
     gpu = types.SimpleNamespace(platform="gpu", memory_stats=lambda: {"bytes_limit": 5})
     assert memory.device_memory_bytes(gpu) == 5
 
@@ -222,23 +226,37 @@ class RecordingWriter:
         self.closed = True
 
 
-def test_scalar_log_writes_each_numeric_field_at_its_epoch(monkeypatch, tmp_path):
-    import tensorboardX
+def test_scalar_log_writes_each_numeric_field_at_its_epoch(tmp_path):
+    from jaxclip.train.scalars import ScalarLog
 
-    from jaxclip.train import scalars
-
-    monkeypatch.setattr(tensorboardX, "SummaryWriter", RecordingWriter)
     RecordingWriter.made.clear()
-    spec = types.SimpleNamespace(tensorboard_dir=tmp_path / "tb", scalars=None)
-    quiet = types.SimpleNamespace(tensorboard_dir=None, scalars=None)
-    with scalars.scalar_logs([(spec, 3), (quiet, 1)]):
-        assert quiet.scalars is None
-        spec.scalars.write({"epoch": 3, "loss": 1.5, "steps": 7, "nan_ok": True, "note": "x"})
-        (writer,) = RecordingWriter.made
-        assert writer.log_dir == str(tmp_path / "tb") and writer.purge_step == 3
-        assert writer.scalars == [("loss", 1.5, 3), ("steps", 7, 3)]  # No bool, str or epoch.
-        assert writer.flushes == 1
-    assert writer.closed and spec.scalars is None
+    log = ScalarLog(tmp_path / "tb", 3, make_writer=RecordingWriter)
+    log.write({"epoch": 3, "loss": 1.5, "steps": 7, "nan_ok": True, "note": "x"})
+    (writer,) = RecordingWriter.made
+    assert writer.log_dir == str(tmp_path / "tb") and writer.purge_step == 3
+    assert writer.scalars == [("loss", 1.5, 3), ("steps", 7, 3)]  # No bool, str or epoch.
+    assert writer.flushes == 1  # A watcher sees each epoch as it ends.
+    assert not writer.closed
+    log.close()
+    assert writer.closed
+
+
+def test_scalar_log_writes_real_event_files(tmp_path):
+    pytest.importorskip("tensorboardX")
+    from jaxclip.train.scalars import ScalarLog
+    from tests.test_tensorboard import event_pb2, read_records, read_scalars
+
+    log = ScalarLog(tmp_path / "tb", 3)
+    log.write({"epoch": 3, "loss": 1.5, "steps": 7})
+    log.close()
+    assert read_scalars(tmp_path / "tb") == {3: {"loss": [1.5], "steps": [7.0]}}
+    (events,) = (tmp_path / "tb").glob("events.out.tfevents.*")
+    starts = [
+        event.step
+        for event in map(event_pb2.Event.FromString, read_records(events))
+        if event.HasField("session_log") and event.session_log.status == 1
+    ]
+    assert starts == [3]  # A resume at epoch 3 hides what an earlier try wrote from there on.
 
 
 def test_check_scalar_dir(tmp_path, monkeypatch):

@@ -180,7 +180,7 @@ def test_matmul_precision_reaches_every_float32_product_of_the_step(name, hlo):
     from jaxclip.clip.run import ClipRun, small_variant
     from jaxclip.clip.training import init_clip_train_state
     from jaxclip.train.config import TrainConfig
-    from jaxclip.train.recipe import make_epoch
+    from jaxclip.train.runners import make_epoch
 
     config = small_variant(ClipConfig(), hidden_dim=16, num_layers=2)
     train_config = TrainConfig(batch_size=8, matmul_precision=name)
@@ -230,7 +230,7 @@ def test_one_bf16_step_moves_every_leaf_as_the_float32_step_does():
     from jaxclip.clip.training import init_clip_train_state
     from jaxclip.nn.optim import OptimConfig
     from jaxclip.train.config import TrainConfig
-    from jaxclip.train.recipe import make_epoch
+    from jaxclip.train.runners import make_epoch
 
     lr = 1e-3
     config = small_variant(ClipConfig(), hidden_dim=32, num_layers=3)

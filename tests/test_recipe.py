@@ -22,7 +22,7 @@ from jaxclip.nn.layers import apply_batch_norm, init_batch_norm
 from jaxclip.train.chunked import mean_over_batches
 from jaxclip.train.config import TrainConfig
 from jaxclip.train.epoch import epoch_order
-from jaxclip.train.recipe import make_epoch
+from jaxclip.train.runners import make_epoch
 from policy_bridge.export import clip_key_table, to_torch_state_dict
 from policy_bridge.models.torch_mapping import AudioVideoProjections
 from prior.config import PriorConfig, PriorObjective

@@ -15,8 +15,8 @@ from jaxclip.clip.run import ClipRun, small_variant
 from jaxclip.clip.training import init_clip_train_state, original_test_metrics
 from jaxclip.nn.optim import OptimConfig
 from jaxclip.train.config import TrainConfig
-from jaxclip.train.recipe import make_epoch
 from jaxclip.train.run import fit_spec, run_record
+from jaxclip.train.runners import make_epoch
 from prior.config import PriorConfig, PriorObjective
 from prior.model import init_cvae
 from prior.training import PriorRun, init_prior_train_state, validation_loss

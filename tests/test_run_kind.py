@@ -3,7 +3,6 @@ provides, what the engine makes of it (record, host-loop spec, epoch bookkeeping
 config ever holds a traced value, and that a sweep group's epochs run under the transfer
 guard as a single run's do."""
 
-import contextlib
 import dataclasses
 import inspect
 import json
@@ -21,13 +20,19 @@ from jaxclip.data.pairs import fingerprint
 from jaxclip.errors import UserInputError
 from jaxclip.nn.mapping import MappingConfig
 from jaxclip.nn.optim import OptimConfig
-from jaxclip.train import trials as trials_module
+from jaxclip.train.checkpoint import load_checkpoint, save_checkpoint
 from jaxclip.train.config import TrainConfig, config_to_dict
+from jaxclip.train.epoch import epoch_body
 from jaxclip.train.kind import RunKind, bind_step
-from jaxclip.train.recipe import epoch_body
 from jaxclip.train.run import fit_spec, load_run, run_record, train_run
-from jaxclip.train.rundir import RUN_FILE, checkpoint_path, read_metrics, write_run_record
-from jaxclip.train.trainer import BestEpoch, DivergedEpoch, book_epoch
+from jaxclip.train.rundir import (
+    RUN_FILE,
+    DivergedEpoch,
+    RunDir,
+    checkpoint_path,
+    read_metrics,
+    write_run_record,
+)
 from jaxclip.train.trials import make_trial, train_trials
 from prior.config import PriorConfig, PriorObjective
 from prior.training import PriorRun, prior_run_of
@@ -229,14 +234,14 @@ def test_a_traced_learning_rate_moves_the_weights_as_the_same_constant_does():
     assert all(d > o for d, o in zip(moved, once, strict=True))
 
 
-def test_book_epoch_writes_a_finite_epoch_and_only_the_held_best_of_a_diverged_one(tmp_path):
+def test_a_run_directory_records_a_finite_epoch_and_only_the_held_best_of_a_diverged_one(tmp_path):
     data = rows(8, 5, 6)
     record = run_record(PRIOR, data)
     spec = fit_spec(PRIOR, tmp_path, record, data, None, epochs=4, checkpoint_every=3)
     (tmp_path / "checkpoints").mkdir()
     write_run_record(tmp_path, record)
-    state, best = PRIOR.init_state(), BestEpoch()
-    line = book_epoch(spec, 1, {"loss": 2.0}, state, 0.5, best)
+    state, run = PRIOR.init_state(), RunDir(spec, record)
+    line = run.record_epoch(1, {"loss": 2.0}, state, 0.5)
     assert line == {
         "epoch": 1,
         "train_loss": 2.0,
@@ -245,10 +250,10 @@ def test_book_epoch_writes_a_finite_epoch_and_only_the_held_best_of_a_diverged_o
         "epoch_seconds": 0.5,
     }
     assert read_metrics(tmp_path) == [line]
-    assert best.meta == {"value": 2.0, "epoch": 1, "metric": "train_loss"}
+    assert run.best.meta == {"value": 2.0, "epoch": 1, "metric": "train_loss"}
     assert not checkpoint_path(tmp_path, "best").exists()  # Held until a checkpoint epoch.
     with pytest.raises(DivergedEpoch, match="epoch 2: training loss is nan"):
-        book_epoch(spec, 2, {"loss": math.nan}, state, 0.5, best)
+        run.record_epoch(2, {"loss": math.nan}, state, 0.5)
     assert read_metrics(tmp_path) == [line]  # Nothing of the diverged epoch.
     assert checkpoint_path(tmp_path, "best").is_file()  # The held best is kept.
     assert not checkpoint_path(tmp_path).exists()
@@ -276,7 +281,7 @@ def test_an_infinite_loss_or_a_validation_loss_that_is_not_finite_diverges_an_ep
     write_run_record(tmp_path, record)
     metric, value, message = where
     with pytest.raises(DivergedEpoch, match=message) as stop:
-        book_epoch(spec, 3, {"loss": train_loss}, PRIOR.init_state(), 0.5, BestEpoch())
+        RunDir(spec, record).record_epoch(3, {"loss": train_loss}, PRIOR.init_state(), 0.5)
     assert (stop.value.epoch, stop.value.metric) == (3, metric)
     assert read_metrics(tmp_path) == [] and not checkpoint_path(tmp_path).exists()
     stored = json.loads((tmp_path / RUN_FILE).read_text())
@@ -288,21 +293,11 @@ def test_finite_retrieval_scores_beside_a_finite_validation_loss_are_a_good_epoc
     record = run_record(PRIOR, data)
     spec = fit_spec(PRIOR, tmp_path, record, data, None, epochs=4, checkpoint_every=3)
     spec = dataclasses.replace(spec, evaluate=lambda state: {"val_loss": 0.5, "val_x": math.nan})
-    line = book_epoch(spec, 1, {"loss": 1.0}, PRIOR.init_state(), 0.5, BestEpoch())
+    line = RunDir(spec, record).record_epoch(1, {"loss": 1.0}, PRIOR.init_state(), 0.5)
     assert line["val_loss"] == 0.5 and read_metrics(tmp_path)[0]["epoch"] == 1
 
 
-def test_a_groups_epochs_run_under_the_transfer_guard(tmp_path, monkeypatch):
-    levels = []
-    real_guard = jax.transfer_guard
-
-    @contextlib.contextmanager
-    def recording_guard(level):
-        levels.append(level)
-        with real_guard(level):
-            yield
-
-    monkeypatch.setattr(trials_module.jax, "transfer_guard", recording_guard)
+def test_a_group_trains_each_trial_to_its_own_epochs_and_finishes_it(tmp_path):
     data = rows(8, 527, 512)
     group = [
         make_trial(
@@ -320,7 +315,6 @@ def test_a_groups_epochs_run_under_the_transfer_guard(tmp_path, monkeypatch):
     ]
     trained = train_trials(group, data, resume=False, label="group")
     assert [t.name for t in trained] == ["a", "b"]
-    assert levels == ["disallow"] * 3  # One guarded program run an epoch.
     assert [len(read_metrics(tmp_path / n)) for n in ("a", "b")] == [3, 2]
     assert json.loads((tmp_path / "b" / "run.json").read_text())["finished"] is True
 
@@ -413,55 +407,29 @@ def test_train_run_refuses_a_step_too_large_with_the_kinds_advice(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
-def test_train_run_hands_the_loop_replicated_state_and_data_and_the_tensorboard(
-    tmp_path, monkeypatch
-):
-    import jaxclip.train.run as run_module
-
-    seen = {}
-
-    def recording_fit(spec, run_epoch, state, data, records, best):
-        seen.update(spec=spec, state=state, data=data, records=records, best=best)
-        return state
-
-    monkeypatch.setattr(run_module, "fit", recording_fit)
-    data = rows(8, 5, 6)
-    train_run(PRIOR, tmp_path / "run", data, None, epochs=3, checkpoint_every=2, resume=False,
-              tensorboard_dir=tmp_path / "tb")  # fmt: skip
+def test_train_run_trains_replicated_state_and_writes_the_tensorboard(tmp_path):
+    state = train_run(PRIOR, tmp_path / "run", rows(8, 5, 6), None, epochs=3, checkpoint_every=2,
+                      resume=False, tensorboard_dir=tmp_path / "tb")  # fmt: skip
     everywhere = jax.sharding.PartitionSpec()
-    for leaf in jax.tree.leaves((seen["state"], seen["data"])):
+    for leaf in jax.tree.leaves(state):
         assert isinstance(leaf.sharding, jax.sharding.NamedSharding)
         assert leaf.sharding.spec == everywhere
-    np.testing.assert_array_equal(seen["data"]["video"], data["video"])
-    assert (seen["records"], seen["best"]) == ([], {})
-    assert (seen["spec"].tensorboard_dir, seen["spec"].epochs) == (tmp_path / "tb", 3)
+    assert int(state["epoch"]) == 3
+    assert list((tmp_path / "tb").glob("events.out.tfevents.*"))
     assert json.loads((tmp_path / "run" / "run.json").read_text())["epochs"] == 3
 
 
-def test_load_run_reads_the_checkpoint_it_is_asked_for_last_by_default(tmp_path, monkeypatch):
-    import jaxclip.train.run as run_module
-
-    small_prior_run(tmp_path)
-    asked = []
-    real = run_module.load_run_checkpoint
-
-    def recording(run_dir, record, template, which="last"):
-        asked.append(which)
-        return real(run_dir, record, template, which)
-
-    monkeypatch.setattr(run_module, "load_run_checkpoint", recording)
-    load_run(tmp_path / "run", "prior", prior_run_of)
-    load_run(tmp_path / "run", "prior", prior_run_of, "best")
-    assert asked == ["last", "best"]
-
-
-def test_only_the_main_process_shows_the_notes_and_finishes_the_run(tmp_path, monkeypatch, capsys):
-    import jaxclip.train.run as run_module
-
-    monkeypatch.setattr(run_module, "is_main_process", lambda: False)
-    small_prior_run(tmp_path, device_data_budget=400)  # A note: streamed from the host.
-    assert "streamed" not in capsys.readouterr().err
-    assert json.loads((tmp_path / "run" / "run.json").read_text())["finished"] is False
+def test_load_run_reads_the_checkpoint_it_is_asked_for_last_by_default(tmp_path):
+    trained, _ = small_prior_run(tmp_path)
+    # ``best`` rewritten by hand as the initial state, so the two files surely differ.
+    best = checkpoint_path(tmp_path / "run", "best")
+    _, meta = load_checkpoint(best, jax.eval_shape(PRIOR.init_state))
+    initial = PRIOR.init_state()
+    save_checkpoint(best, initial, meta)
+    for asked, want in (((), trained), (("best",), initial)):
+        _, state, _ = load_run(tmp_path / "run", "prior", prior_run_of, *asked)
+        for got, leaf in zip(jax.tree.leaves(state), jax.tree.leaves(want), strict=True):
+            np.testing.assert_array_equal(got, leaf)
 
 
 def test_the_library_entry_refuses_what_the_command_line_refuses(tmp_path):

@@ -12,8 +12,8 @@ from jaxclip.data.synth import synthesize
 from jaxclip.errors import TrainingDivergedError
 from jaxclip.train.checkpoint import read_checkpoint
 from jaxclip.train.config import TrainConfig
-from jaxclip.train.recipe import make_epoch
 from jaxclip.train.rundir import checkpoint_path, read_metrics
+from jaxclip.train.runners import make_epoch
 from tests.step_kind import StepKind
 
 CONFIG = small_variant(ClipConfig(), hidden_dim=32, num_layers=3)

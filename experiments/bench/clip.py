@@ -13,8 +13,10 @@ fraction of float32's rate), the bf16-autocast peer would take hours; a short pr
 and ``--torch-bf16`` runs it anyway.
 """
 
+import dataclasses
 import platform
 import statistics
+from collections.abc import Callable
 
 import jax
 import numpy as np
@@ -25,7 +27,7 @@ from experiments.bench.work import host_peak, peak_line, torch_bf16_probe, work_
 from jaxclip.clip.config import ClipConfig
 from jaxclip.clip.run import ClipRun, clip_step_flops
 from jaxclip.train.config import TrainConfig
-from jaxclip.train.recipe import make_epoch
+from jaxclip.train.runners import make_epoch
 from policy_bridge.peers import torch_clip_trainer, torch_description
 
 
@@ -43,7 +45,18 @@ TARGETS = {
 }
 
 
-def run_bench_clip(args) -> int:
+@dataclasses.dataclass(frozen=True)
+class ClipMeasures:
+    """What ``bench clip`` measures with; a test hands stand-ins of known speed."""
+
+    jax_trainer: Callable = _jax_trainer
+    torch_trainer: Callable = torch_clip_trainer
+    torch_bf16_probe: Callable = torch_bf16_probe
+    host_peak: Callable = host_peak
+    product_rates: Callable = product_rates
+
+
+def run_bench_clip(args, measures: ClipMeasures = ClipMeasures()) -> int:
     config, batch_size, steps, precision = ClipConfig(), args.batch_size, args.steps, args.precision
     train_config = TrainConfig(
         batch_size=batch_size, precision=precision, matmul_precision=args.matmul_precision
@@ -64,12 +77,14 @@ def run_bench_clip(args) -> int:
     )
     jax_name = f"jax {precision} (train-clip)"
     contenders = {
-        jax_name: _jax_trainer(config, train_config, data_np, steps),
-        "torch float32 eager": torch_clip_trainer(data_np, batch_size, steps, 0, autocast=False),
+        jax_name: measures.jax_trainer(config, train_config, data_np, steps),
+        "torch float32 eager": measures.torch_trainer(
+            data_np, batch_size, steps, 0, autocast=False
+        ),
     }
-    native, bf16_rate, float32_rate = torch_bf16_probe()
+    native, bf16_rate, float32_rate = measures.torch_bf16_probe()
     if native or args.torch_bf16:
-        contenders["torch bf16 autocast"] = torch_clip_trainer(
+        contenders["torch bf16 autocast"] = measures.torch_trainer(
             data_np, batch_size, steps, 0, autocast=True
         )
     else:
@@ -104,7 +119,7 @@ def run_bench_clip(args) -> int:
         "torch bf16 autocast": "bf16",
     }
     peaks = {
-        p: host_peak(p, torch_too=p != "bf16" or native)
+        p: measures.host_peak(p, torch_too=p != "bf16" or native)
         for p in dict.fromkeys(precisions[name] for name in contenders)
     }
     for name, peak in peaks.items():
@@ -113,7 +128,7 @@ def run_bench_clip(args) -> int:
         steps_per_second = medians[name] / batch_size
         print(work_line(name, step_flops, steps_per_second, peaks[precisions[name]]))
     print("the products of a layer, 1024^3, jax GFLOP/s:")
-    for form, rate in product_rates().items():
+    for form, rate in measures.product_rates().items():
         print(f"  {form:14s} {rate:7.0f}")
     if args.profile:
         print_epoch_profile(

@@ -11,6 +11,7 @@ round by round.
 import dataclasses
 import statistics
 import warnings
+from collections.abc import Callable
 
 import jax
 import numpy as np
@@ -20,7 +21,7 @@ from experiments.bench.profile import print_epoch_profile
 from experiments.bench.timing import spread, timed_run_epochs
 from experiments.bench.work import host_peak, peak_line, work_line
 from jaxclip.train.cpu_layout import row_groups_for, row_slices
-from jaxclip.train.recipe import make_epoch
+from jaxclip.train.runners import make_epoch
 from policy_bridge.peers import torch_description, torch_prior_epoch
 from prior.config import PriorConfig, PriorObjective, default_prior_train_config
 from prior.training import PriorRun, prior_layers, prior_step_flops
@@ -49,7 +50,46 @@ def torch_device(device: str | None) -> str:
     return "cuda" if platform == "gpu" else "cpu"
 
 
-def run_bench_prior(args) -> int:
+def _breakdown_rounds(
+    kind, data, steps: int, program=products_program, seconds=seconds_of
+) -> tuple[Callable, Callable]:
+    """The breakdown's two timings, each a function that runs ``steps`` steps and returns
+    their seconds (``seconds(call)`` times one call): the step's products alone (``program``
+    builds them), on the row slices the step runs side by side
+    (``jaxclip.train.cpu_layout.row_groups_for``), and the compiled epoch."""
+    train_config = kind.train_config
+    slices = [stop - start for start, stop in row_slices(train_config.batch_size, row_groups_for())]
+    run, operands = program(
+        prior_layers(kind.config),
+        slices,
+        train_config.precision,
+        train_config.matmul_precision,
+    )
+    device_data = jax.device_put(data)
+    held = {"state": kind.init_state()}
+    epoch = make_epoch(kind).compile_for(held["state"], device_data)
+
+    def one_epoch():
+        held["state"], metrics = epoch(held["state"], device_data)
+        return metrics
+
+    def products() -> float:
+        return sum(seconds(lambda: run(operands)) for _ in range(steps))
+
+    return products, lambda: seconds(one_epoch)
+
+
+@dataclasses.dataclass(frozen=True)
+class PriorMeasures:
+    """What ``bench prior`` measures with; a test hands stand-ins of known speed."""
+
+    jax_epoch: Callable = _jax_epoch
+    torch_epoch: Callable = torch_prior_epoch
+    host_peak: Callable = host_peak
+    breakdown_rounds: Callable = _breakdown_rounds
+
+
+def run_bench_prior(args, measures: PriorMeasures = PriorMeasures()) -> int:
     device = torch_device(args.device)
     train_config = dataclasses.replace(
         default_prior_train_config(),
@@ -71,13 +111,14 @@ def run_bench_prior(args) -> int:
     )
     kind = PriorRun(PriorConfig(), PriorObjective(), train_config)
     contenders = {
-        f"jax {args.precision} (train-prior)": _jax_epoch(data, train_config),
-        "torch DataLoader num_workers=2": torch_prior_epoch(data, batch_size, 2, device),
-        "torch DataLoader num_workers=0": torch_prior_epoch(data, batch_size, 0, device),
+        f"jax {args.precision} (train-prior)": measures.jax_epoch(data, train_config),
+        "torch DataLoader num_workers=2": measures.torch_epoch(data, batch_size, 2, device),
+        "torch DataLoader num_workers=0": measures.torch_epoch(data, batch_size, 0, device),
     }
     # The breakdown's two timings alternate with the contenders in the same rounds, so the
     # host's state (another tenant's load, above all) is the same for all of them.
-    parts = dict(zip(("products", "epoch"), _breakdown_rounds(kind, data, args.steps), strict=True))
+    rounds = measures.breakdown_rounds(kind, data, args.steps)
+    parts = dict(zip(("products", "epoch"), rounds, strict=True))
     # The original's DataLoader forks its workers; they only touch torch tensors, never JAX,
     # so JAX's warning about forking a multithreaded process does not apply here.
     warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
@@ -104,7 +145,7 @@ def run_bench_prior(args) -> int:
         f"work of a step, from the layer shapes (products: forward and backward): "
         f"{step_flops / 1e9:.3f} GFLOP"
     )
-    peaks = {p: host_peak(p, device) for p in dict.fromkeys(("float32", args.precision))}
+    peaks = {p: measures.host_peak(p, device) for p in dict.fromkeys(("float32", args.precision))}
     for name, peak in peaks.items():
         print(peak_line(name, peak))
     for name, rate in rates.items():
@@ -123,29 +164,3 @@ def run_bench_prior(args) -> int:
             args.steps,
         )
     return 0
-
-
-def _breakdown_rounds(kind, data, steps: int):
-    """The breakdown's two timings, each a function that runs ``steps`` steps and returns
-    their seconds: the step's products alone, on the row slices the step runs side by side
-    (``jaxclip.train.cpu_layout.row_groups_for``), and the compiled epoch."""
-    train_config = kind.train_config
-    slices = [stop - start for start, stop in row_slices(train_config.batch_size, row_groups_for())]
-    run, operands = products_program(
-        prior_layers(kind.config),
-        slices,
-        train_config.precision,
-        train_config.matmul_precision,
-    )
-    device_data = jax.device_put(data)
-    held = {"state": kind.init_state()}
-    epoch = make_epoch(kind).compile_for(held["state"], device_data)
-
-    def one_epoch():
-        held["state"], metrics = epoch(held["state"], device_data)
-        return metrics
-
-    def products() -> float:
-        return sum(seconds_of(lambda: run(operands)) for _ in range(steps))
-
-    return products, lambda: seconds_of(one_epoch)

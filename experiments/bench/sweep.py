@@ -26,7 +26,7 @@ from experiments.sweep.kinds import group_body, group_inputs, kind_from_settings
 from jaxclip.clip.run import CLIP_SETTINGS
 from jaxclip.data.synth import synthesize
 from jaxclip.train.cpu_layout import MAX_SIDE_BY_SIDE, in_turn_for, side_by_side_for
-from jaxclip.train.recipe import make_epoch
+from jaxclip.train.runners import make_epoch
 from jaxclip.train.trials import group_devices, group_epoch_fn, trial_mesh
 
 LEARNING_RATES = (3e-4, 1e-3, 2e-3, 3e-3)

@@ -3,6 +3,7 @@
 import argparse
 import math
 import re
+import sys
 
 from jaxclip.parallel.distributed import DistributedOptions
 from jaxclip.train.config import MAX_INT, MAX_SEED
@@ -149,7 +150,15 @@ def add_training_command(subparsers, name: str, helptext: str, train: str, val: 
 
 
 class OneLineErrorParser(argparse.ArgumentParser):
-    """argparse's errors as one ``error:`` line (exit code 2), like every other bad input."""
+    """argparse's errors as one ``error:`` line (exit code 2), like every other bad input.
+
+    ``old_spellings``: ``(command, option, new command)`` rows; ``command ... option ...`` is
+    parsed as ``new command ...`` without the option, with ``old_spelling`` set, so the new
+    command's own parser refuses what it does not take."""
+
+    def __init__(self, *args, old_spellings=(), **kwargs):
+        super().__init__(*args, **kwargs)
+        self.old_spellings = tuple(old_spellings)
 
     def error(self, message):
         self.exit(2, f"error: {self.prog}: {message} (see {self.prog} --help)\n")
@@ -157,10 +166,22 @@ class OneLineErrorParser(argparse.ArgumentParser):
     def parse_args(self, args=None, namespace=None):
         """As argparse's, but an option no command takes is named by the deepest command
         parsed (``steve-audio bench stream``), whose ``--help`` lists what it does take."""
+        args = [str(arg) for arg in (sys.argv[1:] if args is None else args)]
+        args, old = self._new_spelling(args)
         parsed, extras = self.parse_known_args(args, namespace)
         if extras:
             self._deepest(parsed).error(f"unrecognized arguments: {' '.join(extras)}")
+        if old:
+            parsed.old_spelling = True
         return parsed
+
+    def _new_spelling(self, args: list[str]) -> tuple[list[str], bool]:
+        for command, option, new in self.old_spellings:
+            if args[:1] == [command] and option in args:
+                rest = args[1:]
+                rest.remove(option)
+                return [new, *rest], True
+        return args, False
 
     def _deepest(self, parsed):
         parser = self

@@ -24,8 +24,6 @@ def build_defaults() -> dict:
 
 
 def register(subparsers) -> None:
-    # The build's options have no argparse default: --merge refuses any of them typed, even
-    # at its default, and run_build_dataset fills in build_defaults().
     default = build_defaults()
     build = subparsers.add_parser(
         "build-dataset", help="gameplay videos -> paired AST / MineCLIP window embeddings"
@@ -41,17 +39,20 @@ def register(subparsers) -> None:
     build.add_argument("--out", required=True, help="dataset directory DS/ (rerun to continue)")
     build.add_argument(
         "--skip-seconds",
+        default=default["skip_seconds"],
         type=non_negative_float,
         help="seconds skipped at each video's start (the paper: 120, intros) "
         f"(default: {default['skip_seconds']})",
     )
     build.add_argument(
         "--overlap",
+        default=default["overlap"],
         type=_overlap,
         help=f"window overlap in [0, 0.96] (default: {default['overlap']})",
     )
     build.add_argument(
         "--frame-sampling",
+        default=default["frame_sampling"],
         choices=FRAME_SAMPLINGS,
         help="which 16 of a window's 32 frames: floor, the authors' "
         "np.linspace(s, e - 1, 16, dtype=int) (0, 2, ..., 28, 31); stride, every second "
@@ -59,18 +60,21 @@ def register(subparsers) -> None:
     )
     build.add_argument(
         "--resize",
+        default=default["resize"],
         choices=RESIZES,
         help="OpenCV filter to 160x256: linear (MineCLIP's and STEVE-1's INTER_LINEAR) or area "
         f"(INTER_AREA, for sources above about 320x512) (default: {default['resize']})",
     )
     build.add_argument(
         "--audio-stream",
+        default=default["audio_stream"],
         type=non_negative_int,
         help="which audio stream to pair, counting from 0 "
         f"(default: {default['audio_stream']}, the first)",
     )
     build.add_argument(
         "--held-frame-seconds",
+        default=default["held_frame_seconds"],
         type=non_negative_float,
         help="a gap between video frames up to this long holds the frame before it, as a player "
         "shows a variable frame rate; a longer gap is a hole, and the windows over it are "
@@ -78,11 +82,13 @@ def register(subparsers) -> None:
     )
     build.add_argument(
         "--batch-size",
+        default=default["batch_size"],
         type=positive_int,
         help=f"windows per encoder call (default: {default['batch_size']})",
     )
     build.add_argument(
         "--device",
+        default=default["device"],
         choices=("auto", "cpu", "cuda"),
         help="where the encoders run; auto: cuda when torch sees one "
         f"(default: {default['device']})",
@@ -105,6 +111,7 @@ def register(subparsers) -> None:
     )
     build.add_argument(
         "--num-shards",
+        default=default["num_shards"],
         type=positive_int,
         help="split the build over N processes (machines, array tasks); each builds the videos "
         "whose episode number is --shard-index mod N, with a manifest of its own "
@@ -112,6 +119,7 @@ def register(subparsers) -> None:
     )
     build.add_argument(
         "--shard-index",
+        default=default["shard_index"],
         type=non_negative_int,
         help="which of the --num-shards processes this is, from 0 "
         f"(default: {default['shard_index']})",
@@ -165,11 +173,6 @@ def run_build_dataset(args) -> int:
     from policy_bridge.dataset.sources import collect_videos
     from policy_bridge.dataset.window_encoder import WindowEncoder, encoder_precision
 
-    if args.merge:
-        return _run_old_merge(args)
-    for name, value in build_defaults().items():
-        if getattr(args, name, None) is None:
-            setattr(args, name, value)
     if not args.videos:
         raise UserInputError("build-dataset needs --videos (or --merge DS ... to join shards)")
     if args.shard_index >= args.num_shards:
@@ -207,53 +210,19 @@ def run_build_dataset(args) -> int:
     return 0
 
 
-# What only a build reads: --merge refuses each of them, typed at any value.
-BUILD_ONLY = (
-    "videos",
-    "encoders",
-    "mineclip",
-    "ast",
-    "skip_seconds",
-    "overlap",
-    "frame_sampling",
-    "resize",
-    "audio_stream",
-    "held_frame_seconds",
-    "batch_size",
-    "device",
-    "autocast",
-    "decode_workers",
-    "task_from_folder",
-    "num_shards",
-    "shard_index",
-)
-
-
-def _typed(value) -> bool:
-    """Whether an option was typed: an untyped one holds None, or False for a flag (compared
-    by identity, since a typed --shard-index 0 equals False)."""
-    return value is not None and value is not False
-
-
-def _run_old_merge(args) -> int:
-    """``build-dataset --merge``, the old spelling of ``merge-dataset``: said once, then the
-    same merge. A build option beside it is refused, as the merge takes none."""
-    given = [name for name in BUILD_ONLY if _typed(getattr(args, name))]
-    if given:
-        flags = ", ".join(f"--{name.replace('_', '-')}" for name in given)
-        raise UserInputError(
-            f"--merge joins finished shards with the settings they were built with; it takes "
-            f"no {flags}"
-        )
-    print(
-        "note: build-dataset --merge is the old spelling of steve-audio merge-dataset DS... "
-        "--out DS",
-        file=sys.stderr,
-    )
-    return merge_into(args.merge, args.out)
+# ``build-dataset --merge DS... --out DS``, the old spelling of ``merge-dataset DS... --out
+# DS``: the entry point parses it as the new one (``OLD_SPELLINGS``), so argparse itself
+# refuses a build option beside it, and the merge says once that it is the old spelling.
+OLD_MERGE = ("build-dataset", "--merge", "merge-dataset")
 
 
 def run_merge_dataset(args) -> int:
+    if getattr(args, "old_spelling", False):
+        print(
+            "note: build-dataset --merge is the old spelling of steve-audio merge-dataset DS... "
+            "--out DS",
+            file=sys.stderr,
+        )
     return merge_into(args.shards, args.out)
 
 

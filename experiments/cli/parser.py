@@ -27,6 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="steve-audio",
         description="Train the STEVE-Audio Audio-Video CLIP and prior in pure JAX.",
         formatter_class=DefaultsHelpFormatter,
+        old_spellings=[dataset.OLD_MERGE],
     )
     parser.add_argument("--version", action="version", version=f"steve-audio {__version__}")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")

@@ -6,8 +6,8 @@ import sys
 from experiments.cli.arguments import flag_of
 from jaxclip.data.pairs import fingerprint
 from jaxclip.parallel.distributed import DistributedOptions, start_distributed
+from jaxclip.train.epoch import require_min_rows
 from jaxclip.train.kind import RunKind
-from jaxclip.train.recipe import require_min_rows
 from jaxclip.train.scalars import check_scalar_dir
 
 

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 
 from jaxclip.clip.run import ClipRun
 from jaxclip.data.pairs import AST_LOGITS_DIM, load_pairs
-from jaxclip.train.recipe import epoch_body
+from jaxclip.train.epoch import epoch_body
 from jaxclip.train.settings import kind_of
 from jaxclip.train.trials import Trial, hyper_arrays, make_trial, place_group, stack_trials
 from prior.data import load_prior_pairs
@@ -25,7 +25,15 @@ def kind_from_settings(kind: str, settings: dict):
 
 
 def sweep_trial(
-    kind: str, name, run_dir, settings, train, val, train_fingerprint=None, val_fingerprint=None
+    kind: str,
+    name,
+    run_dir,
+    settings,
+    train,
+    val,
+    train_fingerprint=None,
+    val_fingerprint=None,
+    tensorboard_dir=None,
 ) -> Trial:
     return make_trial(
         name,
@@ -37,6 +45,7 @@ def sweep_trial(
         checkpoint_every=settings["checkpoint_every"],
         train_fingerprint=train_fingerprint,
         val_fingerprint=val_fingerprint,
+        tensorboard_dir=tensorboard_dir,
     )
 
 

@@ -26,7 +26,14 @@ from experiments.sweep.spec import (
 )
 from jaxclip.data.pairs import fingerprint
 from jaxclip.errors import UserInputError
-from jaxclip.fileio import check_out_dir, read_json, write_json_atomic, write_text_atomic
+from jaxclip.fileio import (
+    atomic_dir,
+    check_out_dir,
+    nothing,
+    read_json,
+    write_json_atomic,
+    write_text_atomic,
+)
 from jaxclip.progress import progress
 from jaxclip.train.run import TRAINING_SET, preflight
 from jaxclip.train.rundir import RUN_FILE, divergence_of, read_metrics
@@ -54,12 +61,17 @@ def prepare_sweep_dir(out: Path, identity: dict, spec_text: str, resume: bool) -
                 f"{out}: --resume with a changed spec or data; start a new --out instead"
             )
         return
-    if out.is_dir() and any(out.iterdir()):
+    check_out_dir(out, "pass --resume or a new --out", may_hold=nothing)
+    if out.is_dir():
+        out.rmdir()  # Empty: the sweep's folder is made beside it and renamed into place.
+    try:
+        with atomic_dir(out) as made:
+            write_json_atomic(made / SWEEP_FILE, identity)
+            write_text_atomic(made / "spec.toml", spec_text)
+    except FileExistsError:
         raise UserInputError(
-            f"{out}: already exists and is not empty; pass --resume or a new --out"
-        )
-    write_json_atomic(out / SWEEP_FILE, identity)
-    write_text_atomic(out / "spec.toml", spec_text)
+            f"{out}: another sweep created this folder meanwhile; pass --resume or a new --out"
+        ) from None
 
 
 def _with_new_settings(stored: dict, identity: dict) -> dict:
@@ -116,6 +128,7 @@ def run_sweep(args) -> int:
                     val,
                     identity["train_fingerprint"],
                     identity["val_fingerprint"],
+                    Path(args.tensorboard) / name if args.tensorboard else None,
                 )
                 for name in progress(
                     chunk,
@@ -126,8 +139,6 @@ def run_sweep(args) -> int:
                     disable=len(chunk) < PREPARE_BAR_FROM,
                 )
             ]
-            for trial in trials if args.tensorboard else ():
-                trial.spec.tensorboard_dir = Path(args.tensorboard) / trial.name
             train_trials(
                 trials, train, resume=args.resume, label=f"sweep group {number}/{len(groups)}"
             )

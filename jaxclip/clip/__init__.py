@@ -5,7 +5,7 @@ The names a script uses::
 
     from jaxclip.clip import ClipConfig, init_clip, apply_clip, symmetric_infonce_loss
     from jaxclip.clip import ClipRun, init_clip_train_state, clip_train_step, train_clip_run
-    from jaxclip.train.recipe import make_epoch  # make_epoch(ClipRun(config, train_config))
+    from jaxclip.train.runners import make_epoch  # make_epoch(ClipRun(config, train_config))
 """
 
 from jaxclip.clip.config import ClipConfig

@@ -254,9 +254,10 @@ def host_copy(tree):
     replica: no collective, so process 0 alone can write them."""
 
     def local(leaf):
+        # ``device_get`` is an explicit copy, which an epoch's transfer guard allows.
         if isinstance(leaf, jax.Array) and not leaf.is_fully_addressable:
-            return np.asarray(leaf.addressable_data(0))
-        return np.asarray(leaf)
+            return np.asarray(jax.device_get(leaf.addressable_data(0)))
+        return np.asarray(jax.device_get(leaf))
 
     return jax.tree.map(local, tree)
 

@@ -5,7 +5,7 @@ host by the epoch's global permutation (drawn on the device from the run's key, 
 the device-resident epoch draws it), sent over, and trained by one jitted ``lax.scan`` over
 the chunk's steps. The next chunk is gathered while the device works on the current one (JAX
 dispatches asynchronously), so at most two chunks are in flight. Steps, keys and batches are
-those of ``jaxclip.train.recipe.epoch_body``; on CPU the two paths train bitwise alike.
+those of ``jaxclip.train.epoch.epoch_body``; on CPU the two paths train bitwise alike.
 """
 
 import jax
@@ -17,7 +17,7 @@ from jaxclip.data.arrays import read_rows
 from jaxclip.errors import UserInputError, option
 from jaxclip.memory import format_size
 from jaxclip.parallel.distributed import host_copy, is_multi_process
-from jaxclip.train.epoch import epoch_order, partial_batch_rows
+from jaxclip.train.epoch import epoch_order
 
 DATA_ON = ("auto", "device", "host")
 DEFAULT_DATA_ON = "auto"  # Host streaming only where the dataset exceeds the device budget.
@@ -70,31 +70,22 @@ def chunk_steps(data: dict, batch_size: int, budget: int | None, num_batches: in
     return int(min(steps, max(num_batches, 1)))
 
 
-class _HostEpoch:
-    """``run_epoch`` for a host-resident dataset, made by ``jaxclip.train.recipe.make_epoch``;
-    ``fit`` compiles it with ``compile_for``.
+class HostEpoch:
+    """``run_epoch`` for a host-resident dataset, made by ``jaxclip.train.runners.make_epoch``.
 
     ``make_steps(hyper)`` gives ``(step_fn, partial_step_fn)`` of the kind's recipe, built from
     the traced hyperparameters ``hyper``, which every chunk's program takes as inputs, as the
-    device-resident epoch does; so the two train bitwise alike. ``min_partial_rows`` is the
-    kind's. A memory-mapped dataset's rows are read from its files (``fileio.read_rows``), so
-    only the chunks count in the process's memory, never the pages of the map.
+    device-resident epoch does; ``plan_of(num_rows)`` is the kind's ``EpochPlan``; so the two
+    train bitwise alike. A memory-mapped dataset's rows are read from its files
+    (``fileio.read_rows``), so only the chunks count in the process's memory, never the
+    pages of the map.
     """
 
-    def __init__(
-        self,
-        make_steps,
-        hyper: dict,
-        batch_size: int,
-        steps_per_chunk: int,
-        *,
-        min_partial_rows: int = 1,
-        batch_sharding=None,
-    ):
-        self.batch_size, self.steps_per_chunk = batch_size, steps_per_chunk
-        self.min_partial_rows, self.hyper = min_partial_rows, hyper
+    transfers = "allow"  # Streaming is the point: chunks go to the device.
+
+    def __init__(self, make_steps, hyper: dict, plan_of, steps_per_chunk: int, batch_sharding=None):
+        self.plan_of, self.steps_per_chunk, self.hyper = plan_of, steps_per_chunk, hyper
         self.batch_sharding = batch_sharding
-        self.has_partial = make_steps(hyper)[1] is not None  # Builds closures, runs nothing.
 
         def keep_replicated(state):
             # The state leaves every chunk laid out as it came in (replicated), so every
@@ -117,37 +108,35 @@ class _HostEpoch:
         self._chunk = jax.jit(chunk, donate_argnums=0)
         self._order = jax.jit(epoch_order, static_argnums=1)
 
-        def partial(state, batch, key, index, hyper, rows):
-            # The mask is built inside the program from the static row count, as the device
-            # epoch builds it: XLA folds it the same way, so the two round alike.
+        def partial(state, batch, key, hyper, plan):
             _, partial_step_fn = make_steps(hyper)
-            mask = jnp.arange(batch_size) < rows
-            state, metrics = partial_step_fn(state, batch, mask, jax.random.fold_in(key, index))
+            state, metrics = partial_step_fn(
+                state, batch, plan.partial_mask(), plan.partial_key(key)
+            )
             return keep_replicated(state), metrics
 
-        self._partial = jax.jit(partial, donate_argnums=0, static_argnums=5)
+        self._partial = jax.jit(partial, donate_argnums=0, static_argnums=4)
 
     def _chunk_sharding(self):
         """(steps, batch, ...) arrays split over the mesh along the batch axis."""
         spec = jax.sharding.PartitionSpec(None, *self.batch_sharding.spec)
         return jax.sharding.NamedSharding(self.batch_sharding.mesh, spec)
 
-    def _local_columns(self) -> slice:
+    def _local_columns(self, batch_size: int) -> slice:
         """This process's rows of each global batch (all of them with a single process)."""
         if self.batch_sharding is None or not is_multi_process():
             return slice(None)
-        indices = self._chunk_sharding().addressable_devices_indices_map((1, self.batch_size))
+        indices = self._chunk_sharding().addressable_devices_indices_map((1, batch_size))
         starts = [index[1].start or 0 for index in indices.values()]
         stops = [
-            self.batch_size if index[1].stop is None else index[1].stop
-            for index in indices.values()
+            batch_size if index[1].stop is None else index[1].stop for index in indices.values()
         ]
         return slice(min(starts), max(stops))
 
     def _put(self, data: dict, rows: np.ndarray):
         """Gathers this process's rows of ``rows`` (steps, batch) and places them, split over
         the mesh along the batch axis if there is one."""
-        local = self._gather(data, rows[:, self._local_columns()])
+        local = self._gather(data, rows[:, self._local_columns(rows.shape[1])])
         if self.batch_sharding is None:
             return jax.device_put(local)
         sharding = self._chunk_sharding()
@@ -169,58 +158,48 @@ class _HostEpoch:
         }
 
     def compile_for(self, state, data):
-        """Compiles the full-chunk program now (so ``fit`` reports it) and returns the epoch."""
-        num_rows = data["audio"].shape[0]
-        steps = min(self.steps_per_chunk, max(num_rows // self.batch_size, 1))
+        """Compiles the full-chunk program now (so the loop reports it) and returns the epoch."""
+        plan = self.plan_of(data["audio"].shape[0])
+        steps = min(self.steps_per_chunk, max(plan.num_batches, 1))
         template = {
-            key: jax.ShapeDtypeStruct((steps, self.batch_size, *data[key].shape[1:]), np.float32)
+            key: jax.ShapeDtypeStruct((steps, plan.batch_size, *data[key].shape[1:]), np.float32)
             for key in ("audio", "video")
         }
         step_indices = jax.ShapeDtypeStruct((steps,), np.int32)
-        key = jax.eval_shape(lambda s: epoch_order(s, num_rows)[1], state)
+        key = jax.eval_shape(lambda s: epoch_order(s, plan.num_rows)[1], state)
         self._chunk.lower(state, template, step_indices, key, self.hyper).compile()
-        return self.run
+        return self
 
     def __call__(self, state, data):
-        return self.run(state, data)
-
-    def run(self, state, data):
         """One epoch; returns ``(state, metrics)`` with each step's metrics stacked."""
-        num_rows, batch_size = data["audio"].shape[0], self.batch_size
-        num_batches = num_rows // batch_size
-        with jax.transfer_guard("allow"):  # Streaming is the point: chunks go to the device.
-            order, step_key = self._order(state, num_rows)
-            order = host_copy(order)
-            batches = order[: num_batches * batch_size].reshape(num_batches, batch_size)
-            starts = list(range(0, num_batches, self.steps_per_chunk))
-            metrics = []
+        plan = self.plan_of(data["audio"].shape[0])
+        order, step_key = self._order(state, plan.num_rows)
+        order = host_copy(order)
+        batches = plan.full_batches(order)
+        starts = list(range(0, plan.num_batches, self.steps_per_chunk))
+        metrics = []
 
-            def prepare(start):
-                rows = batches[start : start + self.steps_per_chunk]
-                steps = np.arange(start, start + rows.shape[0], dtype=np.int32)
-                return self._put(data, rows), steps
+        def prepare(start):
+            rows = batches[start : start + self.steps_per_chunk]
+            steps = np.arange(start, start + rows.shape[0], dtype=np.int32)
+            return self._put(data, rows), steps
 
-            ready = prepare(starts[0]) if starts else None
-            for index in range(len(starts)):
-                chunk_batches, chunk_steps_ = ready
-                state, chunk_metrics = self._chunk(
-                    state, chunk_batches, chunk_steps_, step_key, self.hyper
-                )
-                metrics.append(chunk_metrics)
-                # Gathered while the device trains the chunk just dispatched; then wait for
-                # that chunk, or asynchronous dispatch would queue every chunk of the epoch
-                # (and hold all their batches) before the first one is done.
-                ready = prepare(starts[index + 1]) if index + 1 < len(starts) else None
-                jax.block_until_ready(chunk_metrics)
-            partial_rows = partial_batch_rows(num_rows, batch_size, self.min_partial_rows)
-            if self.has_partial and partial_rows:
-                tail = order[num_batches * batch_size :]
-                indices = np.concatenate([tail, np.full(batch_size - partial_rows, order[0])])
-                batch = self._put(data, indices[None])
-                batch = jax.tree.map(lambda column: column[0], batch)
-                state, last = self._partial(
-                    state, batch, step_key, num_batches, self.hyper, partial_rows
-                )
-                metrics.append(jax.tree.map(lambda one: one[None], last))
-            stacked = jax.tree.map(lambda *parts: jnp.concatenate(parts), *metrics)
-            return {**state, "epoch": state["epoch"] + 1}, stacked
+        ready = prepare(starts[0]) if starts else None
+        for index in range(len(starts)):
+            chunk_batches, chunk_steps_ = ready
+            state, chunk_metrics = self._chunk(
+                state, chunk_batches, chunk_steps_, step_key, self.hyper
+            )
+            metrics.append(chunk_metrics)
+            # Gathered while the device trains the chunk just dispatched; then wait for that
+            # chunk, or asynchronous dispatch would queue every chunk of the epoch (and hold
+            # all their batches) before the first one is done.
+            ready = prepare(starts[index + 1]) if index + 1 < len(starts) else None
+            jax.block_until_ready(chunk_metrics)
+        if plan.partial_rows:
+            batch = self._put(data, plan.partial_batch(order, np)[None])
+            batch = jax.tree.map(lambda column: column[0], batch)
+            state, last = self._partial(state, batch, step_key, self.hyper, plan)
+            metrics.append(jax.tree.map(lambda one: one[None], last))
+        stacked = jax.tree.map(lambda *parts: jnp.concatenate(parts), *metrics)
+        return {**state, "epoch": state["epoch"] + 1}, stacked

@@ -1,7 +1,7 @@
 """What the training engine asks of a kind of run, the AV-CLIP or the prior.
 
 A kind is its model's configs bound together (a frozen dataclass in ``jaxclip.clip.run`` and
-``prior.training``). The engine (``jaxclip.train.run``, ``jaxclip.train.recipe``, the sweep's
+``prior.training``). The engine (``jaxclip.train.run``, ``jaxclip.train.epoch``, the sweep's
 ``jaxclip.train.trials``) knows nothing else of a model: a new kind of run implements this
 once and trains, resumes, sweeps and records like the others.
 """

@@ -22,7 +22,7 @@ from jaxclip.train.host_epoch import (
 class Placement:
     mesh: Mesh
     host_data: bool  # Streamed from the host in chunks of steps, not held on the devices.
-    epoch_options: dict  # For jaxclip.train.recipe.make_epoch.
+    epoch_options: dict  # For jaxclip.train.runners.make_epoch.
     notes: tuple[str, ...] = ()  # Shown once the run is open.
 
 

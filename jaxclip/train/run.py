@@ -11,19 +11,22 @@ from jaxclip import __version__
 from jaxclip.data.pairs import fingerprint
 from jaxclip.memory import check_fits
 from jaxclip.parallel.devices import replicated
-from jaxclip.parallel.distributed import is_main_process, place_replicated
-from jaxclip.train.epoch import samples_per_epoch
+from jaxclip.parallel.distributed import host_copy, is_main_process, place_replicated
+from jaxclip.train.epoch import require_min_rows, samples_per_epoch
 from jaxclip.train.host_epoch import DEFAULT_DATA_ON
 from jaxclip.train.kind import RunKind
 from jaxclip.train.placement import plan_placement
-from jaxclip.train.recipe import make_epoch, require_min_rows
 from jaxclip.train.rundir import (
     NO_VALIDATION,
+    FitSpec,
+    RunDir,
     configs_of,
     load_finished_run,
     load_run_checkpoint,
+    run_identity,
 )
-from jaxclip.train.trainer import FitSpec, finish_run, fit, open_run, run_identity
+from jaxclip.train.runners import SingleRun, make_epoch
+from jaxclip.train.trainer import Lane, train_lanes
 
 
 def run_record(
@@ -64,10 +67,10 @@ def fit_spec(
     *,
     epochs: int,
     checkpoint_every: int,
-    on_epoch_end=None,
+    tensorboard_dir=None,
 ) -> FitSpec:
-    """What the host loop needs for a run of ``kind`` whose ``run_record`` is ``record`` (a
-    sweep's trials use the same)."""
+    """What the run directory of a run of ``kind`` whose ``run_record`` is ``record`` records
+    (a sweep's trials use the same)."""
     train_config = kind.train_config
     num_rows = train_data["audio"].shape[0]
     return FitSpec(
@@ -79,9 +82,9 @@ def fit_spec(
         evaluate=(lambda state: kind.evaluate(state, val_data)) if val_data is not None else None,
         describe=kind.describe,
         select_best=kind.select_best(val_data is not None),
-        on_epoch_end=on_epoch_end,
         identity=run_identity(record),
         progress_label=f"train-{kind.name}",
+        tensorboard_dir=None if tensorboard_dir is None else Path(tensorboard_dir),
     )
 
 
@@ -148,26 +151,21 @@ def train_run(
         val_data,
         epochs=epochs,
         checkpoint_every=checkpoint_every,
-        on_epoch_end=on_epoch_end,
+        tensorboard_dir=tensorboard_dir,
     )
-    spec.tensorboard_dir = tensorboard_dir
-    run_epoch = make_epoch(kind, **placement.epoch_options)
-    with open_run(spec.run_dir, record, kind.init_state, resume=resume, epochs=epochs) as (
-        state,
-        records,
-        best,
-    ):
-        main = is_main_process()
-        for note in warnings + placement.notes if main else ():
+    run = RunDir(spec, record)
+    with run.open(kind.init_state, resume=resume) as state:
+        for note in warnings + placement.notes if is_main_process() else ():
             print(note, file=sys.stderr)
         arrays = {key: train_data[key] for key in ("audio", "video")}
         where = replicated(placement.mesh)
         if not placement.host_data:  # A memory-mapped DS/ (RowShards) becomes one array here.
             arrays = jax.device_put({k: np.asarray(v) for k, v in arrays.items()}, where)
-        state = fit(spec, run_epoch, place_replicated(state, where), arrays, records, best)
-        if main:
-            finish_run(spec.run_dir, record, epochs)
-    return state
+        state = place_replicated(state, where)
+        runner = SingleRun(make_epoch(kind, **placement.epoch_options), state, arrays)
+        lane = Lane(str(spec.run_dir), run, int(host_copy(state["epoch"])))
+        train_lanes(runner, [lane], label=spec.progress_label, on_epoch_end=on_epoch_end)
+    return runner.state
 
 
 def load_run(run_dir, name: str, kind_of, which: str = "last") -> tuple[RunKind, dict, dict]:

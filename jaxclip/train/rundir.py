@@ -7,27 +7,36 @@ crash the two agree, and a resumed run's metrics equal an uninterrupted run's.
 """
 
 import contextlib
+import dataclasses
 import json
 import math
 import shutil
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
-from jaxclip.errors import UserInputError, option
+import jax
+import jax.numpy as jnp
+
+from jaxclip.crash_hook import crash_point
+from jaxclip.errors import UserInputError, field, option
 from jaxclip.fileio import (
+    STAGING_MARK,
+    atomic_dir,
     check_out_dir,
     first_difference,
+    nothing,
     read_json,
     write_json_atomic,
     write_text_atomic,
 )
-from jaxclip.runlock import is_unlocked, raise_if_locked
-from jaxclip.train.checkpoint import load_checkpoint, read_checkpoint
+from jaxclip.parallel.distributed import is_main_process
+from jaxclip.runlock import is_unlocked, lock_run_dir, raise_if_locked
+from jaxclip.train.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
 
 RUN_FILE = "run.json"
 METRICS_FILE = "metrics.jsonl"
 NO_VALIDATION = "none"  # A run's val_fingerprint when it has no validation data.
-STAGING_MARK = ".new-"  # A new run is built in ``.RUN.new-PID`` and renamed into place.
 DIVERGED = "diverged"  # run.json's record of the epoch whose loss was not finite.
 # How a divergence names the loss that was not finite.
 LOSS_WORDS = {"train_loss": "training loss", "val_loss": "validation loss"}
@@ -37,22 +46,14 @@ def checkpoint_path(run_dir, which: str = "last") -> Path:
     return Path(run_dir) / "checkpoints" / f"{which}.npz"
 
 
-def staging_dir(run_dir, pid: int) -> Path:
-    run_dir = Path(run_dir)
-    return run_dir.parent / f".{run_dir.name}{STAGING_MARK}{pid}"
-
-
 def check_new_run_dir(run_dir) -> None:
     """A new run needs a missing or empty directory; an empty one is removed (the run is built
     beside it and renamed into place)."""
-    run_dir = check_out_dir(run_dir)
+    advice = f"pass {option('resume')} to continue it or choose a new {option('out')}"
+    run_dir = check_out_dir(run_dir, advice)
     if run_dir.is_dir():
         raise_if_locked(run_dir)
-        if any(run_dir.iterdir()):
-            raise UserInputError(
-                f"{run_dir}: already exists and is not empty; pass {option('resume')} to continue "
-                f"it or choose a new {option('out')}"
-            )
+        check_out_dir(run_dir, advice, may_hold=nothing)
         run_dir.rmdir()
 
 
@@ -261,3 +262,247 @@ def load_run_checkpoint(run_dir, record: dict, template, which: str = "last"):
     state, meta = load_checkpoint(path, template)
     check_checkpoint_identity(meta, record, path)
     return state
+
+
+def run_identity(record: dict) -> dict:
+    """What a checkpoint records about its run, so a lone file still says what made it."""
+    return {
+        "kind": record["kind"],
+        "config": record["config"],
+        "data_fingerprint": record["data_fingerprint"],
+    }
+
+
+@dataclasses.dataclass(frozen=True)
+class FitSpec:
+    """What a run directory records of one kind of training run, epoch by epoch."""
+
+    run_dir: Path
+    epochs: int
+    checkpoint_every: int
+    samples_per_epoch: int
+    learning_rate: float
+    # state -> dict of validation metrics (host floats); None when there is no validation set.
+    evaluate: Callable[[dict], dict] | None = None
+    # state -> extra per-epoch fields such as the logit scale.
+    describe: Callable[[dict], dict] = lambda state: {}
+    # Metric to minimise for the ``best`` checkpoint (e.g. "val_loss"); None keeps only ``last``.
+    select_best: str | None = None
+    progress_label: str = "train"
+    # Stored in every checkpoint beside the epoch: the run's config and data fingerprint.
+    identity: dict = dataclasses.field(default_factory=dict)
+    # Where each epoch's metrics also go as TensorBoard scalars (jaxclip.train.scalars).
+    tensorboard_dir: Path | None = None
+
+
+class DivergedEpoch(Exception):
+    """An epoch whose training or validation loss was not finite (``RunDir.record_epoch``)."""
+
+    def __init__(self, epoch: int, metric: str, value: float):
+        super().__init__(f"epoch {epoch}: {LOSS_WORDS[metric]} is {value}")
+        self.epoch, self.metric, self.value = epoch, metric, value
+
+
+# The validation losses that diverge a run when they are not finite (the AV-CLIP's and the
+# prior's ``val_loss``; the retrieval scores of a diverged model are merely low).
+DIVERGING_VALIDATION = ("val_loss",)
+
+
+@dataclasses.dataclass
+class BestEpoch:
+    """The best epoch so far: what ``last`` records of it (``meta``: value, epoch, metric),
+    and its state until a checkpoint writes it.
+
+    ``best.npz`` is written with ``last``, not at every improvement: early in a run almost
+    every epoch improves, and a file per epoch is most of a short epoch's bookkeeping. A crash
+    loses nothing resume needs, since a resumed run retrains and re-finds the epochs after
+    ``last``. The held state is a device copy, because the next epoch donates the live one.
+    """
+
+    meta: dict = dataclasses.field(default_factory=dict)
+    pending: dict | None = None
+
+    def offer(self, metric: str | None, epoch: int, record: dict, state: dict) -> None:
+        if metric and record[metric] < self.meta.get("value", math.inf):
+            self.meta = {"value": record[metric], "epoch": epoch, "metric": metric}
+            self.pending = jax.tree.map(jnp.copy, state)
+
+
+class RunDir:
+    """One run's directory while it trains: ``open`` it (new or resumed, under its lock),
+    ``record_epoch`` each trained epoch (its metrics line, ``best`` and ``last`` when due),
+    then ``finish``. The host loop (``jaxclip.train.trainer``) only calls these.
+
+    ``record`` is the run's ``run.json``. With several processes, process 0 alone writes; the
+    others open the run only to read their starting state.
+    """
+
+    def __init__(self, spec: FitSpec, record: dict):
+        self.spec, self.record = spec, record
+        self.best = BestEpoch()
+        self.saved_epoch = 0  # The epoch of ``last`` on disk.
+        self.scalars = None  # The open ScalarLog while the run trains, if it has one.
+
+    @property
+    def path(self) -> Path:
+        return self.spec.run_dir
+
+    @contextlib.contextmanager
+    def open(self, init_state: Callable[[], dict], *, resume: bool):
+        """Starts a new run or resumes one; yields its state, holding the run's lock (and its
+        TensorBoard log) until the block ends.
+
+        Everything is validated before the first write, so a refused invocation writes
+        nothing. A new run is built in a hidden sibling (run record, epoch-0 checkpoint, empty
+        metrics) and renamed into place, so a failure there leaves no half-made run directory.
+        """
+        template = jax.eval_shape(init_state)
+        if not is_main_process():
+            if resume:
+                yield self._resumed(template, prepare_resume(self.path, self.record))
+            else:
+                yield init_state()
+            return
+        if resume:
+            lock = lock_run_dir(self.path) if self.path.is_dir() else None
+            try:
+                stored = prepare_resume(self.path, self.record)
+                state = self._resumed(template, stored)
+                remove_stale_temporaries(self.path)
+                write_metrics(self.path, self._records)  # Drops lines past the checkpoint.
+                # A resumed run trains on from its last checkpoint: an old divergence is history.
+                kept = {key: value for key, value in stored.items() if key != DIVERGED}
+                write_run_record(self.path, {**kept, "epochs": self.spec.epochs, "finished": False})
+                with self._scalars():
+                    yield state
+            finally:
+                if lock:
+                    lock.release()
+            return
+        check_new_run_dir(self.path)
+        state = init_state()
+        lock = self._create(state)
+        try:
+            with self._scalars():
+                yield state
+        finally:
+            lock.release()
+
+    def _resumed(self, template, stored: dict) -> dict:
+        """Loads ``last`` and the metrics up to its epoch. Read-only: the checkpoint must belong
+        to this run, and the run may not have fewer epochs than it, before anything changes."""
+        path = checkpoint_path(self.path)
+        state, meta = load_checkpoint(path, template)
+        check_checkpoint_identity(meta, stored, path)
+        if self.spec.epochs < meta["epoch"]:
+            raise UserInputError(
+                f"{self.path}: {field('epochs')} {self.spec.epochs} is fewer than the "
+                f"{meta['epoch']} epochs its checkpoint has; a resumed run can only grow"
+            )
+        self._records = [r for r in read_metrics(self.path) if r["epoch"] <= meta["epoch"]]
+        self.best, self.saved_epoch = BestEpoch(meta.get("best", {})), meta["epoch"]
+        return jax.device_put(state)
+
+    def _create(self, state: dict):
+        """Builds the new run in a hidden sibling and renames it into place; returns its lock,
+        whose open file moves with the folder."""
+        remove_stale_staging(self.path)
+        lock = None
+        try:
+            with atomic_dir(self.path) as staging:
+                lock = lock_run_dir(staging, shown_as=self.path)
+                write_run_record(
+                    staging, {**self.record, "epochs": self.spec.epochs, "finished": False}
+                )
+                meta = {**run_identity(self.record), "epoch": 0, "best": {}}
+                save_checkpoint(checkpoint_path(staging), state, meta)
+                write_metrics(staging, [])
+        except FileExistsError:
+            lock.release()
+            raise UserInputError(
+                f"{self.path}: another process created this run meanwhile; "
+                f"pass {option('resume')} to continue it or choose a new {option('out')}"
+            ) from None
+        except BaseException:
+            if lock:
+                lock.release()
+            raise
+        return lock
+
+    @contextlib.contextmanager
+    def _scalars(self):
+        if self.spec.tensorboard_dir is None:
+            yield
+            return
+        from jaxclip.train.scalars import ScalarLog
+
+        self.scalars = ScalarLog(self.spec.tensorboard_dir, self.saved_epoch + 1)
+        try:
+            yield
+        finally:
+            self.scalars.close()
+            self.scalars = None
+
+    def record_epoch(self, epoch: int, train: dict, state: dict, seconds: float) -> dict:
+        """A trained epoch's bookkeeping: its metrics line and its checkpoints; returns the line.
+
+        A non-finite training loss, or a non-finite validation loss, writes nothing of the
+        epoch, only the best epoch held since the last checkpoint (so the last good
+        checkpoint and its best stay) and the divergence in ``run.json``; then raises
+        ``DivergedEpoch``. The line goes in before the checkpoint that covers it, and a resume
+        truncates the file to the checkpoint's epoch, so a crash anywhere leaves the two
+        agreeing; ``best`` goes in before the ``last`` that names it.
+        """
+        record = None
+        if math.isfinite(train["loss"]):
+            record = self._epoch_line(epoch, train, state, seconds)
+        bad = ("train_loss", train["loss"]) if record is None else _diverging_validation(record)
+        if bad:
+            self.write_best()
+            mark_diverged(self.path, epoch, *bad)
+            raise DivergedEpoch(epoch, *bad)
+        append_metrics(self.path, record)
+        if self.scalars is not None:
+            self.scalars.write(record)
+        crash_point("metrics-appended", epoch)
+        self.best.offer(self.spec.select_best, epoch, record, state)
+        if self.is_checkpoint_epoch(epoch):
+            self.write_best()
+            meta = {**self.spec.identity, "epoch": epoch, "best": self.best.meta}
+            save_checkpoint(checkpoint_path(self.path), state, meta)
+            self.saved_epoch = epoch
+            crash_point("checkpoint-renamed", epoch)
+        return record
+
+    def _epoch_line(self, epoch: int, train: dict, state: dict, seconds: float) -> dict:
+        """One line of ``metrics.jsonl``: training means, validation, extras, timing."""
+        spec = self.spec
+        return {
+            "epoch": epoch,
+            **{f"train_{key}": value for key, value in train.items()},
+            **(spec.evaluate(state) if spec.evaluate else {}),
+            **spec.describe(state),
+            "lr": spec.learning_rate,
+            "samples_per_s": spec.samples_per_epoch / seconds,
+            "epoch_seconds": seconds,
+        }
+
+    def write_best(self) -> None:
+        """Writes a held best state to ``best.npz`` (nothing when there is none)."""
+        if self.best.pending is not None:
+            meta = {**self.spec.identity, "epoch": self.best.meta["epoch"]}
+            save_checkpoint(checkpoint_path(self.path, "best"), self.best.pending, meta)
+            self.best.pending = None
+
+    def is_checkpoint_epoch(self, epoch: int) -> bool:
+        return epoch % self.spec.checkpoint_every == 0 or epoch == self.spec.epochs
+
+    def finish(self) -> None:
+        write_run_record(self.path, {**self.record, "epochs": self.spec.epochs, "finished": True})
+
+
+def _diverging_validation(record: dict) -> tuple[str, float] | None:
+    for metric in DIVERGING_VALIDATION:
+        if metric in record and not math.isfinite(record[metric]):
+            return metric, record[metric]
+    return None

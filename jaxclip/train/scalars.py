@@ -5,8 +5,6 @@ imported only when a run asks for scalars. Every numeric field of an epoch's met
 one scalar, tagged with the field's name, at the epoch as its step.
 """
 
-import contextlib
-
 from jaxclip.errors import UserInputError, option
 from jaxclip.fileio import check_out_dir
 
@@ -36,12 +34,14 @@ def purge_step(first_epoch: int) -> int | None:
 class ScalarLog:
     """One run's event file. ``first_epoch`` > 1 is a resume: the events of that epoch and
     later, written before the run was stopped, are purged so TensorBoard shows each epoch
-    once, as metrics.jsonl (truncated to its checkpoint) does."""
+    once, as metrics.jsonl (truncated to its checkpoint) does. ``make_writer``: a class with
+    SummaryWriter's constructor, ``add_scalar``, ``flush`` and ``close`` (tensorboardX's by
+    default)."""
 
-    def __init__(self, log_dir, first_epoch: int):
-        from tensorboardX import SummaryWriter
-
-        self.writer = SummaryWriter(str(log_dir), purge_step=purge_step(first_epoch))
+    def __init__(self, log_dir, first_epoch: int, make_writer=None):
+        if make_writer is None:
+            from tensorboardX import SummaryWriter as make_writer
+        self.writer = make_writer(str(log_dir), purge_step=purge_step(first_epoch))
 
     def write(self, record: dict) -> None:
         for key, value in record.items():
@@ -51,20 +51,3 @@ class ScalarLog:
 
     def close(self) -> None:
         self.writer.close()
-
-
-@contextlib.contextmanager
-def scalar_logs(runs):
-    """Opens a ScalarLog (as ``spec.scalars``) for every ``(FitSpec, next epoch)`` whose spec
-    has a ``tensorboard_dir``; closes them all on the way out."""
-    opened = []
-    try:
-        for spec, first in runs:
-            if spec.tensorboard_dir is not None:
-                spec.scalars = ScalarLog(spec.tensorboard_dir, first)
-                opened.append(spec)
-        yield
-    finally:
-        for spec in opened:
-            spec.scalars.close()
-            spec.scalars = None

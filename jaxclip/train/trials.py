@@ -22,9 +22,6 @@ its device count.
 import contextlib
 import dataclasses
 import functools
-import math
-import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -32,38 +29,29 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
-from tqdm import tqdm
 
 from jaxclip.fileio import read_json
-from jaxclip.progress import progress
 from jaxclip.train.cpu_layout import in_turn_for, side_by_side_for
+from jaxclip.train.epoch import epoch_body
 from jaxclip.train.kind import RunKind
-from jaxclip.train.recipe import epoch_body
 from jaxclip.train.run import fit_spec, run_record, validation_fingerprint
-from jaxclip.train.rundir import LOSS_WORDS, RUN_FILE, checkpoint_path, divergence_of
-from jaxclip.train.scalars import scalar_logs
-from jaxclip.train.trainer import (
-    BestEpoch,
-    DivergedEpoch,
-    FitSpec,
-    book_epoch,
-    finish_run,
-    open_run,
-)
+from jaxclip.train.rundir import RUN_FILE, RunDir, checkpoint_path, divergence_of
+from jaxclip.train.trainer import Lane, train_lanes
 
 
 @dataclasses.dataclass
 class Trial:
     """One run of a group: its kind (whose ``hyper_of`` gives its traced hyperparameters, the
-    same keys for every trial of a group), where it lives and what its single run would
-    record (``jaxclip.train.run.fit_spec`` and ``run_record``), and its epoch count."""
+    same keys for every trial of a group) and its run directory, which records what its
+    single run would (``jaxclip.train.run.fit_spec`` and ``run_record``)."""
 
     name: str
     kind: RunKind
-    spec: FitSpec
-    record: dict
-    epochs: int
-    diverged: bool = False
+    run: RunDir
+
+    @property
+    def epochs(self) -> int:
+        return self.run.spec.epochs
 
 
 def make_trial(
@@ -77,22 +65,30 @@ def make_trial(
     checkpoint_every,
     train_fingerprint=None,
     val_fingerprint=None,
+    tensorboard_dir=None,
 ) -> Trial:
     """The trial that trains as the single run of ``kind`` in ``run_dir`` would (its
     ``run.json`` too: the fingerprints, when not given, are taken of ``train`` and ``val``)."""
     val_fingerprint = val_fingerprint or validation_fingerprint(val)
     record = run_record(kind, train, train_fingerprint, val_fingerprint)
     spec = fit_spec(
-        kind, run_dir, record, train, val, epochs=epochs, checkpoint_every=checkpoint_every
+        kind,
+        run_dir,
+        record,
+        train,
+        val,
+        epochs=epochs,
+        checkpoint_every=checkpoint_every,
+        tensorboard_dir=tensorboard_dir,
     )
-    return Trial(name=name, kind=kind, spec=spec, record=record, epochs=epochs)
+    return Trial(name=name, kind=kind, run=RunDir(spec, record))
 
 
 def is_finished(trial: Trial) -> bool:
     """Whether the trial has nothing left to train: it finished its epochs, or it diverged
     (``run.json`` records where; training it again would only diverge again)."""
-    run_file = trial.spec.run_dir / RUN_FILE
-    if not run_file.is_file() or not checkpoint_path(trial.spec.run_dir).is_file():
+    run_file = trial.run.path / RUN_FILE
+    if not run_file.is_file() or not checkpoint_path(trial.run.path).is_file():
         return False
     record = read_json(run_file)
     if not isinstance(record, dict):
@@ -201,16 +197,38 @@ def place_group(states, hyper, limits, data, mesh: Mesh | None):
     )
 
 
-class _AtOnce:
+def _count(items, noun: str) -> str:
+    return f"{len(items)} {noun}{'s' if len(items) > 1 else ''}"
+
+
+class GroupRunner:
+    """What the two layouts of a group share: the compile line and the one-trial splitter."""
+
+    transfers = "disallow"
+
+    def compile(self) -> None:
+        self.compiled = (
+            jax.jit(self.body, donate_argnums=0)
+            .lower(*self.example, jnp.int32(1), self.data)
+            .compile()
+        )
+
+    @property
+    def compiled_what(self) -> str:
+        devices = _count(self.devices, self.devices[0].platform + " device")
+        return f"one epoch of {_count(self.trials, 'trial')} ({self.layout} on {devices})"
+
+
+class AtOnce(GroupRunner):
     """A group's trials stacked on a trial axis: one program advances them all an epoch."""
 
-    def __init__(self, make_body, states, todo, data, devices):
-        self.devices = devices
+    def __init__(self, make_body, states, trials, data, devices):
+        self.devices, self.trials = devices, trials
         mesh = trial_mesh(devices)
         self.replicated = devices[0] if mesh is None else NamedSharding(mesh, PartitionSpec())
-        padding = -len(todo) % len(devices)
-        lanes = todo + [todo[0]] * padding  # Padded lanes never advance: their limit is 0.
-        limits = jnp.asarray([t.epochs for t in todo] + [0] * padding, jnp.int32)
+        padding = -len(trials) % len(devices)
+        lanes = trials + [trials[0]] * padding  # Padded lanes never advance: their limit is 0.
+        limits = jnp.asarray([t.epochs for t in trials] + [0] * padding, jnp.int32)
         self.stacked, self.hyper, self.limits, self.data = place_group(
             stack_trials(states + [states[0]] * padding),
             hyper_arrays([t.kind for t in lanes]),
@@ -218,71 +236,57 @@ class _AtOnce:
             data,
             mesh,
         )
-        side_by_side = side_by_side_for(devices, len(todo))
+        side_by_side = side_by_side_for(devices, len(trials))
         self.layout = "side by side" if side_by_side else "vmapped"
-        body = group_epoch_fn(make_body, side_by_side=side_by_side, mesh=mesh)
-        started = time.perf_counter()
-        self.compiled = (
-            jax.jit(body, donate_argnums=0)
-            .lower(self.stacked, self.hyper, self.limits, jnp.int32(1), self.data)
-            .compile()
-        )
-        self.compile_seconds = time.perf_counter() - started
-        self.split = lane_splitter(len(todo))
+        self.body = group_epoch_fn(make_body, side_by_side=side_by_side, mesh=mesh)
+        self.example = (self.stacked, self.hyper, self.limits)
+        self.split = lane_splitter(len(trials))
 
     def advance(self, epoch: int, active: list[bool]):
-        """(the epoch's metrics on the host by trial, each trial's state after it); the
-        inactive trials' lanes compute and keep their state. Every copy between host and
-        devices here is explicit: the epoch number in, the metrics out."""
+        """Every lane computes; an inactive one keeps its state (its limit or its epoch)."""
         del active
         epoch = jax.device_put(np.int32(epoch), self.replicated)
         self.stacked, metrics = self.compiled(
             self.stacked, self.hyper, self.limits, epoch, self.data
         )
-        return jax.device_get(metrics), self.split(self.stacked)
+        host = jax.device_get(metrics)
+        by_lane = [
+            {key: value[lane] for key, value in host.items()} for lane in range(len(self.trials))
+        ]
+        return by_lane, self.split(self.stacked)
 
 
-class _InTurn:
+class InTurn(GroupRunner):
     """A group's trials one after another each epoch, all through one trial's compiled epoch:
     the program of a single run, compiled once for the group."""
 
     layout = "in turn"
 
-    def __init__(self, make_body, states, todo, data, device):
-        self.devices = [device]
+    def __init__(self, make_body, states, trials, data, device):
+        self.devices, self.trials = [device], trials
         self.data = jax.device_put(data, device)
         self.lanes = [
             jax.device_put(
                 (stack_trials([state]), hyper_arrays([trial.kind]), jnp.asarray([trial.epochs])),
                 device,
             )
-            for state, trial in zip(states, todo, strict=True)
+            for state, trial in zip(states, trials, strict=True)
         ]
-        body = group_epoch_fn(make_body, side_by_side=True)
-        stacked, hyper, limits = self.lanes[0]
-        started = time.perf_counter()
-        self.compiled = (
-            jax.jit(body, donate_argnums=0)
-            .lower(stacked, hyper, limits, jnp.int32(1), self.data)
-            .compile()
-        )
-        self.compile_seconds = time.perf_counter() - started
+        self.body = group_epoch_fn(make_body, side_by_side=True)
+        self.example = self.lanes[0]
         self.split = lane_splitter(1)
 
     def advance(self, epoch: int, active: list[bool]):
-        """As ``_AtOnce.advance``; an inactive trial (finished, diverged or behind) is not run."""
+        """An inactive trial (finished, diverged or behind) is not run."""
         epoch = jax.device_put(np.int32(epoch), self.devices[0])
-        metrics = {}
+        metrics = [None] * len(self.lanes)
         for index, (stacked, hyper, limits) in enumerate(self.lanes):
             if not active[index]:
                 continue
             stacked, trial_metrics = self.compiled(stacked, hyper, limits, epoch, self.data)
             self.lanes[index] = (stacked, hyper, limits)
-            metrics[index] = jax.device_get(trial_metrics)
-        keys = next(iter(metrics.values()), {})
-        host = {key: [metrics[i][key][0] if i in metrics else None for i in range(len(active))]
-                for key in keys}  # fmt: skip
-        return host, [self.split(stacked)[0] for stacked, _, _ in self.lanes]
+            metrics[index] = {key: value[0] for key, value in jax.device_get(trial_metrics).items()}
+        return metrics, [self.split(stacked)[0] for stacked, _, _ in self.lanes]
 
 
 def train_trials(
@@ -295,12 +299,12 @@ def train_trials(
     on_epoch_end=None,
 ) -> list[Trial]:
     """Trains one group (trials of one kind, of equal shapes and batch size) to each trial's
-    epochs, with the epoch of their kind (``jaxclip.train.recipe.epoch_body``).
+    epochs, with the epoch of their kind (``jaxclip.train.epoch.epoch_body``), through the
+    host loop of a single run (``jaxclip.train.trainer``).
 
     One trial's training step's work (``RunKind.step_flops``) picks the layout on a CPU (see
-    ``in_turn_for``). Each trained epoch runs under ``transfer_guard("disallow")``, as a
-    single run's does, and is booked per trial by the single run's ``book_epoch``. Finished
-    and diverged trials are left alone on resume. Returns the trials that trained here.
+    ``in_turn_for``). Finished and diverged trials are left alone on resume. Returns the
+    trials that trained here.
     """
     todo = [t for t in trials if not (resume and is_finished(t))]
     if not todo:
@@ -308,85 +312,21 @@ def train_trials(
     devices = group_devices(devices or jax.local_devices(), len(todo))
     kind = todo[0].kind
     make_body = functools.partial(epoch_body, kind)
-    in_turn = in_turn_for(devices, kind.step_flops())
     with contextlib.ExitStack() as stack:
-        opened = [
+        states = [
             stack.enter_context(
-                open_run(
-                    t.spec.run_dir,
-                    t.record,
-                    t.kind.init_state,
-                    resume=resume and (t.spec.run_dir / RUN_FILE).is_file(),
-                    epochs=t.epochs,
-                )
+                t.run.open(t.kind.init_state, resume=resume and (t.run.path / RUN_FILE).is_file())
             )
             for t in todo
         ]
-        states = [state for state, _, _ in opened]
-        bests = [BestEpoch(best) for _, _, best in opened]
-        scores = [math.inf] * len(todo)  # Each trial's lowest validation (or training) loss.
-        done = [int(state["epoch"]) for state in states]
-        stack.enter_context(scalar_logs((t.spec, d + 1) for t, d in zip(todo, done, strict=True)))
         data = {"audio": train_data["audio"], "video": train_data["video"]}
-        if in_turn:
-            group = _InTurn(make_body, states, todo, data, devices[0])
+        if in_turn_for(devices, kind.step_flops()):
+            runner = InTurn(make_body, states, todo, data, devices[0])
         else:
-            group = _AtOnce(make_body, states, todo, data, devices)
-        print(
-            f"{label}: compiled one epoch of {_count(todo, 'trial')} ({group.layout} on "
-            f"{_count(group.devices, group.devices[0].platform + ' device')}) in "
-            f"{group.compile_seconds:.1f} s",
-            file=sys.stderr,
-        )
-        first, last = min(done), max(t.epochs for t in todo)
-        bar = progress(total=last, initial=first, desc=label, unit="epoch", file=sys.stderr)
-        try:
-            for epoch in range(first + 1, last + 1):
-                active = [
-                    not trial.diverged and done[lane] == epoch - 1 and epoch <= trial.epochs
-                    for lane, trial in enumerate(todo)
-                ]
-                started = time.perf_counter()
-                # Any hidden host<->device copy inside the epoch would be a bug: make it raise.
-                with jax.transfer_guard("disallow"):
-                    host, lane_states = group.advance(epoch, active)
-                seconds = time.perf_counter() - started
-                for lane, trial in enumerate(todo):
-                    if not active[lane]:
-                        continue
-                    train = {key: float(np.mean(value[lane])) for key, value in host.items()}
-                    try:
-                        record = book_epoch(
-                            trial.spec, epoch, train, lane_states[lane], seconds, bests[lane]
-                        )
-                    except DivergedEpoch as stop:
-                        trial.diverged = True
-                        tqdm.write(
-                            f"warning: {trial.name}: {LOSS_WORDS[stop.metric]} is {stop.value} "
-                            f"at epoch {epoch}; the trial stops, its last good checkpoint is kept",
-                            file=sys.stderr,
-                        )
-                        continue
-                    scores[lane] = min(scores[lane], record.get("val_loss", record["train_loss"]))
-                    done[lane] = epoch
-                    if epoch == trial.epochs:
-                        finish_run(trial.spec.run_dir, trial.record, trial.epochs)
-                bar.set_postfix(_best_so_far(todo, scores), refresh=False)
-                bar.update(1)
-                if on_epoch_end:
-                    on_epoch_end(epoch)
-        finally:
-            bar.close()
+            runner = AtOnce(make_body, states, todo, data, devices)
+        lanes = [Lane(t.name, t.run, int(s["epoch"])) for t, s in zip(todo, states, strict=True)]
+        train_lanes(runner, lanes, label=label, trials=True, on_epoch_end=on_epoch_end)
     return todo
-
-
-def _count(items, noun: str) -> str:
-    return f"{len(items)} {noun}{'s' if len(items) > 1 else ''}"
-
-
-def _best_so_far(trials: list[Trial], scores: list[float]) -> dict:
-    value, name = min(zip(scores, (t.name for t in trials), strict=True))
-    return {"best": f"{name} {value:.4f}"} if math.isfinite(value) else {}
 
 
 def trial_dir(sweep_dir, name: str) -> Path:

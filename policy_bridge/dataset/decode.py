@@ -44,12 +44,15 @@ class PreparedVideo:
     streams: dict
 
 
-def prepare_video(path: Path, settings) -> PreparedVideo:
+def prepare_video(
+    path: Path, settings, read_audio=decode_audio, read_video=probe_video
+) -> PreparedVideo:
     """Reads both streams on the container's clock and picks the windows: those in the span
     where both have data, dropping (and counting) any that overlaps a hole of either stream.
-    MediaError when no window is left."""
-    audio = decode_audio(path, settings.audio_stream)
-    video = probe_video(path, settings.held_frame_seconds)
+    MediaError when no window is left. ``read_audio(path, stream)`` and ``read_video(path,
+    held_frame_seconds)`` read the streams (``decode_audio``, ``probe_video``)."""
+    audio = read_audio(path, settings.audio_stream)
+    video = read_video(path, settings.held_frame_seconds)
     starts, dropped = paired_window_starts(
         (audio.span, video.span), settings.skip_seconds, settings.overlap
     )
@@ -80,22 +83,29 @@ def video_frames(path: Path, prepared: PreparedVideo, settings):
     )
 
 
-def default_decode_workers(device: str = "cuda") -> int:
-    """With the encoders on a GPU, one decoding process per usable core but the encoder's.
-    On a CPU, none: torch's encoders already keep every core busy, and a decoder beside them
-    only takes cores from them (``bench dataset`` measures both)."""
-    from jaxclip.parallel.devices import usable_cores
-
+def default_decode_workers(device: str = "cuda", cores: int | None = None) -> int:
+    """With the encoders on a GPU, one decoding process per usable core (``cores``, by
+    default this host's) but the encoder's. On a CPU, none: torch's encoders already keep
+    every core busy, and a decoder beside them only takes cores from them (``bench dataset``
+    measures both)."""
     if not str(device).startswith("cuda"):
         return 0
-    return max(usable_cores() - 1, 0)
+    if cores is None:
+        from jaxclip.parallel.devices import usable_cores
+
+        cores = usable_cores()
+    return max(cores - 1, 0)
 
 
-def decoded_videos(jobs, settings, workers: int):
+def decoded_videos(
+    jobs, settings, workers: int, start=None, poll_seconds: float = WORKER_POLL_SECONDS
+):
     """Yields ``(episode, prepared, frames)`` for ``jobs`` (episode, path) in order;
     ``prepared`` is a PreparedVideo or the MediaError that skips the video, ``frames`` its
     (tick, frame) pairs (which may raise MediaError too). Each ``frames`` must be read to its
-    end, or left, before the next video is asked for."""
+    end, or left, before the next video is asked for. ``start``: what starts the workers
+    (``start_workers``); ``poll_seconds``: how often a waiting encoder checks that its worker
+    still lives."""
     if workers == 0:
         for episode, path in jobs:
             try:
@@ -105,13 +115,17 @@ def decoded_videos(jobs, settings, workers: int):
                 continue
             yield episode, prepared, video_frames(path, prepared, settings)
         return
-    yield from _from_workers(jobs, settings, workers)
+    yield from _from_workers(jobs, settings, workers, start or start_workers, poll_seconds)
 
 
-def start_workers(jobs, settings, count: int):
+START_METHOD = "spawn"  # No fork of a process holding torch's threads: a forked child hangs.
+
+
+def start_workers(jobs, settings, count: int, context=None):
     """(queues, processes) of ``count`` started decode workers, worker k taking every k-th of
-    ``jobs`` (episode, path) and sending its messages through the k-th queue."""
-    context = multiprocessing.get_context("spawn")  # No fork of a process holding torch.
+    ``jobs`` (episode, path) and sending its messages through the k-th queue. ``context``:
+    multiprocessing's, by ``START_METHOD``."""
+    context = context or multiprocessing.get_context(START_METHOD)
     queues = [context.Queue(maxsize=QUEUE_MESSAGES) for _ in range(count)]
     processes = [
         context.Process(
@@ -126,12 +140,13 @@ def start_workers(jobs, settings, count: int):
     return queues, processes
 
 
-def _from_workers(jobs, settings, workers: int):
+def _from_workers(jobs, settings, workers: int, start, poll_seconds: float):
     count = min(workers, len(jobs))
-    queues, processes = start_workers(jobs, settings, count)
+    queues, processes = start(jobs, settings, count)
     try:
         for index, (episode, _) in enumerate(jobs):
-            messages = _Messages(queues[index % count], processes[index % count], episode)
+            worker = index % count
+            messages = _Messages(queues[worker], processes[worker], episode, poll_seconds)
             kind, payload = messages.next()
             if kind == "skipped":
                 yield episode, MediaError(payload), iter(())
@@ -153,11 +168,12 @@ class _Messages:
     queue: object
     process: object
     episode: int
+    poll_seconds: float = WORKER_POLL_SECONDS
 
     def next(self):
         while True:
             try:
-                kind, episode, payload = self.queue.get(timeout=WORKER_POLL_SECONDS)
+                kind, episode, payload = self.queue.get(timeout=self.poll_seconds)
             except queue_module.Empty:
                 if not self.process.is_alive():
                     raise RuntimeError(
@@ -181,18 +197,19 @@ class _Messages:
             yield from zip(ticks.tolist(), frames, strict=True)
 
 
-def _exit_with_parent() -> None:
+def _exit_with_parent(parent_process=multiprocessing.parent_process, exit=os._exit) -> None:
     """Ends this worker once the process that started it is gone, however it died (a kill -9,
     the OOM killer): a worker blocked on its full queue would otherwise wait forever."""
-    parent = multiprocessing.parent_process()
+    parent = parent_process()
     if parent is not None:
         multiprocessing.connection.wait([parent.sentinel])
-        os._exit(1)  # Not sys.exit: the queue's feeder thread may be blocked on a full pipe.
+        exit(1)  # Not sys.exit: the queue's feeder thread may be blocked on a full pipe.
 
 
-def _work(jobs, settings, queue) -> None:
-    """A worker: decodes its videos one after another and sends each in order."""
-    threading.Thread(target=_exit_with_parent, daemon=True).start()
+def _work(jobs, settings, queue, frame_chunk: int = FRAME_CHUNK, watch=_exit_with_parent) -> None:
+    """A worker: decodes its videos one after another and sends each in order, its frames in
+    chunks of ``frame_chunk``; ``watch`` runs on a daemon thread (it ends an orphaned worker)."""
+    threading.Thread(target=watch, daemon=True).start()
     for episode, path in jobs:
         path = Path(path)
         try:
@@ -202,7 +219,7 @@ def _work(jobs, settings, queue) -> None:
             for tick, frame in video_frames(path, prepared, settings):
                 ticks.append(tick)
                 frames.append(frame)
-                if len(frames) == FRAME_CHUNK:
+                if len(frames) == frame_chunk:
                     queue.put(("frames", episode, (np.asarray(ticks), np.stack(frames))))
                     ticks, frames = [], []
             if frames:

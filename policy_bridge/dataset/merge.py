@@ -31,7 +31,13 @@ from jaxclip.data.dataset_dir import (
     shard_problem,
 )
 from jaxclip.errors import UserInputError, option
-from jaxclip.fileio import atomic_path, check_out_dir, read_json, write_json_atomic
+from jaxclip.fileio import (
+    atomic_dir,
+    atomic_path,
+    check_out_dir,
+    read_json,
+    write_json_atomic,
+)
 from jaxclip.runlock import lock_run_dir
 from policy_bridge.dataset.build_identity import build_difference
 
@@ -188,15 +194,27 @@ def merge_datasets(inputs, out) -> dict:
             )
     if (out / MANIFEST_FILE).is_file() and read_json(out / MANIFEST_FILE) != manifest:
         raise UserInputError(f"{out}: already holds another build's {MANIFEST_FILE}")
-    out.mkdir(parents=True, exist_ok=True)
-    lock = lock_run_dir(out)
+    if out.is_dir():  # One of the inputs, or a merge that was stopped: filled in place.
+        lock = lock_run_dir(out)
+        try:
+            _write_merge(out, manifest, done, holder)
+        finally:
+            lock.release()
+        return manifest
     try:
-        for source in done:
-            _place_shard(holder[source["episode"]], out, source["episode"])
-        write_json_atomic(out / MANIFEST_FILE, manifest)
-    finally:
-        lock.release()
+        with atomic_dir(out) as made:  # A new DS/ appears whole or not at all.
+            _write_merge(made, manifest, done, holder)
+    except FileExistsError:
+        raise UserInputError(
+            f"{out}: another process created it meanwhile; use a new {option('out')}"
+        ) from None
     return manifest
+
+
+def _write_merge(out: Path, manifest: dict, done: list[dict], holder: dict) -> None:
+    for source in done:
+        _place_shard(holder[source["episode"]], out, source["episode"])
+    write_json_atomic(out / MANIFEST_FILE, manifest)
 
 
 def foreign_entry(out: Path, is_input: bool) -> str | None:

@@ -8,10 +8,8 @@ complete.
 """
 
 import contextlib
-import os
 import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -19,9 +17,9 @@ import numpy as np
 from jaxclip import __version__
 from jaxclip.errors import UserInputError, option
 from jaxclip.fileio import (
+    atomic_dir,
     atomic_path,
     check_out_dir,
-    current_umask,
     read_json,
     write_json_atomic,
     write_text_atomic,
@@ -234,50 +232,27 @@ def write_report(
 ) -> dict:
     """Writes the report of ``goals`` against ``rows`` to ``out``; returns its summary,
     whose ``warnings`` say what the report could not show."""
-    out = Path(out)
-    _check_out(out)
+    out = check_out_dir(
+        out, f"it holds no earlier inspect report: give a new {option('out')}", may_hold=_is_report
+    )
     summary, mapped = build_summary(goals, rows, k, sources or {}, raw)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    with atomic_dir(out, replace=True) as work:  # An earlier report is replaced whole.
         _write_media(work, summary, rows, mapped, strip_frames, clips)
         write_json_atomic(work / "summary.json", summary)
         for name, text in render_pages(summary).items():
             (work / name).parent.mkdir(parents=True, exist_ok=True)
             write_text_atomic(work / name, text)
-        os.chmod(work, 0o777 & ~current_umask())  # mkdtemp's 0700 would surprise readers.
-        _replace(work, out)
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
     return summary
 
 
-def _check_out(out: Path) -> None:
-    """``out`` may be new, empty, or an earlier report, which the new one replaces."""
-    if not out.exists():
-        return
-    check_out_dir(out, f"give a new {option('out')}")
-    if not any(out.iterdir()):
-        return
+def _is_report(out: Path) -> bool:
+    """Whether ``out`` holds an earlier inspect report, which a new one may replace."""
     marker = out / "summary.json"
     earlier = None
     if marker.is_file():
         with contextlib.suppress(UserInputError):
             earlier = read_json(marker)
-    if not (isinstance(earlier, dict) and earlier.get("report") == REPORT_KIND):
-        raise UserInputError(
-            f"{out}: is not empty and holds no earlier inspect report; give a new {option('out')}"
-        )
-
-
-def _replace(work: Path, out: Path) -> None:
-    if not out.exists():
-        os.rename(work, out)
-        return
-    old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old.", dir=out.parent))
-    os.rename(out, old / out.name)
-    os.rename(work, out)
-    shutil.rmtree(old, ignore_errors=True)
+    return isinstance(earlier, dict) and earlier.get("report") == REPORT_KIND
 
 
 def _write_media(work: Path, summary: dict, rows: WindowRows, mapped, strip_frames, clips):

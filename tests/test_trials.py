@@ -1,0 +1,167 @@
+"""A sweep's group (``jaxclip.train.trials``) on small prior trials: each runner's lanes against
+the trials' own single runs (the oracle: ``train_run``, bitwise where the layout writes each
+trial's epoch out), which lanes an epoch runs, what a resume leaves alone, the compile line."""
+
+import dataclasses
+import functools
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxclip.train.checkpoint import load_checkpoint
+from jaxclip.train.epoch import epoch_body
+from jaxclip.train.run import train_run
+from jaxclip.train.rundir import RUN_FILE, checkpoint_path, read_metrics
+from jaxclip.train.trials import (
+    AtOnce,
+    InTurn,
+    group_devices,
+    hyper_arrays,
+    is_finished,
+    make_trial,
+    train_trials,
+)
+from tests.test_run_kind import PRIOR, rows
+
+DATA = rows(12, 5, 6)  # Three batches of 4.
+
+
+def prior_with(lr: float, seed: int = 0):
+    optim = dataclasses.replace(PRIOR.train_config.optim, learning_rate=lr)
+    train = dataclasses.replace(PRIOR.train_config, optim=optim, seed=seed)
+    return dataclasses.replace(PRIOR, train_config=train)
+
+
+def trials_of(tmp_path, epochs=(2, 2)):
+    return [
+        make_trial(
+            f"t{i}",
+            prior_with(1e-3 * (i + 1), seed=i),
+            tmp_path / f"t{i}",
+            DATA,
+            None,
+            epochs=count,
+            checkpoint_every=1,
+        )  # fmt: skip
+        for i, count in enumerate(epochs)
+    ]
+
+
+def alone(tmp_path, index: int, epochs: int = 2) -> dict:
+    """Trial ``index``'s single run: what its lane must hold."""
+    kind = prior_with(1e-3 * (index + 1), seed=index)
+    return train_run(kind, tmp_path / f"alone{index}-{epochs}", DATA, None, epochs=epochs,
+                     checkpoint_every=1, resume=False)  # fmt: skip
+
+
+def assert_same(tree, reference):
+    for got, want in zip(jax.tree.leaves(tree), jax.tree.leaves(reference), strict=True):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+
+
+def runner_of(layout, trials):
+    make_body = functools.partial(epoch_body, PRIOR)
+    states = [t.kind.init_state() for t in trials]
+    data = {key: DATA[key] for key in ("audio", "video")}
+    if layout is InTurn:
+        return InTurn(make_body, states, trials, data, jax.devices()[0])
+    return AtOnce(make_body, states, trials, data, jax.devices()[:1])
+
+
+@pytest.mark.parametrize("layout", [InTurn, AtOnce])
+def test_each_lane_is_its_trials_single_run(tmp_path, layout):
+    trials = trials_of(tmp_path)
+    runner = runner_of(layout, trials)
+    runner.compile()
+    for epoch in (1, 2):
+        metrics, states = runner.advance(epoch, [True, True])
+    assert [int(s["epoch"]) for s in states] == [2, 2]
+    assert all(set(m) >= {"loss"} and len(m["loss"]) == 3 for m in metrics)  # A value a step.
+    for index, state in enumerate(states):
+        reference = alone(tmp_path, index)
+        if layout is InTurn or runner.layout == "side by side":
+            assert_same(state, reference)
+        else:
+            for got, want in zip(jax.tree.leaves(state), jax.tree.leaves(reference), strict=True):
+                np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+
+
+def test_in_turn_runs_no_inactive_trial(tmp_path):
+    trials = trials_of(tmp_path)
+    runner = runner_of(InTurn, trials)
+    runner.compile()
+    metrics, states = runner.advance(1, [False, True])
+    assert metrics[0] is None and metrics[1] is not None
+    assert [int(s["epoch"]) for s in states] == [0, 1]
+    assert_same(states[0], trials[0].kind.init_state())
+
+
+def test_at_once_keeps_a_trial_past_its_epochs_and_pads_nothing_on_one_device(tmp_path):
+    trials = trials_of(tmp_path, epochs=(1, 2))
+    runner = runner_of(AtOnce, trials)
+    assert runner.limits.tolist() == [1, 2]
+    runner.compile()
+    runner.advance(1, [True, True])
+    _, states = runner.advance(2, [False, True])  # Trial 0 computes but keeps its state.
+    assert [int(s["epoch"]) for s in states] == [1, 2]
+    assert_same(states[0], alone(tmp_path, 0, epochs=1))
+
+
+def test_the_compile_line_names_the_layout_and_counts(tmp_path):
+    assert runner_of(InTurn, trials_of(tmp_path, (1, 1))).compiled_what == (
+        "one epoch of 2 trials (in turn on 1 cpu device)"
+    )
+    assert runner_of(AtOnce, trials_of(tmp_path, (1,))).compiled_what == (
+        "one epoch of 1 trial (side by side on 1 cpu device)"
+    )
+
+
+def test_group_devices_takes_one_device_a_trial_at_most():
+    devices = ["d0", "d1", "d2"]
+    assert group_devices(devices, 2) == ["d0", "d1"]
+    assert group_devices(devices, 5) == devices
+    assert group_devices(devices, 0) == ["d0"]
+
+
+def test_hyper_arrays_stack_each_trials_values():
+    stacked = hyper_arrays([prior_with(1e-3), prior_with(3e-3)])
+    assert set(stacked) == set(PRIOR.hyper_of())
+    np.testing.assert_allclose(stacked["lr"], [1e-3, 3e-3])
+    assert stacked["lr"].shape == (2,) and isinstance(stacked["lr"], jnp.ndarray)
+
+
+def test_a_trial_is_finished_when_its_run_says_so_or_it_diverged(tmp_path):
+    (trial,) = trials_of(tmp_path, (2,))
+    assert not is_finished(trial)  # Nothing there.
+    train_trials([trial], DATA, resume=False, label="group")
+    assert is_finished(trial)
+    run_file = trial.run.path / RUN_FILE
+    record = json.loads(run_file.read_text())
+    run_file.write_text(json.dumps({**record, "epochs": 3}))
+    assert not is_finished(trial)  # Finished, but at other epochs than asked.
+    run_file.write_text(json.dumps({**record, "finished": False}))
+    assert not is_finished(trial)
+    run_file.write_text(json.dumps({**record, "finished": False, "diverged": {"epoch": 1}}))
+    assert is_finished(trial)  # Training it again would only diverge again.
+    run_file.write_text("[]")
+    assert not is_finished(trial)
+    run_file.write_text(json.dumps(record))
+    (trial.run.path / "checkpoints" / "last.npz").unlink()
+    assert not is_finished(trial)
+
+
+def test_a_resumed_group_trains_only_what_is_left(tmp_path, capsys):
+    first = trials_of(tmp_path, (2, 2))
+    assert [t.name for t in train_trials(first, DATA, resume=False, label="g")] == ["t0", "t1"]
+    again = trials_of(tmp_path, (2, 2))
+    assert train_trials(again, DATA, resume=True, label="g") == []
+    longer = trials_of(tmp_path, (2, 3))
+    capsys.readouterr()
+    assert [t.name for t in train_trials(longer, DATA, resume=True, label="g")] == ["t1"]
+    assert "one epoch of 1 trial" in capsys.readouterr().err
+    assert [len(read_metrics(tmp_path / n)) for n in ("t0", "t1")] == [2, 3]
+    state, _ = load_checkpoint(checkpoint_path(tmp_path / "t1"), jax.eval_shape(PRIOR.init_state))
+    assert_same(state, alone(tmp_path, 1, epochs=3))  # Resumed, it is its single run still.
