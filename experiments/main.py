@@ -4,7 +4,7 @@ import os
 import sys
 import warnings
 
-from experiments.cli.arguments import flag_of
+from experiments.cli.arguments import flag_of, typed_command
 from experiments.cli.parser import build_parser
 from jaxclip.errors import TrainingDivergedError, UserInputError
 
@@ -38,7 +38,7 @@ def _run(args) -> int:
     try:
         return args.handler(args) or 0
     except UserInputError as error:  # The settings it names, as the flags that set them.
-        print(f"error: {error.render(flag_of)}", file=sys.stderr)
+        print(f"error: {error.render(flag_of, typed_command)}", file=sys.stderr)
         return 2
     except OSError as error:  # An output path we cannot write: a file in the way, no space...
         where = f"{error.filename}: " if error.filename else ""

@@ -3,6 +3,7 @@
 import re
 
 _FIELD = re.compile("\x1f(\\w+)\x1f")
+_COMMAND = re.compile("\x1e(\\w+)\x1e")
 
 
 def field(name: str) -> str:
@@ -19,6 +20,13 @@ def option(name: str) -> str:
     return field(name)
 
 
+def command(name: str) -> str:
+    """A command of this tool in a ``UserInputError`` message (``merge_dataset``, which makes
+    what is missing): the library names it, the command line renders it as it is typed
+    (``steve-audio merge-dataset``)."""
+    return f"\x1e{name}\x1e"
+
+
 class UserInputError(Exception):
     """Bad input from the user: a file, a setting or a run directory we cannot use.
 
@@ -31,8 +39,9 @@ class UserInputError(Exception):
         super().__init__(message)
         self.fields = tuple(dict.fromkeys(_FIELD.findall(message)))
 
-    def render(self, name_of=lambda name: name) -> str:
-        return _FIELD.sub(lambda match: name_of(match.group(1)), self.args[0])
+    def render(self, name_of=lambda name: name, command_of=lambda name: name) -> str:
+        named = _FIELD.sub(lambda match: name_of(match.group(1)), self.args[0])
+        return _COMMAND.sub(lambda match: command_of(match.group(1)), named)
 
     def __str__(self) -> str:
         return self.render()

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxclip.errors import UserInputError
+from jaxclip.errors import UserInputError, command
 from policy_bridge.media.audio_io import read_wav_16k_mono
 from policy_bridge.models.ast_model import ast_logits, load_ast
 from policy_bridge.models.fbank import ast_features, fbank_input_samples
@@ -80,7 +80,9 @@ class AudioGoalEncoder:
         bridge_dir = Path(bridge_dir)
         for name in ("avclip.pth", "audio_prior.pth"):
             if not (bridge_dir / name).is_file():
-                raise UserInputError(f"{bridge_dir}: no {name}; write it with `steve-audio export`")
+                raise UserInputError(
+                    f"{bridge_dir}: no {name}; write it with `{command('export')}`"
+                )
         self.projection = load_audio_projection(bridge_dir / "avclip.pth")
         self.prior = load_prior(bridge_dir / "audio_prior.pth")
         self.ast = load_ast(ast)

@@ -1,10 +1,11 @@
 """The prior's datasets: 512-d audio-CLIP embeddings paired with MineCLIP video embeddings."""
 
 from jaxclip.data.pairs import MINECLIP_DIM, load_pairs
+from jaxclip.errors import command
 
 PRIOR_AUDIO_HINT = (
     "; the prior takes 512-d audio-CLIP embeddings, not 527-d AST logits: "
-    "build its data with `steve-audio prior-data`"
+    f"build its data with `{command('prior_data')}`"
 )
 
 

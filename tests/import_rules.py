@@ -54,6 +54,8 @@ TORCH_MODULES = ("torch", "transformers")
 # knows its flag. Docstrings may still say which flag sets what.
 FIELD_NAMING = ("jaxclip", "prior", "policy_bridge")
 FLAG = re.compile(r"(?<![\w-])--[a-z][a-z0-9-]*")
+# A command as typed: the command line renders a library's ``errors.command`` marker so.
+COMMAND = re.compile(r"steve-audio [a-z][a-z-]*")
 
 
 def tree_sources(root: Path = ROOT) -> dict[str, str]:
@@ -176,8 +178,8 @@ def problems(sources: dict[str, str]) -> list[str]:
 
 
 def flags_in(source: str) -> list[tuple[str, int]]:
-    """``(flag, line)`` for each CLI flag that a string literal of ``source`` names, docstrings
-    aside."""
+    """``(flag, line)`` for each CLI flag (or typed command) that a string literal of
+    ``source`` names, docstrings aside."""
     tree = ast.parse(source)
     docstrings = {
         id(node.body[0].value)
@@ -192,7 +194,7 @@ def flags_in(source: str) -> list[tuple[str, int]]:
         for node in ast.walk(tree)
         if isinstance(node, ast.Constant) and isinstance(node.value, str)
         if id(node) not in docstrings
-        for flag in FLAG.findall(node.value)
+        for flag in FLAG.findall(node.value) + COMMAND.findall(node.value)
     ]
 
 

@@ -200,9 +200,10 @@ def test_the_prior_bench_prints_its_ratios_work_and_breakdown(capsys):
 
     torch_seconds = {2: 0.2, 0: 0.125}
     peak = {"rates": {"jnp.dot": 400e9}, "best": "jnp.dot", "peak": 400e9, "threads": 2}
-    measures = bench_prior.PriorMeasures(
-        jax_epoch=lambda data, config: timing("jax", 0.1),
-        torch_epoch=lambda data, batch, workers, device: timing(
+    measures = dataclasses.replace(
+        bench_prior.PRIOR_MEASURES,
+        jax=lambda data, config: timing("jax", 0.1),
+        torch=lambda data, batch, workers, device: timing(
             f"torch {workers}", torch_seconds[workers]
         ),
         host_peak=lambda precision, device: peak,

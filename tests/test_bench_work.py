@@ -2,6 +2,7 @@
 the measured products replaced, and the prepared GPU bench: its commands, its time budget
 and its dry run on the CPU."""
 
+import dataclasses
 import json
 import sys
 
@@ -107,9 +108,10 @@ def test_the_torch_bf16_peer_is_skipped_with_a_reason(capsys):
         peaks_asked.append((precision, torch_too))
         return {"rates": {"jnp.dot": 1e11}, "best": "jnp.dot", "peak": 1e11, "threads": 2}
 
-    measures = clip.ClipMeasures(
-        jax_trainer=lambda *a: lambda: 200.0,
-        torch_trainer=trainer,
+    measures = dataclasses.replace(
+        clip.CLIP_MEASURES,
+        jax=lambda *a: lambda: 200.0,
+        torch=trainer,
         torch_bf16_probe=lambda: (False, 1.2e9, 70e9),
         host_peak=peak,
         product_rates=lambda: {},

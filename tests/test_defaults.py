@@ -69,3 +69,14 @@ def test_an_error_names_its_fields_and_the_cli_renders_them_as_flags():
     plain = UserInputError("x.npz: {not a field}")  # Braces of a message stay as they are.
     assert plain.fields == () and plain.render(flag_of) == "x.npz: {not a field}"
     assert flag_of("device_data_budget") == "--device-data-budget"
+
+
+def test_an_error_names_a_command_and_the_cli_renders_it_as_typed():
+    from experiments.cli.arguments import flag_of, typed_command
+    from jaxclip.errors import UserInputError, command, option
+
+    error = UserInputError(f"DS: join it with {command('merge_dataset')} DS {option('out')} DS")
+    assert error.fields == ("out",)  # A command is not a setting.
+    assert str(error) == "DS: join it with merge_dataset DS out DS"
+    rendered = error.render(flag_of, typed_command)
+    assert rendered == "DS: join it with steve-audio merge-dataset DS --out DS"

@@ -78,6 +78,7 @@ BREACHES = [
     ("experiments.synthetic_video", "from experiments.sweep.run import run_sweep", True, "upward"),
     ("jaxclip.train.rundir", 'HINT = "pass --resume"', False, "names the flag --resume"),
     ("prior.training", 'HINT = f"lower {x} --latent-dim"', False, "names the flag --latent-dim"),
+    ("policy_bridge.export", 'HINT = "run steve-audio goal"', False, "steve-audio goal"),
 ]
 
 

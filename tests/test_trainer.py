@@ -231,3 +231,22 @@ def test_process_0_of_several_books_its_own_replica(tmp_path):
 
 def test_this_process_is_the_only_one_here():
     assert this_process() == Processes(main=True, several=False)
+
+
+def test_the_loop_is_written_once():
+    """The transfer guard is the loop's alone, and no runner is told apart by its attributes."""
+    from tests.import_rules import ROOT
+
+    sources = {p.name: p.read_text() for p in (ROOT / "jaxclip" / "train").glob("*.py")}
+    assert [name for name, text in sources.items() if "transfer_guard(" in text] == ["trainer.py"]
+    assert [name for name, text in sources.items() if "hasattr(" in text] == []
+    assert [name for name, text in sources.items() if "def partial_batch(" in text] == ["epoch.py"]
+
+
+def test_the_bar_of_a_resumed_run_counts_from_its_checkpoint(tmp_path, capsys):
+    with contextlib.ExitStack() as stack:
+        lanes, states = open_lanes(stack, tmp_path, [3])
+        lanes[0].done = 1
+        train_lanes(StandInRunner(states, [[1.0] * 3]), lanes, label="run")
+    bars = [line for line in capsys.readouterr().err.splitlines() if line.startswith("run: ")]
+    assert [line.split(",")[0] for line in bars[1:]] == ["run: 2/3 epoch", "run: 3/3 epoch"]

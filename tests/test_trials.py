@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxclip.errors import UserInputError
 from jaxclip.train.checkpoint import load_checkpoint
 from jaxclip.train.epoch import epoch_body
 from jaxclip.train.run import train_run
@@ -165,3 +166,75 @@ def test_a_resumed_group_trains_only_what_is_left(tmp_path, capsys):
     assert [len(read_metrics(tmp_path / n)) for n in ("t0", "t1")] == [2, 3]
     state, _ = load_checkpoint(checkpoint_path(tmp_path / "t1"), jax.eval_shape(PRIOR.init_state))
     assert_same(state, alone(tmp_path, 1, epochs=3))  # Resumed, it is its single run still.
+
+
+@dataclasses.dataclass(frozen=True)
+class HeavyPrior(type(PRIOR)):
+    """A small prior whose step claims the work that trains a group in turn on a CPU."""
+
+    def step_flops(self) -> int:
+        from jaxclip.train.cpu_layout import IN_TURN_FLOPS
+
+        return IN_TURN_FLOPS
+
+
+def heavy_trials(tmp_path, epochs=(2, 2)):
+    return [
+        make_trial(
+            f"t{i}",
+            HeavyPrior(**vars(prior_with(1e-3 * (i + 1), seed=i))),
+            tmp_path / f"t{i}",
+            DATA,
+            None,
+            epochs=count,
+            checkpoint_every=1,
+        )  # fmt: skip
+        for i, count in enumerate(epochs)
+    ]
+
+
+def test_a_group_of_heavy_steps_trains_in_turn_each_its_single_run(tmp_path, capsys):
+    ends = []
+    trials = heavy_trials(tmp_path)
+    train_trials(trials, DATA, resume=False, label="heavy", on_epoch_end=ends.append)
+    err = capsys.readouterr().err
+    assert "heavy: compiled one epoch of 2 trials (in turn on 1 cpu device)" in err
+    assert ends == [1, 2] and "best=t" in err
+    template = jax.eval_shape(PRIOR.init_state)
+    for index in (0, 1):
+        state, _ = load_checkpoint(checkpoint_path(tmp_path / f"t{index}"), template)
+        assert_same(state, alone(tmp_path, index))
+
+
+def test_a_new_group_refuses_trial_folders_that_hold_runs(tmp_path):
+    train_trials(trials_of(tmp_path, (1, 1)), DATA, resume=False, label="g")
+    with pytest.raises(UserInputError, match="already exists and is not empty"):
+        train_trials(trials_of(tmp_path, (2, 2)), DATA, resume=False, label="g")
+    assert [len(read_metrics(tmp_path / n)) for n in ("t0", "t1")] == [1, 1]
+
+
+def test_a_group_names_its_best_trial_on_the_bar(tmp_path, capsys):
+    train_trials(trials_of(tmp_path, (1, 1)), DATA, resume=False, label="named")
+    err = capsys.readouterr().err
+    finals = [line for line in err.splitlines() if line.startswith("named: 1/1 epoch")]
+    scores = {n: read_metrics(tmp_path / n)[0]["train_loss"] for n in ("t0", "t1")}
+    best = min(scores, key=scores.get)
+    assert finals and finals[-1].endswith(f"best={best} {scores[best]:.4f}")
+
+
+def test_more_trials_than_fit_side_by_side_are_vmapped_each_close_to_its_single_run(tmp_path):
+    from jaxclip.train.cpu_layout import MAX_SIDE_BY_SIDE
+
+    count = MAX_SIDE_BY_SIDE + 1
+    trials = trials_of(tmp_path, (1,) * count)
+    runner = runner_of(AtOnce, trials)
+    assert runner.layout == "vmapped"
+    runner.compile()
+    metrics, states = runner.advance(1, [True] * count)
+    assert len(metrics) == len(states) == count
+    for index in (0, count - 1):
+        reference = alone(tmp_path, index, epochs=1)
+        for got, want in zip(
+            jax.tree.leaves(states[index]), jax.tree.leaves(reference), strict=True
+        ):
+            np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)

@@ -13,17 +13,15 @@ fraction of float32's rate), the bf16-autocast peer would take hours; a short pr
 and ``--torch-bf16`` runs it anyway.
 """
 
-import dataclasses
 import platform
 import statistics
-from collections.abc import Callable
 
 import jax
 import numpy as np
 
 from experiments.bench.profile import print_epoch_profile
 from experiments.bench.timing import product_rates, spread, timed_run_epochs
-from experiments.bench.work import host_peak, peak_line, torch_bf16_probe, work_line
+from experiments.bench.work import Measures, peak_line, work_line
 from jaxclip.clip.config import ClipConfig
 from jaxclip.clip.run import ClipRun, clip_step_flops
 from jaxclip.train.config import TrainConfig
@@ -45,18 +43,10 @@ TARGETS = {
 }
 
 
-@dataclasses.dataclass(frozen=True)
-class ClipMeasures:
-    """What ``bench clip`` measures with; a test hands stand-ins of known speed."""
-
-    jax_trainer: Callable = _jax_trainer
-    torch_trainer: Callable = torch_clip_trainer
-    torch_bf16_probe: Callable = torch_bf16_probe
-    host_peak: Callable = host_peak
-    product_rates: Callable = product_rates
+CLIP_MEASURES = Measures(jax=_jax_trainer, torch=torch_clip_trainer, product_rates=product_rates)
 
 
-def run_bench_clip(args, measures: ClipMeasures = ClipMeasures()) -> int:
+def run_bench_clip(args, measures: Measures = CLIP_MEASURES) -> int:
     config, batch_size, steps, precision = ClipConfig(), args.batch_size, args.steps, args.precision
     train_config = TrainConfig(
         batch_size=batch_size, precision=precision, matmul_precision=args.matmul_precision
@@ -77,14 +67,12 @@ def run_bench_clip(args, measures: ClipMeasures = ClipMeasures()) -> int:
     )
     jax_name = f"jax {precision} (train-clip)"
     contenders = {
-        jax_name: measures.jax_trainer(config, train_config, data_np, steps),
-        "torch float32 eager": measures.torch_trainer(
-            data_np, batch_size, steps, 0, autocast=False
-        ),
+        jax_name: measures.jax(config, train_config, data_np, steps),
+        "torch float32 eager": measures.torch(data_np, batch_size, steps, 0, autocast=False),
     }
     native, bf16_rate, float32_rate = measures.torch_bf16_probe()
     if native or args.torch_bf16:
-        contenders["torch bf16 autocast"] = measures.torch_trainer(
+        contenders["torch bf16 autocast"] = measures.torch(
             data_np, batch_size, steps, 0, autocast=True
         )
     else:

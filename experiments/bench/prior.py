@@ -19,7 +19,7 @@ import numpy as np
 from experiments.bench.breakdown import breakdown_lines, products_program, seconds_of
 from experiments.bench.profile import print_epoch_profile
 from experiments.bench.timing import spread, timed_run_epochs
-from experiments.bench.work import host_peak, peak_line, work_line
+from experiments.bench.work import Measures, peak_line, work_line
 from jaxclip.train.cpu_layout import row_groups_for, row_slices
 from jaxclip.train.runners import make_epoch
 from policy_bridge.peers import torch_description, torch_prior_epoch
@@ -79,17 +79,12 @@ def _breakdown_rounds(
     return products, lambda: seconds(one_epoch)
 
 
-@dataclasses.dataclass(frozen=True)
-class PriorMeasures:
-    """What ``bench prior`` measures with; a test hands stand-ins of known speed."""
-
-    jax_epoch: Callable = _jax_epoch
-    torch_epoch: Callable = torch_prior_epoch
-    host_peak: Callable = host_peak
-    breakdown_rounds: Callable = _breakdown_rounds
+PRIOR_MEASURES = Measures(
+    jax=_jax_epoch, torch=torch_prior_epoch, breakdown_rounds=_breakdown_rounds
+)
 
 
-def run_bench_prior(args, measures: PriorMeasures = PriorMeasures()) -> int:
+def run_bench_prior(args, measures: Measures = PRIOR_MEASURES) -> int:
     device = torch_device(args.device)
     train_config = dataclasses.replace(
         default_prior_train_config(),
@@ -111,9 +106,9 @@ def run_bench_prior(args, measures: PriorMeasures = PriorMeasures()) -> int:
     )
     kind = PriorRun(PriorConfig(), PriorObjective(), train_config)
     contenders = {
-        f"jax {args.precision} (train-prior)": measures.jax_epoch(data, train_config),
-        "torch DataLoader num_workers=2": measures.torch_epoch(data, batch_size, 2, device),
-        "torch DataLoader num_workers=0": measures.torch_epoch(data, batch_size, 0, device),
+        f"jax {args.precision} (train-prior)": measures.jax(data, train_config),
+        "torch DataLoader num_workers=2": measures.torch(data, batch_size, 2, device),
+        "torch DataLoader num_workers=0": measures.torch(data, batch_size, 0, device),
     }
     # The breakdown's two timings alternate with the contenders in the same rounds, so the
     # host's state (another tenant's load, above all) is the same for all of them.

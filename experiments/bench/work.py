@@ -6,6 +6,9 @@ The counts are of the products only (2 FLOPs a multiply-add); LayerNorms, activa
 optimizer and the host's share of a step are the time a rate below the peak leaves over.
 """
 
+import dataclasses
+from collections.abc import Callable
+
 from jaxclip.parallel.product_rate import PEAK_SECONDS, PEAK_SIZE, jax_product_rate, product_rate
 from policy_bridge.peers import torch_product, torch_threads
 
@@ -68,3 +71,17 @@ def torch_bf16_probe(
             rates[dtype] = max(rates[dtype], rate(dtype, size, seconds))
     bf16, float32 = rates["bf16"], rates["float32"]
     return bf16 >= NATIVE_BF16_SHARE * float32, bf16, float32
+
+
+@dataclasses.dataclass(frozen=True)
+class Measures:
+    """What a training bench times with: its JAX and torch contenders (each builds a round),
+    the host's peak, torch's bf16 probe, the product forms' rates and the breakdown's rounds,
+    where the bench reads them. A test hands stand-ins of known speed instead."""
+
+    jax: Callable
+    torch: Callable
+    host_peak: Callable = host_peak
+    torch_bf16_probe: Callable = torch_bf16_probe
+    product_rates: Callable | None = None
+    breakdown_rounds: Callable | None = None

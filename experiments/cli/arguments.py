@@ -57,6 +57,11 @@ def flag_of(field: str) -> str:
     return "--" + field.replace("_", "-")
 
 
+def typed_command(name: str) -> str:
+    """A command as a user types it: ``merge_dataset`` is ``steve-audio merge-dataset``."""
+    return "steve-audio " + name.replace("_", "-")
+
+
 def positive_float(text: str) -> float:
     value = finite_float(text)
     if not value > 0:

@@ -28,6 +28,13 @@ def register(subparsers) -> None:
     build = subparsers.add_parser(
         "build-dataset", help="gameplay videos -> paired AST / MineCLIP window embeddings"
     )
+
+    def defaulted(flag: str, text: str, **kind) -> None:
+        """An option whose default is the build's own (``build_defaults``), shown in its help
+        where ``{default}`` stands."""
+        value = default[flag.removeprefix("--").replace("-", "_")]
+        build.add_argument(flag, default=value, help=text.format(default=value), **kind)
+
     build.add_argument(
         "--videos", help="a directory of videos, or a text file of video paths (or --merge)"
     )
@@ -37,61 +44,50 @@ def register(subparsers) -> None:
     build.add_argument("--mineclip", help="MineCLIP's attn.pth (with --ast)")
     build.add_argument("--ast", help="AST: an HF directory or audioset_10_10_0.4593.pth")
     build.add_argument("--out", required=True, help="dataset directory DS/ (rerun to continue)")
-    build.add_argument(
+    defaulted(
         "--skip-seconds",
-        default=default["skip_seconds"],
+        "seconds skipped at each video's start (the paper: 120, intros) (default: {default})",
         type=non_negative_float,
-        help="seconds skipped at each video's start (the paper: 120, intros) "
-        f"(default: {default['skip_seconds']})",
     )
-    build.add_argument(
+    defaulted(
         "--overlap",
-        default=default["overlap"],
+        "window overlap in [0, 0.96] (default: {default})",
         type=_overlap,
-        help=f"window overlap in [0, 0.96] (default: {default['overlap']})",
     )
-    build.add_argument(
+    defaulted(
         "--frame-sampling",
-        default=default["frame_sampling"],
-        choices=FRAME_SAMPLINGS,
-        help="which 16 of a window's 32 frames: floor, the authors' "
+        "which 16 of a window's 32 frames: floor, the authors' "
         "np.linspace(s, e - 1, 16, dtype=int) (0, 2, ..., 28, 31); stride, every second "
-        f"(default: {default['frame_sampling']})",
+        "(default: {default})",
+        choices=FRAME_SAMPLINGS,
     )
-    build.add_argument(
+    defaulted(
         "--resize",
-        default=default["resize"],
+        "OpenCV filter to 160x256: linear (MineCLIP's and STEVE-1's INTER_LINEAR) or area "
+        "(INTER_AREA, for sources above about 320x512) (default: {default})",
         choices=RESIZES,
-        help="OpenCV filter to 160x256: linear (MineCLIP's and STEVE-1's INTER_LINEAR) or area "
-        f"(INTER_AREA, for sources above about 320x512) (default: {default['resize']})",
     )
-    build.add_argument(
+    defaulted(
         "--audio-stream",
-        default=default["audio_stream"],
+        "which audio stream to pair, counting from 0 (default: {default}, the first)",
         type=non_negative_int,
-        help="which audio stream to pair, counting from 0 "
-        f"(default: {default['audio_stream']}, the first)",
     )
-    build.add_argument(
+    defaulted(
         "--held-frame-seconds",
-        default=default["held_frame_seconds"],
-        type=non_negative_float,
-        help="a gap between video frames up to this long holds the frame before it, as a player "
+        "a gap between video frames up to this long holds the frame before it, as a player "
         "shows a variable frame rate; a longer gap is a hole, and the windows over it are "
-        f"dropped (default: {default['held_frame_seconds']}, a quarter of a window)",
+        "dropped (default: {default}, a quarter of a window)",
+        type=non_negative_float,
     )
-    build.add_argument(
+    defaulted(
         "--batch-size",
-        default=default["batch_size"],
+        "windows per encoder call (default: {default})",
         type=positive_int,
-        help=f"windows per encoder call (default: {default['batch_size']})",
     )
-    build.add_argument(
+    defaulted(
         "--device",
-        default=default["device"],
+        "where the encoders run; auto: cuda when torch sees one (default: {default})",
         choices=("auto", "cpu", "cuda"),
-        help="where the encoders run; auto: cuda when torch sees one "
-        f"(default: {default['device']})",
     )
     build.add_argument(
         "--autocast",
@@ -109,20 +105,17 @@ def register(subparsers) -> None:
     build.add_argument(
         "--task-from-folder", action="store_true", help="label rows with the parent folder name"
     )
-    build.add_argument(
+    defaulted(
         "--num-shards",
-        default=default["num_shards"],
-        type=positive_int,
-        help="split the build over N processes (machines, array tasks); each builds the videos "
+        "split the build over N processes (machines, array tasks); each builds the videos "
         "whose episode number is --shard-index mod N, with a manifest of its own "
-        f"(default: {default['num_shards']})",
+        "(default: {default})",
+        type=positive_int,
     )
-    build.add_argument(
+    defaulted(
         "--shard-index",
-        default=default["shard_index"],
+        "which of the --num-shards processes this is, from 0 (default: {default})",
         type=non_negative_int,
-        help="which of the --num-shards processes this is, from 0 "
-        f"(default: {default['shard_index']})",
     )
     build.add_argument(
         "--merge",

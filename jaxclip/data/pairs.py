@@ -15,7 +15,7 @@ from jaxclip.data.arrays import (
     load_torch_tensors,
     release_memmap,
 )
-from jaxclip.errors import UserInputError, option
+from jaxclip.errors import UserInputError, command, option
 from jaxclip.fileio import TORCH_SUFFIXES
 
 AST_LOGITS_DIM = 527
@@ -193,7 +193,7 @@ def load_arrays(path, mapped: bool = False) -> dict[str, np.ndarray]:
     if is_npy_dir(path):
         return load_npy_dir(path)
     if path.is_dir() and any(path.glob(SHARD_MANIFEST_GLOB)):
-        merge = f"steve-audio merge-dataset {path} {option('out')} {path}"
+        merge = f"{command('merge_dataset')} {path} {option('out')} {path}"
         unfinished = unfinished_shards(path)
         if unfinished:
             raise UserInputError(

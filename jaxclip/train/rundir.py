@@ -1,5 +1,5 @@
 """Run directories: ``run.json`` (kind, configs, data fingerprint, status), ``metrics.jsonl``
-and ``checkpoints/{last,best}.npz``.
+and ``checkpoints/{last,best}.npz``; ``RunDir``, one run's directory while it trains.
 
 Crash consistency: each epoch's metrics line is appended *before* the checkpoint that covers
 it is written, and a resume truncates the metrics to the checkpoint's epoch. So after any
@@ -337,8 +337,10 @@ class RunDir:
     others open the run only to read their starting state.
     """
 
-    def __init__(self, spec: FitSpec, record: dict):
+    def __init__(self, spec: FitSpec, record: dict, main: bool | None = None):
         self.spec, self.record = spec, record
+        # Whether this process writes the run (process 0 does; by default, whether it is it).
+        self.main = is_main_process() if main is None else main
         self.best = BestEpoch()
         self.saved_epoch = 0  # The epoch of ``last`` on disk.
         self.scalars = None  # The open ScalarLog while the run trains, if it has one.
@@ -357,7 +359,7 @@ class RunDir:
         metrics) and renamed into place, so a failure there leaves no half-made run directory.
         """
         template = jax.eval_shape(init_state)
-        if not is_main_process():
+        if not self.main:
             if resume:
                 yield self._resumed(template, prepare_resume(self.path, self.record))
             else:

@@ -1,11 +1,12 @@
 """Many runs of one shape trained as one compiled program over a leading trial axis.
 
-Every trial is an ordinary run directory: it is opened, initialised, checkpointed, logged and
-finished by the same code as a single run (``jaxclip.train.trainer``), so its ``run.json``,
-``metrics.jsonl`` and checkpoints are those of the equivalent single run. Only the epoch is
-shared: the trials' states are stacked, their hyperparameters are arrays with a leading trial
-axis (never Python constants baked into the trace), and one jitted epoch advances them all,
-``vmap``-ped over the trial axis.
+Every trial is an ordinary run directory (``jaxclip.train.rundir.RunDir``), driven by the
+host loop of a single run (``jaxclip.train.trainer``), so its ``run.json``, ``metrics.jsonl``
+and checkpoints are those of the equivalent single run. Only the epoch is shared: the group's
+runner (``AtOnce`` or ``InTurn``, each a ``jaxclip.train.runners.Runner``) stacks the trials'
+states, takes their hyperparameters as arrays with a leading trial axis (never Python
+constants baked into the trace), and advances them all with one jitted epoch, ``vmap``-ped
+over the trial axis.
 
 On CPU devices the group's program may hold its trials side by side instead (the same
 per-trial epoch, written once per trial, its hyperparameters still read from the arrays), or

@@ -38,6 +38,7 @@ table.heat td, table.heat th { padding: 0; border: none; text-align: center; fon
 table.heat th.row { text-align: right; padding-right: 4px; white-space: nowrap; }
 """
 
+TOOL = "steve-audio"  # The pages' titles and footers name the tool that wrote them.
 SHORT_HEAT = 24  # Up to this many goals, every heat-map cell shows its value.
 HEAT_WIDTH = 900  # Pixels the heat map's cells share, so it fits the page at any count.
 
@@ -219,7 +220,7 @@ def _header(summary: dict) -> list[str]:
         f'<p class="note">{len(goals)} goals from <code>{escape(str(summary.get("goals_file")))}'
         f"</code> against {summary['rows']:,} windows of "
         f"<code>{escape(str(summary.get('data')))}</code> ({summary['dim']}-d): each goal's "
-        f"top {summary['top_k']} by cosine, {shown}. steve-audio "
+        f"top {summary['top_k']} by cosine, {shown}. {TOOL} "
         f"{escape(summary['version'])}.</p>",
     ]
 
@@ -239,7 +240,7 @@ def _index(summary: dict, order: list[int], sorted_by: str) -> str:
         + _heat_map(summary)
         + _map(summary)
     )
-    return _page("steve-audio inspect", body)
+    return _page(f"{TOOL} inspect", body)
 
 
 def _shares(shares: dict) -> str:
@@ -278,7 +279,7 @@ def _goal_page(summary: dict, number: int) -> str:
     for rank, neighbour in enumerate(goal["neighbours"], start=1):
         parts.append(_neighbour_row(rank, neighbour))
     parts.append("</table>")
-    return _page(f"steve-audio inspect: {goal['label']}", parts)
+    return _page(f"{TOOL} inspect: {goal['label']}", parts)
 
 
 def _neighbour_row(rank: int, neighbour: dict) -> str:

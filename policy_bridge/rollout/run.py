@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxclip.data.pairs import load_arrays
-from jaxclip.errors import UserInputError, option
+from jaxclip.errors import UserInputError, command, option
 from jaxclip.fileio import write_json_atomic, write_text_atomic
 from jaxclip.progress import progress
 from policy_bridge.rollout.metrics import ITEM_WORDS, EpisodeMetrics, task_metric
@@ -62,7 +62,7 @@ def load_goals(path) -> dict:
     if goal is None:
         found = ", ".join(sorted(arrays)) or "nothing"
         raise UserInputError(
-            f"{path}: no 'goal' array (found: {found}); write one with `steve-audio goal`"
+            f"{path}: no 'goal' array (found: {found}); write one with `{command('goal')}`"
         )
     if goal.ndim != 2 or goal.shape[1] != 512 or goal.shape[0] == 0:
         raise UserInputError(f"{path}: goal has shape {goal.shape}, expected (M, 512), M > 0")

@@ -1,0 +1,166 @@
+"""A run directory's life (``jaxclip.train.rundir.RunDir``) in a temporary folder, with a
+hand-made state: what a new run holds before its first epoch, what a resume reads and
+rewrites, what a process other than process 0 leaves alone, and the TensorBoard log."""
+
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from jaxclip.errors import UserInputError
+from jaxclip.train.checkpoint import load_checkpoint, save_checkpoint
+from jaxclip.train.rundir import (
+    FitSpec,
+    RunDir,
+    checkpoint_path,
+    read_metrics,
+    run_identity,
+    write_metrics,
+)
+
+RECORD = {"kind": "stand-in", "config": {"width": 2}, "data_fingerprint": "f", "finished": False}
+TEMPLATE = {"key": jnp.zeros(2, jnp.uint32), "epoch": jnp.int32(0), "w": jnp.zeros(2)}
+
+
+def state_at(epoch: int) -> dict:
+    return {
+        "key": jnp.zeros(2, jnp.uint32),
+        "epoch": jnp.int32(epoch),
+        "w": jnp.full(2, epoch, jnp.float32),
+    }
+
+
+def run_in(run_dir, epochs=4, **fields) -> RunDir:
+    spec = FitSpec(run_dir, epochs, 2, 8, 1e-3, identity=run_identity(RECORD), **fields)
+    return RunDir(spec, RECORD)
+
+
+def stored(run_dir) -> dict:
+    return json.loads((run_dir / "run.json").read_text())
+
+
+def trained(tmp_path, epochs_done=3):
+    """A run of 4 epochs stopped after ``epochs_done``, its last checkpoint at epoch 2."""
+    run = run_in(tmp_path / "run")
+    with run.open(lambda: state_at(0), resume=False):
+        for epoch in range(1, epochs_done + 1):
+            run.record_epoch(epoch, {"loss": 1.0 / epoch}, state_at(epoch), 0.5)
+    return run
+
+
+def test_a_new_run_holds_its_record_an_epoch_0_checkpoint_and_no_metrics(tmp_path):
+    run = run_in(tmp_path / "deeper" / "run")
+    with run.open(lambda: state_at(0), resume=False) as state:
+        assert int(state["epoch"]) == 0
+        assert stored(run.path) == {**RECORD, "epochs": 4, "finished": False}
+        assert read_metrics(run.path) == []
+        _, meta = load_checkpoint(checkpoint_path(run.path), TEMPLATE)
+        assert meta == {**run_identity(RECORD), "epoch": 0, "best": {}}
+        assert (run.path / ".lock").is_file()
+    assert sorted(p.name for p in run.path.parent.iterdir()) == ["run"]  # No staging left.
+
+
+def test_a_new_run_refuses_a_folder_that_holds_something(tmp_path):
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "notes.txt").write_text("mine")
+    with pytest.raises(
+        UserInputError, match="already exists and is not empty; pass resume to continue it"
+    ):
+        with run_in(tmp_path / "run").open(lambda: state_at(0), resume=False):
+            pass
+    assert [p.name for p in (tmp_path / "run").iterdir()] == ["notes.txt"]
+
+
+def test_a_resume_reads_last_and_drops_the_metrics_after_it(tmp_path):
+    trained(tmp_path)  # Epochs 1-3 recorded, last at epoch 2.
+    run = run_in(tmp_path / "run")
+    with run.open(lambda: state_at(0), resume=True) as state:
+        assert int(state["epoch"]) == 2 and state["w"].tolist() == [2.0, 2.0]
+        assert [r["epoch"] for r in read_metrics(run.path)] == [1, 2]
+        assert run.saved_epoch == 2
+        assert stored(run.path)["finished"] is False
+    assert run.best.meta == {}  # No metric to keep a best of.
+
+
+def test_a_resume_keeps_the_best_its_checkpoint_names_and_drops_an_old_divergence(tmp_path):
+    run = run_in(tmp_path / "run", select_best="train_loss")
+    with run.open(lambda: state_at(0), resume=False):
+        run.record_epoch(1, {"loss": 0.5}, state_at(1), 0.5)
+        run.record_epoch(2, {"loss": 0.7}, state_at(2), 0.5)
+        with pytest.raises(Exception, match="training loss is nan"):
+            run.record_epoch(3, {"loss": float("nan")}, state_at(3), 0.5)
+    assert "diverged" in stored(run.path)
+    again = run_in(tmp_path / "run", select_best="train_loss")
+    with again.open(lambda: state_at(0), resume=True):
+        assert again.best.meta == {"value": 0.5, "epoch": 1, "metric": "train_loss"}
+        assert "diverged" not in stored(run.path)
+
+
+def test_a_resume_may_not_shrink_the_run(tmp_path):
+    trained(tmp_path, epochs_done=4)
+    with pytest.raises(UserInputError, match="epochs 3 is fewer than the 4 epochs"):
+        with run_in(tmp_path / "run", epochs=3).open(lambda: state_at(0), resume=True):
+            pass
+    assert stored(tmp_path / "run")["epochs"] == 4  # Refused before anything changed.
+
+
+def test_a_resume_refuses_a_checkpoint_of_another_run(tmp_path):
+    trained(tmp_path)
+    other = {**run_identity(RECORD), "config": {"width": 3}, "epoch": 2, "best": {}}
+    save_checkpoint(checkpoint_path(tmp_path / "run"), state_at(2), other)
+    with pytest.raises(UserInputError, match="this checkpoint belongs to another run"):
+        with run_in(tmp_path / "run").open(lambda: state_at(0), resume=True):
+            pass
+
+
+def test_a_process_other_than_process_0_writes_nothing(tmp_path):
+    run = RunDir(run_in(tmp_path / "new").spec, RECORD, main=False)
+    with run.open(lambda: state_at(7), resume=False) as state:
+        assert int(state["epoch"]) == 7
+    assert not (tmp_path / "new").exists()
+    trained(tmp_path)
+    before = (tmp_path / "run" / "metrics.jsonl").read_text()
+    reader = RunDir(run_in(tmp_path / "run").spec, RECORD, main=False)
+    with reader.open(lambda: state_at(0), resume=True) as state:
+        assert int(state["epoch"]) == 2
+    assert (tmp_path / "run" / "metrics.jsonl").read_text() == before  # Epoch 3 still there.
+    assert RunDir(reader.spec, RECORD).main  # This process is process 0.
+
+
+def test_checkpoints_fall_every_few_epochs_and_at_the_end(tmp_path):
+    run = run_in(tmp_path / "run", epochs=5)
+    assert [e for e in range(1, 6) if run.is_checkpoint_epoch(e)] == [2, 4, 5]
+
+
+def test_finish_marks_the_record_finished_at_its_epochs(tmp_path):
+    run = trained(tmp_path, epochs_done=4)
+    run.finish()
+    assert stored(run.path) == {**RECORD, "epochs": 4, "finished": True}
+
+
+def test_the_tensorboard_log_starts_at_the_epoch_after_last(tmp_path):
+    pytest.importorskip("tensorboardX")
+    from tests.test_tensorboard import read_scalars
+
+    board = tmp_path / "tb"
+    run = run_in(tmp_path / "run", tensorboard_dir=board)
+    with run.open(lambda: state_at(0), resume=False):
+        for epoch in (1, 2, 3):
+            run.record_epoch(epoch, {"loss": float(epoch)}, state_at(epoch), 0.5)
+    assert run.scalars is None  # Closed with the run.
+    time.sleep(1.1)  # An event file is named by its second: the resume's is a second one.
+    again = run_in(tmp_path / "run", tensorboard_dir=board)
+    with again.open(lambda: state_at(0), resume=True):
+        again.record_epoch(3, {"loss": 30.0}, state_at(3), 0.5)
+    shown = read_scalars(board)
+    assert sorted(shown) == [1, 2, 3] and shown[3]["train_loss"] == [30.0]  # Epoch 3 once.
+
+
+def test_the_run_and_best_files_are_the_documented_names(tmp_path):
+    assert checkpoint_path(tmp_path) == tmp_path / "checkpoints" / "last.npz"
+    assert checkpoint_path(tmp_path, "best") == tmp_path / "checkpoints" / "best.npz"
+    write_metrics(tmp_path, [{"epoch": 1, "x": float("inf")}])
+    assert (tmp_path / "metrics.jsonl").read_text() == '{"epoch": 1, "x": null}\n'
+    assert jax.tree.structure(state_at(0)) == jax.tree.structure(TEMPLATE)
