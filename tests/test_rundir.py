@@ -164,3 +164,179 @@ def test_the_run_and_best_files_are_the_documented_names(tmp_path):
     write_metrics(tmp_path, [{"epoch": 1, "x": float("inf")}])
     assert (tmp_path / "metrics.jsonl").read_text() == '{"epoch": 1, "x": null}\n'
     assert jax.tree.structure(state_at(0)) == jax.tree.structure(TEMPLATE)
+
+
+def refusal(call) -> str:
+    with pytest.raises(UserInputError) as refused:
+        call()
+    return str(refused.value)
+
+
+def test_a_resume_is_refused_in_one_line_for_each_thing_that_differs(tmp_path):
+    from jaxclip.train.rundir import NO_VALIDATION, prepare_resume, write_run_record
+
+    run_dir = tmp_path / "run"
+    assert refusal(lambda: prepare_resume(run_dir, RECORD)) == (
+        f"{run_dir}: resume needs a run directory with a checkpoint"
+    )
+    trained(tmp_path)
+    (run_dir / "checkpoints" / "last.npz").rename(run_dir / "kept.npz")
+    assert "needs a run directory with a checkpoint" in refusal(
+        lambda: prepare_resume(run_dir, RECORD)
+    )
+    (run_dir / "kept.npz").rename(run_dir / "checkpoints" / "last.npz")
+    (run_dir / "run.json").rename(run_dir / "kept.json")
+    assert "needs a run directory with a checkpoint" in refusal(
+        lambda: prepare_resume(run_dir, RECORD)
+    )
+    (run_dir / "kept.json").rename(run_dir / "run.json")
+    stored_record = {**RECORD, "epochs": 4, "finished": False}
+    assert prepare_resume(run_dir, RECORD) == stored_record
+    assert refusal(lambda: prepare_resume(run_dir, {**RECORD, "kind": "prior"})) == (
+        f"{run_dir}: is a 'stand-in' run, not 'prior'"
+    )
+    assert refusal(lambda: prepare_resume(run_dir, {**RECORD, "config": {"width": 3}})) == (
+        f"{run_dir}: resume config differs from the checkpoint's (width: checkpoint 2, now 3)"
+    )
+    assert refusal(lambda: prepare_resume(run_dir, {**RECORD, "data_fingerprint": "g"})) == (
+        f"{run_dir}: resume training data differs from the checkpoint's (data fingerprint mismatch)"
+    )
+    # A validation set is checked where both record one.
+    write_run_record(run_dir, {**stored_record, "val_fingerprint": "a" * 20})
+    assert prepare_resume(run_dir, RECORD)["val_fingerprint"] == "a" * 20  # Now: none given.
+    assert refusal(
+        lambda: prepare_resume(run_dir, {**RECORD, "val_fingerprint": NO_VALIDATION})
+    ) == (
+        f"{run_dir}: resume validation data differs from the run's (fingerprint aaaaaaaaaaaa "
+        "then, no validation set now); its curve and best epoch would mix two sets: resume "
+        "with the same val"
+    )
+    write_run_record(run_dir, stored_record)  # Written before validation was fingerprinted.
+    assert prepare_resume(run_dir, {**RECORD, "val_fingerprint": "b"}) == stored_record
+
+
+def test_a_run_record_must_be_this_tools(tmp_path):
+    from jaxclip.train.rundir import read_run_record
+
+    assert refusal(lambda: read_run_record(tmp_path)) == (
+        f"{tmp_path}: not a run directory (no run.json)"
+    )
+    (tmp_path / "run.json").write_text("[1]")
+    assert refusal(lambda: read_run_record(tmp_path)) == (
+        f"{tmp_path / 'run.json'}: expected a JSON object, found list; not a run record of this "
+        "tool"
+    )
+    for key, bad in (("kind", 1), ("config", "x"), ("data_fingerprint", None)):
+        (tmp_path / "run.json").write_text(json.dumps({**RECORD, key: bad}))
+        assert refusal(lambda: read_run_record(tmp_path)) == (
+            f"{tmp_path / 'run.json'}: no valid {key!r}; not a run record of this tool"
+        )
+    (tmp_path / "run.json").write_text(json.dumps(RECORD))
+    assert read_run_record(tmp_path) == RECORD
+
+
+def test_a_checkpoint_must_name_its_run(tmp_path):
+    from jaxclip.train.rundir import check_checkpoint_identity
+
+    meta = run_identity(RECORD)
+    check_checkpoint_identity(meta, RECORD, "last.npz")
+    for key in ("kind", "config", "data_fingerprint"):
+        other = {**meta, key: 0}
+        assert refusal(lambda: check_checkpoint_identity(other, RECORD, "c.npz")) == (  # noqa: B023
+            f"c.npz: this checkpoint belongs to another run ({key} differs from run.json's); it "
+            "was copied or mixed in from elsewhere"
+        )
+
+
+def test_a_finished_run_loads_and_any_other_says_why_not(tmp_path):
+    from jaxclip.train.rundir import divergence_of, load_finished_run, mark_diverged
+
+    run = trained(tmp_path, epochs_done=4)
+    assert refusal(lambda: load_finished_run(run.path, "stand-in")) == (
+        f"{run.path}: the run has not finished; resume it with resume first"
+    )
+    assert refusal(lambda: load_finished_run(run.path, "prior")) == (
+        f"{run.path}: is a 'stand-in' run, expected a 'prior' run"
+    )
+    run.finish()
+    assert load_finished_run(run.path, "stand-in")["finished"] is True
+    last = checkpoint_path(run.path)
+    last.rename(run.path / "kept.npz")
+    assert refusal(lambda: load_finished_run(run.path, "stand-in")) == (
+        f"{run.path}: the run's checkpoint is missing"
+    )
+    (run.path / "kept.npz").rename(last)
+    assert divergence_of(stored(run.path)) is None
+    mark_diverged(run.path, 5, "val_loss", float("inf"))
+    assert divergence_of(stored(run.path)) == {"epoch": 5, "metric": "val_loss", "value": "inf"}
+    assert refusal(lambda: load_finished_run(run.path, "stand-in")) == (
+        f"{run.path}: the run diverged at epoch 5 (its validation loss was inf), so it has no "
+        f"final state; its last finite checkpoint is {last} (epoch 4)"
+    )
+    last.unlink()
+    assert refusal(lambda: load_finished_run(run.path, "stand-in")).endswith(
+        f"its last finite checkpoint is {last}"
+    )
+    assert divergence_of({"diverged": "text"}) is None
+
+
+def test_a_resume_removes_only_the_temporaries_killed_writers_left(tmp_path):
+    run = trained(tmp_path)
+    torn = [run.path / ".metrics.jsonl.abc.tmp", run.path / "checkpoints" / ".last.npz.x.tmp"]
+    kept = [run.path / "notes.tmp", run.path / "checkpoints" / "keep.txt"]
+    for path in torn + kept:
+        path.write_text("x")
+    with run_in(run.path).open(lambda: state_at(0), resume=True):
+        pass
+    assert [p.exists() for p in torn + kept] == [False, False, True, True]
+
+
+def test_a_new_run_clears_what_killed_builds_of_it_left_but_not_a_live_one(tmp_path):
+    from jaxclip.runlock import lock_run_dir
+
+    dead, live = tmp_path / ".run.new-dead", tmp_path / ".run.new-live"
+    dead.mkdir()
+    live.mkdir()
+    (tmp_path / ".other.new-x").mkdir()  # Another run's.
+    lock = lock_run_dir(live)
+    try:
+        with run_in(tmp_path / "run").open(lambda: state_at(0), resume=False):
+            pass
+    finally:
+        lock.release()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".other.new-x", ".run.new-live", "run"]
+
+
+def test_a_new_run_in_an_empty_folder_and_one_made_meanwhile(tmp_path):
+    (tmp_path / "run").mkdir()
+    with run_in(tmp_path / "run").open(lambda: state_at(0), resume=False):
+        assert stored(tmp_path / "run")["finished"] is False
+    (tmp_path / "file").write_text("x")
+    assert refusal(lambda: run_in(tmp_path / "file").open(lambda: 0, resume=False).__enter__()) == (
+        f"{tmp_path / 'file'}: exists and is not a directory; pass resume to continue it or "
+        "choose a new out"
+    )
+
+
+def test_a_config_that_is_not_this_tools_is_one_line(tmp_path):
+    from jaxclip.train.rundir import configs_of
+
+    with pytest.raises(UserInputError) as refused, configs_of(tmp_path):
+        raise TypeError("unexpected keyword 'width'")
+    assert str(refused.value) == (
+        f"{tmp_path / 'run.json'}: its config is not this tool's (unexpected keyword 'width')"
+    )
+    with configs_of(tmp_path):
+        pass
+
+
+def test_a_runs_checkpoint_loads_only_if_it_is_the_runs(tmp_path):
+    from jaxclip.train.rundir import load_run_checkpoint
+
+    trained(tmp_path)
+    state = load_run_checkpoint(tmp_path / "run", RECORD, TEMPLATE)
+    assert state["w"].tolist() == [2.0, 2.0]
+    with pytest.raises(UserInputError, match="belongs to another run"):
+        load_run_checkpoint(tmp_path / "run", {**RECORD, "kind": "x"}, TEMPLATE, "last")
+    with pytest.raises(UserInputError, match="best.npz"):
+        load_run_checkpoint(tmp_path / "run", RECORD, TEMPLATE, "best")

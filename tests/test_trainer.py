@@ -207,7 +207,27 @@ def test_a_process_other_than_process_0_books_nothing_and_stops_when_told(tmp_pa
             train_lanes(StandInRunner(states, [[1.0] * 3]), lanes, label="run", processes=other)
     assert heard == [(None, "epoch 1: validation diverged"), (None, "epoch 2: validation diverged")]
     assert read_metrics(tmp_path / "t0") == [] and stored(tmp_path / "t0")["finished"] is False
-    assert "compiled" not in capsys.readouterr().err
+    assert capsys.readouterr().err == ""  # No compile line, no bar.
+
+
+def test_a_process_other_than_process_0_finishes_no_run(tmp_path, capsys):
+    other = Processes(main=False, several=True, told=lambda word, fallback: word)
+    with contextlib.ExitStack() as stack:
+        lanes, states = open_lanes(stack, tmp_path, [2])
+        lanes[0].done = 2
+        train_lanes(StandInRunner(states, [[1.0] * 2]), lanes, label="run", processes=other)
+    assert stored(tmp_path / "t0")["finished"] is False and capsys.readouterr().err == ""
+
+
+def test_one_process_asks_no_other_and_books_its_own_device_state(tmp_path):
+    asked, seen = [], []
+    alone = Processes(main=True, several=False, told=lambda word, fallback: asked.append(word))
+    with contextlib.ExitStack() as stack:
+        lanes, states = open_lanes(
+            stack, tmp_path, [1], evaluate=lambda state: seen.append(state["w"]) or {"val_loss": 1}
+        )
+        train_lanes(StandInRunner(states, [[1.0]]), lanes, label="run", processes=alone)
+    assert asked == [] and isinstance(seen[0], jax.Array)
 
 
 def test_a_process_other_than_process_0_stops_at_its_own_infinite_loss(tmp_path):
@@ -222,11 +242,34 @@ def test_a_process_other_than_process_0_stops_at_its_own_infinite_loss(tmp_path)
 
 def test_process_0_of_several_books_its_own_replica(tmp_path):
     main = Processes(main=True, several=True, told=lambda word, fallback: word)
+    seen = []
     with contextlib.ExitStack() as stack:
-        lanes, states = open_lanes(stack, tmp_path, [2], select_best="train_loss")
+        lanes, states = open_lanes(
+            stack,
+            tmp_path,
+            [2],
+            select_best="train_loss",
+            describe=lambda state: seen.append(state["w"]) or {},
+        )
         train_lanes(StandInRunner(states, [[1.0, 2.0]]), lanes, label="run", processes=main)
     state, _ = load_checkpoint(checkpoint_path(tmp_path / "t0"), jax.eval_shape(initial_state))
     assert state["w"].tolist() == [2.0, 2.0] and stored(tmp_path / "t0")["finished"] is True
+    assert all(isinstance(w, np.ndarray) for w in seen)  # Host copies of its replica.
+
+
+def test_a_group_whose_every_trial_diverged_names_no_best(tmp_path, capsys):
+    with contextlib.ExitStack() as stack:
+        lanes, states = open_lanes(stack, tmp_path, [1, 1])
+        runner = StandInRunner(states, [[math.nan], [math.inf]])
+        train_lanes(runner, lanes, label="group", trials=True)
+    assert "best=" not in capsys.readouterr().err
+
+
+def test_a_runs_bar_shows_its_retrieval_score(tmp_path, capsys):
+    with contextlib.ExitStack() as stack:
+        lanes, states = open_lanes(stack, tmp_path, [1], evaluate=lambda s: {"val_a2v_r1": 0.5})
+        train_lanes(StandInRunner(states, [[1.0]]), lanes, label="run")
+    assert capsys.readouterr().err.rstrip().endswith("val_a2v_r1=0.5000")
 
 
 def test_this_process_is_the_only_one_here():

@@ -33,12 +33,13 @@ class Lane:
 
     def __init__(self, name: str, run: RunDir, done: int):
         self.name, self.run, self.done = name, run, done
-        self.diverged = False
         self.score = math.inf  # Its lowest validation (or training) loss so far.
         self.last: dict = {}  # Its last epoch's metrics line (none where this process books none).
 
     def is_active(self, epoch: int) -> bool:
-        return not self.diverged and self.done == epoch - 1 and epoch <= self.run.spec.epochs
+        """Whether it trains ``epoch``: it is at the epoch before (a diverged lane stays behind
+        its epoch for good) and it has that many."""
+        return self.done == epoch - 1 and epoch <= self.run.spec.epochs
 
 
 @dataclasses.dataclass(frozen=True)
@@ -144,7 +145,6 @@ def _book(lane: Lane, epoch, train: dict, state: dict, seconds: float, trials, p
             f"{said}; stopped, the last good checkpoint {checkpoint_path(run.path)} "
             f"(epoch {run.saved_epoch}) is kept"
         )
-    lane.diverged = True
     tqdm.write(
         f"warning: {lane.name}: {LOSS_WORDS[stop.metric]} is {stop.value} at epoch {epoch}; "
         "the trial stops, its last good checkpoint is kept",
