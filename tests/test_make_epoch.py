@@ -150,3 +150,18 @@ def test_a_runs_epoch_donates_its_state_and_carries_the_matmul_precision():
     assert len(precisions) >= 6 * 2 and set(precisions) == {("HIGH", "HIGH")}
     epoch(state, data)
     assert all(leaf.is_deleted() for leaf in jax.tree.leaves(state["params"]))
+
+
+def test_a_single_run_guards_its_device_epoch_and_lets_a_streamed_one_copy():
+    from jaxclip.train.runners import SingleRun
+
+    data = rows(8, 5, 6)
+    device = SingleRun(make_epoch(PRIOR), PRIOR.init_state(), jax.device_put(data))
+    streamed = SingleRun(make_epoch(PRIOR, host_chunk_steps=1), PRIOR.init_state(), data)
+    assert (device.transfers, streamed.transfers) == ("disallow", "allow")
+    assert device.compiled_what == "the epoch"
+    device.compile()
+    with jax.transfer_guard("disallow"):
+        metrics, states = device.advance(1, [True])
+    assert len(metrics[0]["loss"]) == 2 and int(states[0]["epoch"]) == 1
+    assert isinstance(metrics[0]["loss"], np.ndarray)  # Read back to the host, explicitly.

@@ -33,13 +33,13 @@ def epoch_order(state: dict, num_rows: int) -> tuple[jax.Array, jax.Array]:
     return jax.random.permutation(permutation_key, num_rows), step_key
 
 
-def partial_batch_rows(num_rows: int, batch_size: int, min_rows: int = 1) -> int:
+def partial_batch_rows(num_rows: int, batch_size: int, min_rows: int) -> int:
     """Rows of the trailing partial batch that a masked step trains (0 when there is none)."""
     remainder = num_rows % batch_size
     return remainder if remainder >= min_rows else 0
 
 
-def samples_per_epoch(num_rows: int, train_config, min_partial_rows: int = 1) -> int:
+def samples_per_epoch(num_rows: int, train_config, min_partial_rows: int) -> int:
     """Rows trained per epoch: full batches, plus the partial one if the recipe trains it."""
     full = (num_rows // train_config.batch_size) * train_config.batch_size
     if not train_config.rules().train_partial_batch:
