@@ -238,3 +238,65 @@ def test_more_trials_than_fit_side_by_side_are_vmapped_each_close_to_its_single_
             jax.tree.leaves(states[index]), jax.tree.leaves(reference), strict=True
         ):
             np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+
+
+def report_two_device_group() -> dict:
+    """Run in a process with two CPU devices: three trials at once over both (one padded
+    lane), against the same group on one device; what each input's layout is."""
+    devices = jax.devices()[:2]
+    make_body = functools.partial(epoch_body, PRIOR)
+    data = {key: DATA[key] for key in ("audio", "video")}
+
+    def trained(on):
+        trials = [
+            make_trial(
+                f"t{i}",
+                prior_with(1e-3 * (i + 1), seed=i),
+                f"t{i}",  # Never opened: the runner is driven by hand.
+                DATA,
+                None,
+                epochs=2,
+                checkpoint_every=1,
+            )  # fmt: skip
+            for i in range(3)
+        ]
+        runner = AtOnce(make_body, [t.kind.init_state() for t in trials], trials, data, on)
+        runner.compile()
+        for epoch in (1, 2):
+            _, states = runner.advance(epoch, [True] * 3)
+        return runner, states
+
+    two, states = trained(devices)
+    _, reference = trained(devices[:1])
+    error = max(
+        float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+        for got, want in zip(states, reference, strict=True)
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True)
+    )
+
+    def layout(tree):
+        return sorted({(len(leaf.sharding.device_set), str(leaf.sharding.spec))
+                       for leaf in jax.tree.leaves(tree)})  # fmt: skip
+
+    return {
+        "error": error,
+        "lanes": int(two.limits.shape[0]),
+        "limits": two.limits.tolist(),
+        "stacked": layout(two.stacked),
+        "hyper": layout(two.hyper),
+        "data": layout(two.data),
+        "epochs": [int(s["epoch"]) for s in states],
+    }
+
+
+def test_a_group_at_once_over_two_devices_splits_its_trials_and_trains_as_one_device():
+    from tests.conftest import run_python
+
+    code = "import json; from tests.test_trials import report_two_device_group as r; "
+    two = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    report, _ = run_python(code + "print(json.dumps(r()))", env_extra=two)
+    assert report["error"] <= 1e-6, report
+    assert (report["lanes"], report["limits"], report["epochs"]) == (4, [2, 2, 2, 0], [2, 2, 2])
+    split, everywhere = [2, "P('trials',)"], [2, "P()"]
+    assert report["stacked"] == [split] and report["hyper"] == [split], report
+    assert report["data"] == [everywhere], report
