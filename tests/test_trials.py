@@ -300,3 +300,10 @@ def test_a_group_at_once_over_two_devices_splits_its_trials_and_trains_as_one_de
     split, everywhere = [2, "P('trials',)"], [2, "P()"]
     assert report["stacked"] == [split] and report["hyper"] == [split], report
     assert report["data"] == [everywhere], report
+
+
+def test_a_lone_heavy_trial_trains_in_turn_as_its_single_run(tmp_path):
+    (trial,) = heavy_trials(tmp_path, (1,))
+    train_trials([trial], DATA, resume=False, label="lone")
+    state, _ = load_checkpoint(checkpoint_path(tmp_path / "t0"), jax.eval_shape(PRIOR.init_state))
+    assert_same(state, alone(tmp_path, 0, epochs=1))
