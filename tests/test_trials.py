@@ -36,17 +36,18 @@ def prior_with(lr: float, seed: int = 0):
     return dataclasses.replace(PRIOR, train_config=train)
 
 
-def trials_of(tmp_path, epochs=(2, 2)):
+def trials_of(tmp_path, epochs=(2, 2), kind_of=lambda kind: kind):
+    """Trial i: lr 1e-3 (i + 1), seed i, its own epoch count; ``kind_of`` may dress its kind."""
     return [
         make_trial(
             f"t{i}",
-            prior_with(1e-3 * (i + 1), seed=i),
+            kind_of(prior_with(1e-3 * (i + 1), seed=i)),
             tmp_path / f"t{i}",
             DATA,
             None,
             epochs=count,
             checkpoint_every=1,
-        )  # fmt: skip
+        )
         for i, count in enumerate(epochs)
     ]
 
@@ -179,18 +180,7 @@ class HeavyPrior(type(PRIOR)):
 
 
 def heavy_trials(tmp_path, epochs=(2, 2)):
-    return [
-        make_trial(
-            f"t{i}",
-            HeavyPrior(**vars(prior_with(1e-3 * (i + 1), seed=i))),
-            tmp_path / f"t{i}",
-            DATA,
-            None,
-            epochs=count,
-            checkpoint_every=1,
-        )  # fmt: skip
-        for i, count in enumerate(epochs)
-    ]
+    return trials_of(tmp_path, epochs, lambda kind: HeavyPrior(**vars(kind)))
 
 
 def test_a_group_of_heavy_steps_trains_in_turn_each_its_single_run(tmp_path, capsys):
