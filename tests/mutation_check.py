@@ -111,20 +111,6 @@ ORIGINAL_DRAWS = (
 )
 TRAINING_MUTATIONS = (
     Mutation(
-        "data parallel: the hyperparameters on one device, not replicated over the mesh",
-        "jaxclip/train/runners.py",
-        "hyper = _place_hyper(kind.hyper_of(), batch_sharding)",
-        "hyper = _place_hyper(kind.hyper_of(), None)",
-        ("tests/test_devices.py::test_four_devices_train_what_one_device_trains",),
-    ),
-    Mutation(
-        "data parallel, streamed: each chunk's batches not split over the mesh",
-        "jaxclip/train/runners.py",
-        "            host_chunk_steps,\n            batch_sharding=batch_sharding,",
-        "            host_chunk_steps,\n            batch_sharding=None,",
-        ("tests/test_multiprocess.py",),
-    ),
-    Mutation(
         "prior: the run's key as every step's noise key",
         "prior/training.py",
         "params, batch, key, config, objective, mask, precision, groups, beta",

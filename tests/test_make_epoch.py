@@ -165,3 +165,23 @@ def test_a_single_run_guards_its_device_epoch_and_lets_a_streamed_one_copy():
         metrics, states = device.advance(1, [True])
     assert len(metrics[0]["loss"]) == 2 and int(states[0]["epoch"]) == 1
     assert isinstance(metrics[0]["loss"], np.ndarray)  # Read back to the host, explicitly.
+
+
+def test_a_data_parallel_epoch_places_its_inputs_by_the_batch_mesh():
+    """On a one-device mesh, as over several: the hyperparameters replicated over the mesh,
+    and a streamed epoch's chunks split by the batch's sharding."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    mesh = Mesh(np.array(jax.devices()[:1]), ("data",))
+    by_rows, everywhere = NamedSharding(mesh, PartitionSpec("data")), PartitionSpec()
+    data = rows(8, 5, 6)
+    for chunks in (None, 1):
+        epoch = make_epoch(PRIOR, batch_sharding=by_rows, host_chunk_steps=chunks)
+        for leaf in epoch.hyper.values():
+            assert isinstance(leaf.sharding, NamedSharding) and leaf.sharding.spec == everywhere
+            assert leaf.sharding.mesh == mesh
+    assert epoch.batch_sharding is by_rows
+    state = jax.device_put(PRIOR.init_state(), NamedSharding(mesh, everywhere))
+    run_epoch = epoch.compile_for(state, data)
+    state, metrics = run_epoch(state, data)
+    assert metrics["loss"].shape == (2,) and int(state["epoch"]) == 1
