@@ -340,3 +340,44 @@ def test_a_runs_checkpoint_loads_only_if_it_is_the_runs(tmp_path):
         load_run_checkpoint(tmp_path / "run", {**RECORD, "kind": "x"}, TEMPLATE, "last")
     with pytest.raises(UserInputError, match="best.npz"):
         load_run_checkpoint(tmp_path / "run", RECORD, TEMPLATE, "best")
+
+
+def test_a_divergence_of_an_unknown_metric_names_it_as_recorded(tmp_path):
+    from jaxclip.train.rundir import diverged_message
+
+    message = diverged_message(tmp_path, {"epoch": 2, "metric": "val_x", "value": "nan"})
+    assert message.startswith(f"{tmp_path}: the run diverged at epoch 2 (its val_x was nan)")
+
+
+def test_a_foreign_checkpoint_is_named_by_its_path(tmp_path):
+    from jaxclip.train.rundir import load_run_checkpoint
+
+    trained(tmp_path)
+    last = checkpoint_path(tmp_path / "run")
+    assert refusal(
+        lambda: load_run_checkpoint(tmp_path / "run", {**RECORD, "kind": "x"}, TEMPLATE)
+    ) == (
+        f"{last}: this checkpoint belongs to another run (kind differs from run.json's); it was "
+        "copied or mixed in from elsewhere"
+    )
+    save_checkpoint(last, state_at(2), {**run_identity(RECORD), "config": {}, "epoch": 2})
+    assert refusal(
+        lambda: run_in(tmp_path / "run").open(lambda: state_at(0), resume=True).__enter__()
+    ).startswith(f"{last}: this checkpoint belongs to another run (config differs")
+
+
+def test_a_resume_at_the_checkpoints_own_epochs_is_taken(tmp_path):
+    trained(tmp_path, epochs_done=4)  # last at epoch 4 of 4.
+    with run_in(tmp_path / "run", epochs=4).open(lambda: state_at(0), resume=True) as state:
+        assert int(state["epoch"]) == 4
+
+
+def test_a_checkpoint_written_before_best_was_recorded_resumes_with_none(tmp_path):
+    trained(tmp_path)
+    last = checkpoint_path(tmp_path / "run")
+    save_checkpoint(last, state_at(2), {**run_identity(RECORD), "epoch": 2})  # No "best".
+    run = run_in(tmp_path / "run", select_best="train_loss")
+    with run.open(lambda: state_at(0), resume=True):
+        assert run.best.meta == {}
+        run.record_epoch(3, {"loss": 0.25}, state_at(3), 0.5)
+    assert run.best.meta == {"value": 0.25, "epoch": 3, "metric": "train_loss"}
