@@ -97,6 +97,7 @@ MUTATIONS = (
 
 
 RNG = ("tests/test_rng_streams.py",)
+TRIALS = "tests/test_trials.py"
 RECIPE = ("tests/test_recipe.py",)
 PRECISION = ("tests/test_precision.py",)
 UPDATE = "        params = apply_updates(params, updates)\n    # A select"
@@ -110,6 +111,24 @@ ORIGINAL_DRAWS = (
     "    for _ in range(ORIGINAL_TEST_DRAWS):\n"
 )
 TRAINING_MUTATIONS = (
+    Mutation(
+        "a group over several devices: its trials not split over them (no mesh)",
+        "jaxclip/train/trials.py",
+        "if len(devices) > 1 else None",
+        "if len(devices) > 2 else None",
+        (
+            f"{TRIALS}::test_a_group_at_once_over_two_devices_splits_its_trials_and_trains_as_one_device",
+        ),
+    ),
+    Mutation(
+        "a group over several devices: the hyperparameters replicated, not split by trial",
+        "jaxclip/train/trials.py",
+        "        jax.device_put(hyper, by_trial),",
+        "        jax.device_put(hyper, replicated),",
+        (
+            f"{TRIALS}::test_a_group_at_once_over_two_devices_splits_its_trials_and_trains_as_one_device",
+        ),
+    ),
     Mutation(
         "prior: the run's key as every step's noise key",
         "prior/training.py",
