@@ -297,3 +297,20 @@ def test_a_lone_heavy_trial_trains_in_turn_as_its_single_run(tmp_path):
     train_trials([trial], DATA, resume=False, label="lone")
     state, _ = load_checkpoint(checkpoint_path(tmp_path / "t0"), jax.eval_shape(PRIOR.init_state))
     assert_same(state, alone(tmp_path, 0, epochs=1))
+
+
+def test_a_trial_records_what_its_single_run_records(tmp_path):
+    from jaxclip.data.pairs import fingerprint
+    from jaxclip.train.run import run_record, validation_fingerprint
+
+    val = rows(4, 5, 6, seed=1)
+    trial = make_trial("t", PRIOR, tmp_path / "t", DATA, val, epochs=2, checkpoint_every=1,
+                       tensorboard_dir=tmp_path / "tb")  # fmt: skip
+    assert trial.run.record == run_record(PRIOR, DATA, fingerprint(DATA), fingerprint(val))
+    assert trial.run.spec.tensorboard_dir == tmp_path / "tb"
+    assert trial.run.spec.evaluate is not None and trial.epochs == 2
+    given = make_trial("g", PRIOR, tmp_path / "g", DATA, None, epochs=1, checkpoint_every=1,
+                       train_fingerprint="T", val_fingerprint="V")  # fmt: skip
+    assert (given.run.record["data_fingerprint"], given.run.record["val_fingerprint"]) == ("T", "V")
+    lone = make_trial("n", PRIOR, tmp_path / "n", DATA, None, epochs=1, checkpoint_every=1)
+    assert lone.run.record["val_fingerprint"] == validation_fingerprint(None)
