@@ -218,3 +218,15 @@ def run_python(code: str, *arguments: str, env_extra=None) -> tuple:
     )
     assert result.returncode == 0, result.stderr
     return json.loads(result.stdout.strip().splitlines()[-1]), result.stderr
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    """A sweep's data, once per test module: 300 synthetic training pairs, 128 validation."""
+    from jaxclip.data.synth import synthesize
+    from jaxclip.fileio import save_npz_atomic
+
+    root = tmp_path_factory.mktemp("sweep_data")
+    save_npz_atomic(root / "train.npz", synthesize(300, seed=1))
+    save_npz_atomic(root / "val.npz", synthesize(128, seed=2))
+    return root

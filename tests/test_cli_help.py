@@ -30,7 +30,7 @@ def shown_help(action) -> str:
 
 def test_every_command_and_option_says_what_it_does():
     commands = subcommands()
-    assert len(commands) == 19
+    assert len(commands) == 20
     commands |= {f"bench {name}": parser for name, parser in bench_commands().items()}
     for name, parser in commands.items():
         assert parser.description, name

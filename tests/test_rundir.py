@@ -381,3 +381,59 @@ def test_a_checkpoint_written_before_best_was_recorded_resumes_with_none(tmp_pat
         assert run.best.meta == {}
         run.record_epoch(3, {"loss": 0.25}, state_at(3), 0.5)
     assert run.best.meta == {"value": 0.25, "epoch": 3, "metric": "train_loss"}
+
+
+def test_the_best_epoch_is_the_first_of_equal_values_and_none_without_a_metric():
+    from jaxclip.train.rundir import BestEpoch
+
+    best = BestEpoch()
+    best.offer("val_loss", 2, {"val_loss": 0.5}, {"w": jnp.ones(1)})
+    best.offer("val_loss", 3, {"val_loss": 0.5}, {"w": jnp.zeros(1)})
+    assert best.meta == {"value": 0.5, "epoch": 2, "metric": "val_loss"}
+    assert float(best.pending["w"][0]) == 1.0
+    unselected = BestEpoch()
+    unselected.offer(None, 1, {"val_loss": 0.1}, {"w": jnp.ones(1)})
+    assert unselected.meta == {} and unselected.pending is None
+
+
+def test_a_run_another_process_creates_meanwhile_is_refused_and_kept(tmp_path):
+    calls = []
+
+    def init_state():
+        calls.append(1)
+        if len(calls) == 2:  # After the checks (the first call only traces its shapes).
+            (tmp_path / "run").mkdir()
+            (tmp_path / "run" / "run.json").write_text("{}")
+        return state_at(0)
+
+    assert refusal(lambda: run_in(tmp_path / "run").open(init_state, resume=False).__enter__()) == (
+        f"{tmp_path / 'run'}: another process created this run meanwhile; pass resume to "
+        "continue it or choose a new out"
+    )
+    assert stored(tmp_path / "run") == {}
+    assert [p.name for p in tmp_path.iterdir()] == ["run"]  # Its staging is gone too.
+
+
+def test_a_stop_at_the_first_epoch_writes_last_there(tmp_path):
+    run = run_in(tmp_path / "run", epochs=4)
+    with run.open(lambda: state_at(0), resume=False):
+        run.record_epoch(1, {"loss": 1.0}, state_at(1), 0.5)
+        run.stop(1, state_at(1), "pruned")
+    state, meta = load_checkpoint(checkpoint_path(tmp_path / "run"), TEMPLATE)
+    assert meta["epoch"] == 1 and float(state["w"][0]) == 1.0
+    assert stored(tmp_path / "run") == {
+        **RECORD,
+        "epochs": 4,
+        "finished": False,
+        "stopped": {"epoch": 1, "why": "pruned"},
+    }
+
+
+def test_a_run_stopped_early_loads_as_finished_at_its_stop(tmp_path):
+    from jaxclip.train.rundir import load_finished_run
+
+    run = run_in(tmp_path / "run", epochs=4)
+    with run.open(lambda: state_at(0), resume=False):
+        run.record_epoch(1, {"loss": 1.0}, state_at(1), 0.5)
+        run.stop(1, state_at(1), "pruned")
+    assert load_finished_run(tmp_path / "run", "stand-in")["stopped"]["epoch"] == 1

@@ -163,7 +163,7 @@ import json
 import jax
 import numpy as np
 from experiments.sweep.kinds import kind_from_settings
-from experiments.sweep.run import check_group
+from experiments.sweep.kinds import check_group
 from experiments.sweep.spec import TABLES
 from jaxclip.errors import UserInputError
 from jaxclip.memory import device_memory_bytes, needed_bytes

@@ -15,8 +15,6 @@ from experiments.sweep.kinds import kind_from_settings
 from experiments.sweep.spec import group_trials, load_spec
 from jaxclip.clip.run import train_clip_run
 from jaxclip.crash_hook import CRASH_ENV
-from jaxclip.data.synth import synthesize
-from jaxclip.fileio import save_npz_atomic
 from jaxclip.train.checkpoint import META_KEY
 from jaxclip.train.rundir import checkpoint_path, read_metrics
 from tests.conftest import assert_clean_failure, run_python
@@ -37,14 +35,6 @@ lr = [1e-3, 3e-3]
 seed = [0, 1]
 epochs = [3, 2]
 """
-
-
-@pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    root = tmp_path_factory.mktemp("sweep_data")
-    save_npz_atomic(root / "train.npz", synthesize(300, seed=1))
-    save_npz_atomic(root / "val.npz", synthesize(128, seed=2))
-    return root
 
 
 def write_spec(folder: Path, text: str, name="spec.toml") -> Path:
@@ -176,7 +166,7 @@ def test_results_rows_are_what_each_trials_metrics_say(clip_sweep):
     for name, row in rows.items():
         records = read_metrics(clip_sweep["out"] / "trials" / name)
         assert len(records) == epochs[name] == row["epochs_done"] == row["epochs"]
-        assert row["status"] == "finished"  # Each trial against its own epochs.
+        assert row["status"] == "done"  # Each trial against its own epochs.
         losses = [r["val_loss"] for r in records]
         assert row["final_val_loss"] == losses[-1] and row["best_val_loss"] == min(losses)
         recalls = [r["val_a2v_r10"] for r in records]

@@ -34,11 +34,15 @@ class StandInRunner:
         self.transfers, self.implicit_copy = transfers, implicit_copy
         self.compiled = 0
         self.advanced = []  # (epoch, active) of every call.
+        self.retired = []  # (lane, after epoch) of every retirement.
 
     def compile(self):
         self.compiled += 1
         self.step = jax.jit(lambda s: {**s, "w": s["w"] + 1, "epoch": s["epoch"] + 1})
         self.step(initial_state())  # Compiled now, outside the epoch's guard.
+
+    def retire(self, lane):
+        self.retired.append((lane, len(self.advanced)))
 
     def advance(self, epoch, active):
         self.advanced.append((epoch, list(active)))
@@ -78,6 +82,7 @@ def test_each_lane_advances_to_its_own_epochs_and_is_finished_there(tmp_path, ca
         train_lanes(runner, lanes, label="group", trials=True, on_epoch_end=ends.append)
     assert runner.compiled == 1 and ends == [1, 2, 3]
     assert runner.advanced == [(1, [True, True]), (2, [True, False]), (3, [True, False])]
+    assert runner.retired == [(1, 1), (0, 3)]
     assert [r["train_loss"] for r in read_metrics(tmp_path / "t0")] == [3.0, 2.0, 1.0]
     assert [r["train_loss"] for r in read_metrics(tmp_path / "t1")] == [5.0]
     assert [stored(tmp_path / n)["finished"] for n in ("t0", "t1")] == [True, True]
@@ -91,6 +96,7 @@ def test_a_lane_checkpointed_at_its_epochs_is_finished_without_training(tmp_path
         runner = StandInRunner(states, [[1.0, 1.0]])
         train_lanes(runner, lanes, label="run")
     assert runner.advanced == [] and stored(tmp_path / "t0")["finished"] is True
+    assert runner.retired == [(0, 0)]
 
 
 def test_a_lane_behind_the_others_catches_up_first(tmp_path):
@@ -109,6 +115,7 @@ def test_a_diverged_trial_drops_out_and_the_others_go_on(tmp_path, capsys, loss)
         runner = StandInRunner(states, [[1.0, loss, 1.0], [2.0, 2.0, 2.0]])
         train_lanes(runner, lanes, label="group", trials=True)
     assert runner.advanced[-1] == (3, [False, True])
+    assert runner.retired == [(0, 2), (1, 3)]
     assert len(read_metrics(tmp_path / "t0")) == 1 and len(read_metrics(tmp_path / "t1")) == 3
     assert stored(tmp_path / "t0")["diverged"] == {
         "epoch": 2,
@@ -293,3 +300,42 @@ def test_the_bar_of_a_resumed_run_counts_from_its_checkpoint(tmp_path, capsys):
         train_lanes(StandInRunner(states, [[1.0] * 3]), lanes, label="run")
     bars = [line for line in capsys.readouterr().err.splitlines() if line.startswith("run: ")]
     assert [line.split(",")[0] for line in bars[1:]] == ["run: 2/3 epoch", "run: 3/3 epoch"]
+
+
+def test_a_judged_lane_stops_where_its_judge_says_and_records_why(tmp_path, capsys):
+    asked = []
+
+    def judge(name, epoch, line):
+        asked.append((name, epoch, line["train_loss"]))
+        return "val_loss 2 is worse than the median" if (name, epoch) == ("t1", 2) else None
+
+    with contextlib.ExitStack() as stack:
+        lanes, states = open_lanes(stack, tmp_path, [4, 4], checkpoint_every=3)
+        runner = StandInRunner(states, [[1.0] * 4, [2.0] * 4])
+        train_lanes(runner, lanes, label="group", trials=True, judge=judge)
+    # Asked after every good epoch short of a lane's last; never again after a stop.
+    assert asked == [("t0", 1, 1.0), ("t1", 1, 2.0), ("t0", 2, 1.0), ("t1", 2, 2.0), ("t0", 3, 1.0)]
+    assert runner.advanced[2:] == [(3, [True, False]), (4, [True, False])]
+    assert runner.retired == [(1, 2), (0, 4)]
+    record = stored(tmp_path / "t1")
+    assert record["stopped"] == {"epoch": 2, "why": "val_loss 2 is worse than the median"}
+    assert record["finished"] is False and stored(tmp_path / "t0")["finished"] is True
+    assert [r["epoch"] for r in read_metrics(tmp_path / "t1")] == [1, 2]
+    # Its last checkpoint is the stop's epoch (not the last checkpoint_every epoch, 0): it
+    # loads as any run's.
+    state, meta = load_checkpoint(checkpoint_path(tmp_path / "t1"), initial_state())
+    assert meta["epoch"] == 2 and float(state["w"][0]) == 2.0 and int(state["epoch"]) == 2
+    assert (
+        "t1: stopped after epoch 2: val_loss 2 is worse than the median" in capsys.readouterr().err
+    )
+
+
+def test_a_stop_at_a_checkpoint_epoch_keeps_that_checkpoint(tmp_path):
+    with contextlib.ExitStack() as stack:
+        lanes, states = open_lanes(stack, tmp_path, [4], checkpoint_every=2)
+        runner = StandInRunner(states, [[1.0] * 4])
+        train_lanes(
+            runner, lanes, label="run", judge=lambda n, e, line: "enough" if e == 2 else None
+        )
+    assert stored(tmp_path / "t0")["stopped"] == {"epoch": 2, "why": "enough"}
+    assert load_checkpoint(checkpoint_path(tmp_path / "t0"), initial_state())[1]["epoch"] == 2

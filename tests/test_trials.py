@@ -132,7 +132,11 @@ def test_hyper_arrays_stack_each_trials_values():
     stacked = hyper_arrays([prior_with(1e-3), prior_with(3e-3)])
     assert set(stacked) == set(PRIOR.hyper_of())
     np.testing.assert_allclose(stacked["lr"], [1e-3, 3e-3])
-    assert stacked["lr"].shape == (2,) and isinstance(stacked["lr"], jnp.ndarray)
+    # Host arrays, typed as JAX types Python numbers: placing them is an explicit copy.
+    assert stacked["lr"].shape == (2,) and isinstance(stacked["lr"], np.ndarray)
+    assert {key: value.dtype for key, value in stacked.items()} == {
+        key: jnp.asarray(value).dtype for key, value in PRIOR.hyper_of().items()
+    }
 
 
 def test_a_trial_is_finished_when_its_run_says_so_or_it_diverged(tmp_path):
@@ -148,6 +152,8 @@ def test_a_trial_is_finished_when_its_run_says_so_or_it_diverged(tmp_path):
     assert not is_finished(trial)
     run_file.write_text(json.dumps({**record, "finished": False, "diverged": {"epoch": 1}}))
     assert is_finished(trial)  # Training it again would only diverge again.
+    run_file.write_text(json.dumps({**record, "finished": False, "stopped": {"epoch": 1}}))
+    assert is_finished(trial)  # Its pruner's verdict stands.
     run_file.write_text("[]")
     assert not is_finished(trial)
     run_file.write_text(json.dumps(record))
@@ -228,6 +234,48 @@ def test_more_trials_than_fit_side_by_side_are_vmapped_each_close_to_its_single_
             jax.tree.leaves(states[index]), jax.tree.leaves(reference), strict=True
         ):
             np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+
+
+def test_retired_lanes_leave_the_program_once_half_of_it_is_idle(tmp_path):
+    from jaxclip.train.cpu_layout import MAX_SIDE_BY_SIDE
+
+    count = MAX_SIDE_BY_SIDE + 1  # Vmapped: its lanes' products are one batched product.
+    short = count - count // 2  # Trials of one epoch: once they retire, half the lanes or more.
+    trials = trials_of(tmp_path, (1,) * short + (3,) * (count - short))
+    runner = runner_of(AtOnce, trials)
+    runner.compile()
+    runner.advance(1, [True] * count)
+    for lane in range(short - 1):
+        runner.retire(lane)
+    runner.advance(2, [False] * short + [True] * (count - short))
+    assert runner.members == list(range(count))  # More than half still go on: no re-forming.
+    runner.retire(short - 1)
+    metrics, states = runner.advance(3, [False] * short + [True] * (count - short))
+    going_on = list(range(short, count))
+    assert runner.members == going_on and runner.stacked["epoch"].shape == (len(going_on),)
+    assert sorted(runner.programs) == [len(going_on), count]
+    assert metrics[:short] == [None] * short and all(m is not None for m in metrics[short:])
+    assert [int(s["epoch"]) for s in states] == [1] * short + [3] * len(going_on)
+    for lane, epochs in ((0, 1), (count - 1, 3)):  # Lane 0 kept from its last epoch.
+        reference = alone(tmp_path, lane, epochs=epochs)
+        for got, want in zip(
+            jax.tree.leaves(states[lane]), jax.tree.leaves(reference), strict=True
+        ):
+            np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+
+
+def test_a_side_by_side_group_formed_again_stays_bitwise_its_single_runs(tmp_path):
+    trials = trials_of(tmp_path, (1, 1, 2))
+    runner = runner_of(AtOnce, trials)
+    assert runner.layout == "side by side"
+    runner.compile()
+    runner.advance(1, [True] * 3)
+    runner.retire(0)
+    runner.retire(1)
+    _, states = runner.advance(2, [False, False, True])
+    assert runner.members == [2] and runner.layout == "side by side"
+    assert_same(states[0], alone(tmp_path, 0, epochs=1))
+    assert_same(states[2], alone(tmp_path, 2))
 
 
 def report_two_device_group() -> dict:

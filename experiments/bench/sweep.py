@@ -4,7 +4,8 @@ wide, 4 layers). The group's program is timed in the layouts of ``jaxclip.train.
 (what a sweep runs on accelerators) and side by side on one device; where the CPU is split into
 several devices as the ``sweep`` command splits it (one per core), side by side on each of
 them; and in turn: one trial's epoch compiled once, the trials through it one after another.
-The last lines name the layout the sweep command picks for each size. Each contender times
+The last lines name the layout the sweep command picks for each size; then the search row
+(``experiments/bench/search.py``). Each contender times
 whole epochs of ``--steps`` steps at ``--batch-size``, after compiling; rounds alternate,
 medians are reported. A trial here is one epoch. The sequential runs use one device, as
 ``train-clip`` does.
@@ -140,6 +141,16 @@ def _sweeps_layout(trials) -> str:
 
 
 def run_bench_sweep(args) -> int:
+    if args.search != "only":
+        _group_tables(args)
+    if args.search != "off":
+        from experiments.bench.search import run_search_row
+
+        run_search_row(args.rounds)
+    return 0
+
+
+def _group_tables(args) -> None:
     batch_size, steps = args.batch_size, args.steps
     raw = synthesize(batch_size * steps, seed=0)
     data = jax.device_put({"audio": raw["audio"], "video": raw["video"]})
@@ -192,7 +203,6 @@ def run_bench_sweep(args) -> int:
         print(f"  {label:<18}{cells}{_ratios(rates)}")
     for label, layout in chosen.items():
         print(f"the sweep command trains the {label} group {layout}")
-    return 0
 
 
 def _ratios(rates: dict) -> str:

@@ -55,6 +55,12 @@ OPTIONS = {
         "default": None,
         "help": "with --device only: train on N devices and report the scaling from 1",
     },
+    "search": {
+        "choices": ("also", "only", "off"),
+        "default": "also",
+        "help": "the search row (a pruned and an unpruned Optuna search beside the same trials "
+        "through train-clip): after the group tables, alone, or not at all",
+    },
     "decode_workers": {
         "type": positive_int,
         "default": None,
@@ -117,6 +123,7 @@ BENCHES = {
                 "help": "small runs only the small configs, full the paper's too",
             },
             "precision": {},
+            "search": {},
         },
     ),
     "stream": (

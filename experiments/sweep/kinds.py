@@ -3,14 +3,24 @@ trial's settings (``jaxclip.train.kind.RunKind``); everything else a trial needs
 its host-loop spec and its epoch, comes from the kind."""
 
 import functools
+import math
 
+import jax
 import jax.numpy as jnp
 
 from jaxclip.clip.run import ClipRun
 from jaxclip.data.pairs import AST_LOGITS_DIM, load_pairs
 from jaxclip.train.epoch import epoch_body
+from jaxclip.train.run import TRAINING_SET, preflight
 from jaxclip.train.settings import kind_of
-from jaxclip.train.trials import Trial, hyper_arrays, make_trial, place_group, stack_trials
+from jaxclip.train.trials import (
+    Trial,
+    group_devices,
+    hyper_arrays,
+    make_trial,
+    place_group,
+    stack_trials,
+)
 from prior.data import load_prior_pairs
 from prior.training import PriorRun
 
@@ -74,3 +84,20 @@ def load_kind_data(kind: str, path):
     if kind == "clip":
         return load_pairs(path, audio_dim=AST_LOGITS_DIM)
     return load_prior_pairs(path, drop_nonfinite=False)
+
+
+def check_group(kind, train: dict, trials: int, source: str = TRAINING_SET) -> None:
+    """Refuses, before anything is built, a group (its first trial's ``kind``) whose
+    ``trials`` trained at once cannot train or fit its devices, as a single run is refused
+    (``jaxclip.train.run.preflight``): each trial trains whole on one device, and CPU devices
+    share the host's memory."""
+    devices = group_devices(jax.local_devices(), trials)
+    on_cpu = devices[0].platform == "cpu"
+    preflight(
+        kind,
+        train,
+        devices[:1],
+        copies=trials if on_cpu else math.ceil(trials / len(devices)),
+        source=source,
+        advice="shrink the trials' sizes, or train fewer at once with --max-parallel",
+    )

@@ -1,4 +1,6 @@
-"""``sweep.png``: each trial's validation curve, and the best metric over the first two axes."""
+"""``sweep.png``: each trial's validation curve (a pruned trial's ends where it stopped, marked
+with a cross), and the best metric over the first two axes of a grid, or, for a search, over
+its first searched setting with its pruned trials hollow."""
 
 import math
 
@@ -16,12 +18,18 @@ MARKERS = ("o", "s", "^", "v", "D", "x")
 MAX_LEGEND_TRIALS = 16  # Past this a legend hides the curves; results.csv names every trial.
 
 
-def plot_sweep(path, rows: list[dict], axes: list[str], metrics: dict[str, list[dict]]) -> None:
+def plot_sweep(
+    path, rows: list[dict], axes: list[str], metrics: dict[str, list[dict]], space=None
+) -> None:
+    """``space``: a search's distributions by setting (``[search]``), for its summary."""
     curve_key = (
         "val_loss" if any("val_loss" in r for m in metrics.values() for r in m) else ("train_loss")
     )
     best_key = f"best_{curve_key}"
-    settings = {row["trial"]: ", ".join(f"{axis}={row[axis]}" for axis in axes) for row in rows}
+    settings = {
+        row["trial"]: ", ".join(f"{axis}={cell_text(row[axis])}" for axis in axes) for row in rows
+    }
+    statuses = {row["trial"]: row.get("status") for row in rows}
     figure, (curves, summary) = plt.subplots(1, 2, figsize=(14, 5))
     for number, (name, records) in enumerate(metrics.items()):
         points = [(r["epoch"], r[curve_key]) for r in records if curve_key in r]
@@ -37,6 +45,8 @@ def plot_sweep(path, rows: list[dict], axes: list[str], metrics: dict[str, list[
                 fillstyle="none" if number % 2 else "full",
                 label=settings.get(name, name),
             )
+            if statuses.get(name) == "pruned":
+                curves.plot(*points[-1], marker="x", color="black", markersize=9, zorder=3)
     curves.set_title(f"{curve_key} per trial")
     curves.set_xlabel("epoch")
     curves.set_ylabel(curve_key)
@@ -44,7 +54,12 @@ def plot_sweep(path, rows: list[dict], axes: list[str], metrics: dict[str, list[
     curves.grid(alpha=0.3)
     if len(metrics) <= MAX_LEGEND_TRIALS and curves.lines:  # No line: every trial stopped at 1.
         curves.legend(fontsize="small")
-    if len(axes) >= 2:
+    pruned = sum(1 for status in statuses.values() if status == "pruned")
+    if pruned:
+        curves.set_title(f"{curve_key} per trial ({pruned} pruned: x where each stopped)")
+    if space is not None:
+        _scatter(summary, rows, axes[0], best_key, "log_uniform" in space[axes[0]])
+    elif len(axes) >= 2:
         _heatmap(summary, rows, axes[0], axes[1], best_key, figure)
     else:
         _bars(summary, rows, axes[0], best_key)
@@ -90,6 +105,36 @@ def _bars(axis, rows, x_axis: str, key: str) -> None:
     axis.set_xlabel(x_axis)
     axis.set_title(f"{key} (lower is better)")
     axis.grid(axis="y", alpha=0.3)
+
+
+def _scatter(axis, rows, x_axis: str, key: str, log: bool) -> None:
+    """The best metric of each trial against its value of ``x_axis``; pruned trials hollow."""
+    for pruned, label in ((False, "trained out"), (True, "pruned")):
+        chosen = [
+            r for r in rows if (r.get("status") == "pruned") == pruned and r.get(key) is not None
+        ]
+        if chosen:
+            axis.scatter(
+                [r[x_axis] for r in chosen],
+                [r[key] for r in chosen],
+                facecolors="none" if pruned else "tab:blue",
+                edgecolors="tab:blue",
+                label=f"{label} ({len(chosen)})",
+            )
+    if log:
+        axis.set_xscale("log")
+    axis.set_xlabel(x_axis)
+    axis.set_title(f"{key} (lower is better)")
+    axis.grid(alpha=0.3)
+    if axis.collections:
+        axis.legend(fontsize="small")
+
+
+def cell_text(value) -> str:
+    """A setting's or a metric's value as the tables and legends show it."""
+    if value is None:
+        return "-"
+    return f"{value:.4g}" if isinstance(value, float) else str(value)
 
 
 def _order(value):

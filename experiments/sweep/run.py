@@ -13,17 +13,17 @@ import math
 import sys
 from pathlib import Path
 
-import jax
-
-from experiments.sweep.kinds import kind_from_settings, load_kind_data, sweep_trial
-from experiments.sweep.plot import plot_sweep
+from experiments.sweep.kinds import check_group, kind_from_settings, load_kind_data, sweep_trial
+from experiments.sweep.plot import cell_text, plot_sweep
 from experiments.sweep.spec import (
     TABLES,
     group_trials,
     load_spec,
     spec_record,
+    trial_name,
     with_base_setting,
 )
+from experiments.sweep.study import EMBEDDED_STORE
 from jaxclip.data.pairs import fingerprint
 from jaxclip.errors import UserInputError
 from jaxclip.fileio import (
@@ -35,10 +35,10 @@ from jaxclip.fileio import (
     write_text_atomic,
 )
 from jaxclip.progress import progress
-from jaxclip.train.run import TRAINING_SET, preflight
-from jaxclip.train.rundir import RUN_FILE, divergence_of, read_metrics
+from jaxclip.runlock import is_unlocked
+from jaxclip.train.rundir import RUN_FILE, divergence_of, read_metrics, stop_of
 from jaxclip.train.scalars import check_scalar_dir
-from jaxclip.train.trials import group_devices, train_trials, trial_dir
+from jaxclip.train.trials import train_trials, trial_dir
 
 SWEEP_FILE = "sweep.json"
 PREPARE_BAR_FROM = 100  # Trials in a group from which preparing them shows a bar.
@@ -51,9 +51,19 @@ def _data_path(spec_path: Path, name: str) -> Path:
     return path if path.is_absolute() else spec_path.parent / path
 
 
-def prepare_sweep_dir(out: Path, identity: dict, spec_text: str, resume: bool) -> None:
+def prepare_sweep_dir(
+    out: Path, identity: dict, spec_text: str, resume: bool, join: bool = False
+) -> None:
+    """Makes ``out`` a new sweep's folder, or checks that it is this one's (``resume``; and
+    with ``join``, a search's, whichever process got there first)."""
     check_out_dir(out)
-    if resume:
+    if join and (out / SWEEP_FILE).is_file():
+        if _with_new_settings(read_json(out / SWEEP_FILE), identity) != identity:
+            raise UserInputError(
+                f"{out}: holds another sweep (its spec or data differ); start a new --out"
+            )
+        return
+    if resume and not join:
         if not (out / SWEEP_FILE).is_file():
             raise UserInputError(f"{out}: --resume needs a sweep directory ({SWEEP_FILE})")
         if _with_new_settings(read_json(out / SWEEP_FILE), identity) != identity:
@@ -69,6 +79,8 @@ def prepare_sweep_dir(out: Path, identity: dict, spec_text: str, resume: bool) -
             write_json_atomic(made / SWEEP_FILE, identity)
             write_text_atomic(made / "spec.toml", spec_text)
     except FileExistsError:
+        if join:  # Another process of this search made it meanwhile: join it, or refuse.
+            return prepare_sweep_dir(out, identity, spec_text, resume, join)
         raise UserInputError(
             f"{out}: another sweep created this folder meanwhile; pass --resume or a new --out"
         ) from None
@@ -99,6 +111,8 @@ def run_sweep(args) -> int:
         "val_fingerprint": fingerprint(val) if val is not None else None,
     }
     check_scalar_dir(args.tensorboard)
+    if spec.get("search"):
+        return _search(args, spec, spec_path, (train, val), identity)
     groups = group_trials(spec)
     chunk_size = args.max_parallel or max(len(names) for names in groups)
     for names in groups:  # Every group is checked before anything is written.
@@ -142,34 +156,118 @@ def run_sweep(args) -> int:
             train_trials(
                 trials, train, resume=args.resume, label=f"sweep group {number}/{len(groups)}"
             )
-    rows = collect_results(out, spec)
-    write_results(out, rows)
-    print_ranked_table(rows, spec["axes"])
-    plot_sweep(
-        out / "sweep.png",
-        rows,
-        spec["axes"],
-        {n: read_metrics(trial_dir(out, n)) for n in spec["trials"]},
-    )
-    print(f"wrote {out}: results.csv, results.json, sweep.png, trials/", file=sys.stderr)
+    report_results(out, spec)
     return 0
 
 
-def check_group(kind, train: dict, trials: int, source: str = TRAINING_SET) -> None:
-    """Refuses, before anything is built, a group (its first trial's ``kind``) whose
-    ``trials`` trained at once cannot train or fit its devices, as a single run is refused
-    (``jaxclip.train.run.preflight``): each trial trains whole on one device, and CPU devices
-    share the host's memory."""
-    devices = group_devices(jax.local_devices(), trials)
-    on_cpu = devices[0].platform == "cpu"
-    preflight(
-        kind,
-        train,
-        devices[:1],
-        copies=trials if on_cpu else math.ceil(trials / len(devices)),
-        source=source,
-        advice="shrink the trials' sizes, or train fewer at once with --max-parallel",
+def report_results(out: Path, spec: dict, study=None) -> list[dict]:
+    """``results.csv``, ``results.json`` and ``sweep.png`` of the whole sweep (a search's
+    ``study``: every trial asked so far), and the ranked table on stdout."""
+    trials = spec["trials"] if study is None else study_trials(study, spec)
+    rows = collect_results(out, spec, trials, study_statuses(study) if study else {})
+    if not rows:
+        print("no trial has been asked yet", file=sys.stderr)
+        return rows
+    write_results(out, rows)
+    print_ranked_table(rows, spec["axes"])
+    metrics = {n: read_metrics(trial_dir(out, n)) for n in trials}
+    space = spec["search"]["space"] if spec.get("search") else None
+    plot_sweep(out / "sweep.png", rows, spec["axes"], metrics, space)
+    print(f"wrote {out}: results.csv, results.json, sweep.png, trials/", file=sys.stderr)
+    return rows
+
+
+def sweep_results(args) -> int:
+    """``sweep-results SWEEP``: the ranked table of a running or finished sweep, and its
+    ``results.*`` and ``sweep.png`` written again."""
+    out = Path(args.sweep)
+    if not (out / SWEEP_FILE).is_file() or not (out / "spec.toml").is_file():
+        raise UserInputError(f"{out}: not a sweep directory (no {SWEEP_FILE} and spec.toml)")
+    spec = load_spec(out / "spec.toml", max_trials=math.inf)
+    study = None
+    if spec.get("search"):
+        from experiments.sweep.study import load_existing_study, open_storage
+
+        if not args.storage and not (out / EMBEDDED_STORE).is_file():
+            raise UserInputError(f"{out}: its study is not in it; pass the sweep's --storage")
+        study = load_existing_study(
+            open_storage(args.storage, out), args.study or out.resolve().name
+        )
+    report_results(out, spec, study)
+    return 0
+
+
+def _search(args, spec: dict, spec_path: Path, data, identity: dict) -> int:
+    """A search (``experiments/sweep/searching.py``): its checks, its folder, its study."""
+    from experiments.sweep.search import largest_settings, make_pruner, make_sampler
+    from experiments.sweep.searching import run_search
+    from experiments.sweep.study import open_storage, open_study
+
+    search, (train, val) = spec["search"], data
+    if args.max_parallel and search["batch"] > args.max_parallel:
+        raise UserInputError(
+            f"{spec_path}: batch {search['batch']} is above --max-parallel {args.max_parallel}; "
+            "a batch trains together, so lower batch or raise --max-parallel"
+        )
+    check_group(
+        kind_from_settings(spec["kind"], largest_settings(spec)), train, search["batch"],
+        spec["train"],
+    )  # fmt: skip
+    out = Path(args.out)
+    name = args.study or out.resolve().name
+
+    def study_here():
+        storage = open_storage(args.storage, out, args.takeover_after)
+        sampler = make_sampler(search, spec["base"]["seed"])
+        pruner = make_pruner(search, spec["base"]["epochs"])
+        return storage, open_study(storage, name, identity, sampler, pruner)
+
+    if args.storage:  # Checked before anything is written; the embedded one lives in out.
+        storage, study = study_here()
+    prepare_sweep_dir(out, identity, spec_path.read_text(), args.resume, join=True)
+    if not args.storage:
+        storage, study = study_here()
+    print(
+        f"search: {search['trials']} trials by the {search['sampler']} sampler, {search['batch']} "
+        f"at a time, pruner {search['pruner']}; study {name!r}",
+        file=sys.stderr,
     )
+    fingerprints = (identity["train_fingerprint"], identity["val_fingerprint"])
+    run_search(study, storage, spec, (train, val, fingerprints), out, args)
+    report_results(out, spec, study)
+    return 0
+
+
+def study_trials(study, spec: dict) -> dict:
+    """Every first try of the study within its budget, by trial name: its settings."""
+    from experiments.sweep.study import first_tries, is_beyond_budget
+
+    latest = {}  # A retried trial's settings are its latest copy's (the same values).
+    for trial in sorted(study.get_trials(deepcopy=False), key=lambda t: t.number):
+        latest[root_of(trial)] = trial
+    return {
+        trial_name(t.number): {**spec["base"], **latest[t.number].params}
+        for t in first_tries(study)
+        if not is_beyond_budget(t)
+    }
+
+
+def root_of(trial) -> int:
+    from experiments.sweep.study import root_number
+
+    return root_number(trial)
+
+
+def study_statuses(study) -> dict:
+    """What the study says of each trial not yet told from its run directory."""
+    from optuna.trial import TrialState
+
+    words = {TrialState.RUNNING: "running", TrialState.WAITING: "waiting",
+             TrialState.FAIL: "failed"}  # fmt: skip
+    latest = {}
+    for trial in sorted(study.get_trials(deepcopy=False), key=lambda t: t.number):
+        latest[trial_name(root_of(trial))] = words.get(trial.state)
+    return latest
 
 
 def ranking_metric(rows: list[dict]) -> str:
@@ -180,13 +278,17 @@ def ranking_metric(rows: list[dict]) -> str:
     )
 
 
-def collect_results(out: Path, spec: dict) -> list[dict]:
+def collect_results(out: Path, spec: dict, trials: dict, told: dict) -> list[dict]:
+    """One row per trial (name -> settings) of ``out``; ``told``: a study's word for a trial
+    its run directory does not settle (``running``, ``failed``, ``waiting``)."""
     rows = []
-    for name, settings in spec["trials"].items():
+    for name, settings in trials.items():
         records = read_metrics(trial_dir(out, name))
         row = {"trial": name, **{axis: settings[axis] for axis in spec["axes"]}}
         row["epochs_done"] = records[-1]["epoch"] if records else 0
-        row["status"] = trial_status(trial_dir(out, name), row["epochs_done"], settings["epochs"])
+        row["status"] = trial_status(
+            trial_dir(out, name), row["epochs_done"], settings["epochs"], told.get(name)
+        )
         for metric in LOWER_IS_BETTER + HIGHER_IS_BETTER:
             values = [r[metric] for r in records if metric in r and math.isfinite(r[metric])]
             pick = min if metric in LOWER_IS_BETTER else max
@@ -197,13 +299,23 @@ def collect_results(out: Path, spec: dict) -> list[dict]:
     return sorted(rows, key=lambda r: (r[key] is None, r[key] if r[key] is not None else 0))
 
 
-def trial_status(run_dir: Path, epochs_done: int, epochs: int) -> str:
-    """``diverged`` (its run.json records where), ``finished`` or ``stopped``."""
+def trial_status(run_dir: Path, epochs_done: int, epochs: int, told: str | None = None) -> str:
+    """``done`` (all its epochs), ``pruned`` or ``diverged`` (its run.json records where);
+    short of those, ``running`` while a process holds it, else the study's word (``told``)
+    or ``failed``: killed or crashed, and a resume trains it on."""
     run_file = run_dir / RUN_FILE
     record = read_json(run_file) if run_file.is_file() else None
     if isinstance(record, dict) and divergence_of(record):
         return "diverged"
-    return "finished" if epochs_done == epochs else "stopped"
+    if isinstance(record, dict) and stop_of(record):
+        return "pruned"
+    if epochs_done == epochs:
+        return "done"
+    if not run_dir.is_dir():
+        return told or "waiting"
+    if not is_unlocked(run_dir):
+        return "running"
+    return told if told == "running" else "failed"
 
 
 def write_results(out: Path, rows: list[dict]) -> None:
@@ -219,14 +331,15 @@ def write_results(out: Path, rows: list[dict]) -> None:
 def print_ranked_table(rows: list[dict], axes: list[str]) -> None:
     key = ranking_metric(rows)
     extras = [c for c in ("best_val_a2v_r10", "final_train_loss") if rows[0].get(c) is not None]
-    columns = ["rank", "trial", *axes, key, *extras, "status"]
+    columns = ["rank", "trial", *axes, key, *extras, "epochs", "status"]
     table = [
         [
             str(rank),
             row["trial"],
-            *(_cell(row[a]) for a in axes),
-            _cell(row[key]),
-            *(_cell(row[c]) for c in extras),
+            *(cell_text(row[a]) for a in axes),
+            cell_text(row[key]),
+            *(cell_text(row[c]) for c in extras),
+            str(row["epochs_done"]),
             row["status"],
         ]
         for rank, row in enumerate(rows, start=1)
@@ -236,11 +349,3 @@ def print_ranked_table(rows: list[dict], axes: list[str]) -> None:
     print("  " + "  ".join(c.rjust(w) for c, w in zip(columns, widths, strict=True)))
     for line in table:
         print("  " + "  ".join(c.rjust(w) for c, w in zip(line, widths, strict=True)))
-
-
-def _cell(value) -> str:
-    if value is None:
-        return "-"
-    if isinstance(value, float):
-        return f"{value:.4g}"
-    return str(value)

@@ -13,6 +13,18 @@ seed = [0, 1]
 weight_decay = [0.0, 0.01]
 b2 = [0.99, 0.999]
 ```
+Or a search: Optuna asks ``trials`` trials, ``batch`` at a time, from ``[search]``'s
+distributions (``experiments/sweep/search.py``), and ``pruner`` may stop the poor ones early:
+```toml
+sampler = "random"       # random | tpe (a [grid] spec needs none: it is "grid")
+trials = 27              # the budget
+batch = 9                # trials asked at once and trained together
+seed = 0                 # every trial's seed, and the sampler's
+pruner = "halving"       # halving | hyperband | median | none (default none)
+[search]
+lr = { log_uniform = [1e-5, 1e-2] }
+hidden_dim = { choice = [512, 1024] }
+```
 Every bad spec is a one-line error before anything is written.
 """
 
@@ -22,6 +34,7 @@ import tomllib
 from pathlib import Path
 
 from experiments.sweep.kinds import KINDS
+from experiments.sweep.search import read_search
 from jaxclip.errors import UserInputError
 from jaxclip.train.settings import SettingError, SettingsTable
 
@@ -39,6 +52,8 @@ def checked_value(table: SettingsTable, name: str, value, where: str):
         raise UserInputError(f"{where} {name} {error}") from None
 
 
+# The top-level keys of a search (``experiments/sweep/search.py``); ``seed`` is a setting.
+SEARCH_KEYS = ("sampler", "trials", "batch", "pruner")
 DEFAULT_MAX_TRIALS = 10_000  # A larger grid is far more often a typo than a plan.
 
 
@@ -61,10 +76,11 @@ def load_spec(path, max_trials: int = DEFAULT_MAX_TRIALS, tables=None) -> dict:
         raise UserInputError(f"{path}: kind must be {kinds}, got {kind!r}")
     table = tables[kind]
     sweepable = table.sweepable()
-    known = {"kind", "train", "val", "grid", "zip", *table.names()}
+    known = {"kind", "train", "val", "grid", "zip", "search", *SEARCH_KEYS, *table.names()}
     unknown = sorted(set(raw) - known)
     if unknown:
         raise UserInputError(f"{path}: unknown key {unknown[0]!r} for a {kind} sweep")
+    search = read_search(raw, table, path)
     for name in ("train", "val"):
         if name in raw and not isinstance(raw[name], str):
             raise UserInputError(f"{path}: {name} must be a file path (a string)")
@@ -74,6 +90,16 @@ def load_spec(path, max_trials: int = DEFAULT_MAX_TRIALS, tables=None) -> dict:
     for name in base:
         if name in raw:
             base[name] = checked_value(table, name, raw[name], f"{path}:")
+    if search:
+        return {
+            "kind": kind,
+            "train": raw["train"],
+            "val": raw.get("val"),
+            "base": base,
+            "axes": list(search["space"]),
+            "search": search,
+            "trials": {},
+        }
     axes = {}
     for section_name in ("grid", "zip"):
         section = raw.get(section_name, {})
@@ -160,11 +186,12 @@ def with_base_setting(spec: dict, name: str, value) -> dict:
     }
 
 
-def group_trials(spec: dict, tables=None) -> list[list[str]]:
-    """Trial names grouped by the settings that fix their program (in first-seen order)."""
+def group_trials(spec: dict, tables=None, trials: dict | None = None) -> list[list[str]]:
+    """Trial names grouped by the settings that fix their program (in first-seen order);
+    ``trials`` (name -> settings) defaults to the spec's."""
     groups: dict[tuple, list[str]] = {}
     keys = (TABLES if tables is None else tables)[spec["kind"]].group_names()
-    for name, settings in spec["trials"].items():
+    for name, settings in (spec["trials"] if trials is None else trials).items():
         key = tuple(settings[k] for k in keys)
         groups.setdefault(key, []).append(name)
     return list(groups.values())

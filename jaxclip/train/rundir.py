@@ -38,6 +38,7 @@ RUN_FILE = "run.json"
 METRICS_FILE = "metrics.jsonl"
 NO_VALIDATION = "none"  # A run's val_fingerprint when it has no validation data.
 DIVERGED = "diverged"  # run.json's record of the epoch whose loss was not finite.
+STOPPED = "stopped"  # run.json's record of an early stop: its epoch and why (a sweep's pruner).
 # How a divergence names the loss that was not finite.
 LOSS_WORDS = {"train_loss": "training loss", "val_loss": "validation loss"}
 
@@ -158,6 +159,12 @@ def mark_diverged(run_dir, epoch: int, metric: str, value: float) -> None:
     write_run_record(run_dir, {**record, DIVERGED: divergence})
 
 
+def stop_of(record: dict) -> dict | None:
+    """A run record's early stop (``RunDir.stop``), or None for a run that was not stopped."""
+    stop = record.get(STOPPED)
+    return stop if isinstance(stop, dict) else None
+
+
 def divergence_of(record: dict) -> dict | None:
     """A run record's divergence (``mark_diverged``), or None for a run that did not."""
     divergence = record.get(DIVERGED)
@@ -179,7 +186,8 @@ def diverged_message(run_dir, divergence: dict) -> str:
 
 
 def load_finished_run(run_dir, kind: str) -> dict:
-    """The run record of a finished run of ``kind``; a clear error for anything else."""
+    """The run record of a finished run of ``kind`` (or one stopped early: its ``last`` is
+    its final state, at the epoch it stopped); a clear error for anything else."""
     run_dir = Path(run_dir)
     record = read_run_record(run_dir)
     if record["kind"] != kind:
@@ -187,7 +195,7 @@ def load_finished_run(run_dir, kind: str) -> dict:
     divergence = divergence_of(record)
     if divergence:
         raise UserInputError(diverged_message(run_dir, divergence))
-    if not record.get("finished"):
+    if not record.get("finished") and not stop_of(record):
         raise UserInputError(
             f"{run_dir}: the run has not finished; resume it with {option('resume')} first"
         )
@@ -373,7 +381,7 @@ class RunDir:
                 remove_stale_temporaries(self.path)
                 write_metrics(self.path, self._records)  # Drops lines past the checkpoint.
                 # A resumed run trains on from its last checkpoint: an old divergence is history.
-                kept = {key: value for key, value in stored.items() if key != DIVERGED}
+                kept = {k: v for k, v in stored.items() if k not in (DIVERGED, STOPPED)}
                 write_run_record(self.path, {**kept, "epochs": self.spec.epochs, "finished": False})
                 with self._scalars():
                     yield state
@@ -469,12 +477,16 @@ class RunDir:
         crash_point("metrics-appended", epoch)
         self.best.offer(self.spec.select_best, epoch, record, state)
         if self.is_checkpoint_epoch(epoch):
-            self.write_best()
-            meta = {**self.spec.identity, "epoch": epoch, "best": self.best.meta}
-            save_checkpoint(checkpoint_path(self.path), state, meta)
-            self.saved_epoch = epoch
+            self._save_last(epoch, state)
             crash_point("checkpoint-renamed", epoch)
         return record
+
+    def _save_last(self, epoch: int, state: dict) -> None:
+        """``last`` at ``epoch``, after the best it names."""
+        self.write_best()
+        meta = {**self.spec.identity, "epoch": epoch, "best": self.best.meta}
+        save_checkpoint(checkpoint_path(self.path), state, meta)
+        self.saved_epoch = epoch
 
     def _epoch_line(self, epoch: int, train: dict, state: dict, seconds: float) -> dict:
         """One line of ``metrics.jsonl``: training means, validation, extras, timing."""
@@ -501,6 +513,15 @@ class RunDir:
 
     def finish(self) -> None:
         write_run_record(self.path, {**self.record, "epochs": self.spec.epochs, "finished": True})
+
+    def stop(self, epoch: int, state: dict, why: str) -> None:
+        """Ends the run early after ``epoch`` (booked by ``record_epoch``): ``last`` (and a held
+        best) written at it, so it loads and evaluates as any run's, and ``run.json`` saying
+        where and why. A sweep's resume leaves it alone; a run's ``--resume`` trains it on."""
+        if self.saved_epoch != epoch:
+            self._save_last(epoch, state)
+        record = {**self.record, "epochs": self.spec.epochs, "finished": False}
+        write_run_record(self.path, {**record, STOPPED: {"epoch": epoch, "why": why}})
 
 
 def _diverging_validation(record: dict) -> tuple[str, float] | None:

@@ -35,6 +35,10 @@ class Runner(Protocol):
         active lane's per-step metrics as host arrays (None for an inactive lane) and every
         lane's state after the epoch. Every copy between host and devices is explicit."""
 
+    def retire(self, lane: int) -> None:
+        """``lane`` trains no more (finished, diverged or stopped early): a runner whose lanes
+        share products stops computing it; its state stays the one ``advance`` last gave."""
+
 
 class SingleRun:
     """One run's epoch (``make_epoch``) over its data: one lane."""
@@ -54,6 +58,9 @@ class SingleRun:
         self.state, metrics = self._compiled(self.state, self.data)
         # With several processes each reads its own replica of the (replicated) metrics.
         return [host_copy(metrics)], [self.state]
+
+    def retire(self, lane: int) -> None:
+        del lane  # Its one lane retiring ends the loop.
 
 
 def make_epoch(kind: RunKind, *, batch_sharding=None, host_chunk_steps: int | None = None):

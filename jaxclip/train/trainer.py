@@ -35,11 +35,12 @@ class Lane:
         self.name, self.run, self.done = name, run, done
         self.score = math.inf  # Its lowest validation (or training) loss so far.
         self.last: dict = {}  # Its last epoch's metrics line (none where this process books none).
+        self.stopped = False  # Stopped early by the loop's judge (a sweep's pruner).
 
     def is_active(self, epoch: int) -> bool:
         """Whether it trains ``epoch``: it is at the epoch before (a diverged lane stays behind
-        its epoch for good) and it has that many."""
-        return self.done == epoch - 1 and epoch <= self.run.spec.epochs
+        its epoch for good), it has that many and it was not stopped early."""
+        return not self.stopped and self.done == epoch - 1 and epoch <= self.run.spec.epochs
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +64,7 @@ def train_lanes(
     label: str,
     trials: bool = False,
     on_epoch_end=None,
+    judge: Callable[[str, int, dict], str | None] | None = None,
     processes: Processes | None = None,
     clock: Callable[[], float] = time.perf_counter,
 ) -> None:
@@ -72,8 +74,11 @@ def train_lanes(
     nothing of that epoch (its last good checkpoint stays): with ``trials`` (a sweep's group)
     it warns and drops out while the others go on, else the run stops with
     TrainingDivergedError. ``on_epoch_end(epoch)`` runs after each epoch's bookkeeping (a
-    test's interruption). ``processes``: this one among the run's (``this_process()`` by
-    default); ``clock``: the seconds that time the compile and each epoch.
+    test's interruption). ``judge(name, epoch, line)``, asked after each lane's good epoch
+    short of its last, returns why the lane should stop there (a sweep's pruner), or None: a
+    stopped lane's run directory records it (``RunDir.stop``) and the runner retires it.
+    ``processes``: this one among the run's (``this_process()`` by default); ``clock``: the
+    seconds that time the compile and each epoch.
     """
     processes = processes or this_process()
     started = clock()
@@ -93,9 +98,11 @@ def train_lanes(
         disable=not processes.main,
     )
     try:
-        for lane in lanes if processes.main else ():
+        for index, lane in enumerate(lanes):
             if lane.done == lane.run.spec.epochs:  # Trained before, not yet marked finished.
-                lane.run.finish()
+                runner.retire(index)
+                if processes.main:
+                    lane.run.finish()
         for epoch in range(first + 1, last + 1):
             active = [lane.is_active(epoch) for lane in lanes]
             started = clock()
@@ -106,6 +113,10 @@ def train_lanes(
                 if active[index]:
                     means = {key: float(np.mean(value)) for key, value in metrics[index].items()}
                     _book(lane, epoch, means, states[index], seconds, trials, processes)
+                    if judge and lane.done == epoch < lane.run.spec.epochs:
+                        _judge(judge, lane, epoch, states[index], processes)
+                    if not lane.is_active(epoch + 1):
+                        runner.retire(index)
             bar.set_postfix(_postfix(lanes, trials), refresh=False)
             bar.update(1)
             if on_epoch_end:
@@ -150,6 +161,19 @@ def _book(lane: Lane, epoch, train: dict, state: dict, seconds: float, trials, p
         "the trial stops, its last good checkpoint is kept",
         file=sys.stderr,
     )
+
+
+def _judge(judge, lane: Lane, epoch: int, state: dict, processes: Processes) -> None:
+    """Asks process 0's judge whether ``lane`` stops after ``epoch``; every process hears."""
+    why = judge(lane.name, epoch, lane.last) if processes.main else None
+    if processes.several:
+        why = processes.told(why, f"epoch {epoch}: stopped early")
+    if why is None:
+        return
+    lane.stopped = True
+    if processes.main:
+        lane.run.stop(epoch, state, why)
+    tqdm.write(f"{lane.name}: stopped after epoch {epoch}: {why}", file=sys.stderr)
 
 
 def _postfix(lanes: list[Lane], trials: bool) -> dict:

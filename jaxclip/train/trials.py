@@ -36,7 +36,7 @@ from jaxclip.train.cpu_layout import in_turn_for, side_by_side_for
 from jaxclip.train.epoch import epoch_body
 from jaxclip.train.kind import RunKind
 from jaxclip.train.run import fit_spec, run_record, validation_fingerprint
-from jaxclip.train.rundir import RUN_FILE, RunDir, checkpoint_path, divergence_of
+from jaxclip.train.rundir import RUN_FILE, RunDir, checkpoint_path, divergence_of, stop_of
 from jaxclip.train.trainer import Lane, train_lanes
 
 
@@ -86,15 +86,16 @@ def make_trial(
 
 
 def is_finished(trial: Trial) -> bool:
-    """Whether the trial has nothing left to train: it finished its epochs, or it diverged
-    (``run.json`` records where; training it again would only diverge again)."""
+    """Whether the trial has nothing left to train: it finished its epochs, it diverged
+    (``run.json`` records where; training it again would only diverge again) or it was
+    stopped early (its pruner's verdict stands)."""
     run_file = trial.run.path / RUN_FILE
     if not run_file.is_file() or not checkpoint_path(trial.run.path).is_file():
         return False
     record = read_json(run_file)
     if not isinstance(record, dict):
         return False
-    if divergence_of(record):
+    if divergence_of(record) or stop_of(record):
         return True
     return bool(record.get("finished")) and record.get("epochs") == trial.epochs
 
@@ -175,10 +176,17 @@ def trial_mesh(devices) -> Mesh | None:
     return Mesh(np.array(devices), (TRIAL_AXIS,)) if len(devices) > 1 else None
 
 
+def host_stack(trees):
+    """Trees of equal structure stacked on a new leading trial axis in host memory."""
+    return jax.tree.map(lambda *leaves: np.stack(leaves), *jax.device_get(trees))
+
+
 def hyper_arrays(kinds: list[RunKind]) -> dict:
-    """The kinds' traced hyperparameters, stacked on a leading trial axis."""
+    """The kinds' traced hyperparameters, stacked on a leading trial axis in host memory, in
+    the types JAX gives Python numbers (float32, int32), for ``place_group`` to place."""
     values = [kind.hyper_of() for kind in kinds]
-    return {key: jnp.asarray([value[key] for value in values]) for key in values[0]}
+    stacked = {key: np.asarray([value[key] for value in values]) for key in values[0]}
+    return {key: a.astype(jax.dtypes.canonicalize_dtype(a.dtype)) for key, a in stacked.items()}
 
 
 def place_group(states, hyper, limits, data, mesh: Mesh | None):
@@ -210,7 +218,7 @@ class GroupRunner:
     def compile(self) -> None:
         self.compiled = (
             jax.jit(self.body, donate_argnums=0)
-            .lower(*self.example, jnp.int32(1), self.data)
+            .lower(*self.example, np.int32(1), self.data)
             .compile()
         )
 
@@ -221,40 +229,71 @@ class GroupRunner:
 
 
 class AtOnce(GroupRunner):
-    """A group's trials stacked on a trial axis: one program advances them all an epoch."""
+    """A group's trials stacked on a trial axis: one program advances them all an epoch.
+
+    A retired trial (finished, diverged, stopped early) would still compute in its lane, its
+    result thrown away; so once at most half of the program's lanes go on, the group is formed
+    again from them before the next epoch, and the smaller program compiled: pruning saves the
+    products, and a group of n trials compiles at most log2(n) times more.
+    """
 
     def __init__(self, make_body, states, trials, data, devices):
-        self.devices, self.trials = devices, trials
-        mesh = trial_mesh(devices)
-        self.replicated = devices[0] if mesh is None else NamedSharding(mesh, PartitionSpec())
-        padding = -len(trials) % len(devices)
-        lanes = trials + [trials[0]] * padding  # Padded lanes never advance: their limit is 0.
-        limits = jnp.asarray([t.epochs for t in trials] + [0] * padding, jnp.int32)
-        self.stacked, self.hyper, self.limits, self.data = place_group(
-            stack_trials(states + [states[0]] * padding),
-            hyper_arrays([t.kind for t in lanes]),
-            limits,
-            data,
-            mesh,
+        self.make_body, self.devices, self.trials = make_body, devices, trials
+        self.mesh = trial_mesh(devices)
+        self.replicated = (
+            devices[0] if self.mesh is None else NamedSharding(self.mesh, PartitionSpec())
         )
-        side_by_side = side_by_side_for(devices, len(trials))
+        self.states, self.retired, self.programs = list(states), set(), {}
+        self.data = place_group(None, None, None, data, self.mesh)[3]
+        self._form(list(range(len(trials))))
+
+    def _form(self, members: list[int]) -> None:
+        """The group's program and inputs for the lanes ``members`` at their latest states."""
+        self.members = members
+        padding = -len(members) % len(self.devices)
+        lanes = members + [members[0]] * padding  # Padded lanes never advance: their limit is 0.
+        limits = np.asarray([self.trials[i].epochs for i in members] + [0] * padding, np.int32)
+        states = [self.states[i] for i in lanes]
+        # Lanes split over a mesh live on different devices: they are stacked on the host.
+        stacked = stack_trials(states) if self.mesh is None else host_stack(states)
+        self.stacked, self.hyper, self.limits, _ = place_group(
+            stacked, hyper_arrays([self.trials[i].kind for i in lanes]), limits, None, self.mesh
+        )
+        side_by_side = side_by_side_for(self.devices, len(members))
         self.layout = "side by side" if side_by_side else "vmapped"
-        self.body = group_epoch_fn(make_body, side_by_side=side_by_side, mesh=mesh)
+        self.body = group_epoch_fn(self.make_body, side_by_side=side_by_side, mesh=self.mesh)
         self.example = (self.stacked, self.hyper, self.limits)
-        self.split = lane_splitter(len(trials))
+        self.split = lane_splitter(len(members))
+        self.compiled = self.programs.get(len(members))
+
+    def compile(self) -> None:
+        super().compile()
+        self.programs[len(self.members)] = self.compiled
+
+    def retire(self, lane: int) -> None:
+        self.retired.add(lane)
 
     def advance(self, epoch: int, active: list[bool]):
-        """Every lane computes; an inactive one keeps its state (its limit or its epoch)."""
-        del active
+        """Every lane of the program computes; an inactive one keeps its state (its limit or
+        its epoch). Retired lanes leave the program first."""
+        going_on = [i for i in self.members if i not in self.retired]
+        if going_on and len(going_on) <= len(self.members) // 2:
+            self._form(going_on)
+            if self.compiled is None:
+                self.compile()
         epoch = jax.device_put(np.int32(epoch), self.replicated)
         self.stacked, metrics = self.compiled(
             self.stacked, self.hyper, self.limits, epoch, self.data
         )
         host = jax.device_get(metrics)
-        by_lane = [
-            {key: value[lane] for key, value in host.items()} for lane in range(len(self.trials))
-        ]
-        return by_lane, self.split(self.stacked)
+        by_lane = [None] * len(self.trials)
+        for position, (lane, state) in enumerate(
+            zip(self.members, self.split(self.stacked), strict=True)
+        ):
+            by_lane[lane] = {key: value[position] for key, value in host.items()}
+            self.states[lane] = state
+        del active
+        return by_lane, list(self.states)
 
 
 class InTurn(GroupRunner):
@@ -277,8 +316,11 @@ class InTurn(GroupRunner):
         self.example = self.lanes[0]
         self.split = lane_splitter(1)
 
+    def retire(self, lane: int) -> None:
+        del lane  # Never active again, it is never run again.
+
     def advance(self, epoch: int, active: list[bool]):
-        """An inactive trial (finished, diverged or behind) is not run."""
+        """An inactive trial (finished, diverged, stopped or behind) is not run."""
         epoch = jax.device_put(np.int32(epoch), self.devices[0])
         metrics = [None] * len(self.lanes)
         for index, (stacked, hyper, limits) in enumerate(self.lanes):
@@ -298,6 +340,7 @@ def train_trials(
     label: str,
     devices=None,
     on_epoch_end=None,
+    judge=None,
 ) -> list[Trial]:
     """Trains one group (trials of one kind, of equal shapes and batch size) to each trial's
     epochs, with the epoch of their kind (``jaxclip.train.epoch.epoch_body``), through the
@@ -305,7 +348,7 @@ def train_trials(
 
     One trial's training step's work (``RunKind.step_flops``) picks the layout on a CPU (see
     ``in_turn_for``). Finished and diverged trials are left alone on resume. Returns the
-    trials that trained here.
+    trials that trained here. ``judge``: the host loop's (a pruner's verdict after an epoch).
     """
     todo = [t for t in trials if not (resume and is_finished(t))]
     if not todo:
@@ -326,7 +369,7 @@ def train_trials(
         else:
             runner = AtOnce(make_body, states, todo, data, devices)
         lanes = [Lane(t.name, t.run, int(s["epoch"])) for t, s in zip(todo, states, strict=True)]
-        train_lanes(runner, lanes, label=label, trials=True, on_epoch_end=on_epoch_end)
+        train_lanes(runner, lanes, label=label, trials=True, on_epoch_end=on_epoch_end, judge=judge)
     return todo
 
 
