@@ -437,3 +437,10 @@ def test_a_run_stopped_early_loads_as_finished_at_its_stop(tmp_path):
         run.record_epoch(1, {"loss": 1.0}, state_at(1), 0.5)
         run.stop(1, state_at(1), "pruned")
     assert load_finished_run(tmp_path / "run", "stand-in")["stopped"]["epoch"] == 1
+
+
+def test_only_a_recorded_stop_counts_as_one():
+    from jaxclip.train.rundir import stop_of
+
+    assert stop_of({"stopped": {"epoch": 2, "why": "pruned"}}) == {"epoch": 2, "why": "pruned"}
+    assert stop_of({"stopped": "yes"}) is None and stop_of({}) is None

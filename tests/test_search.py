@@ -270,3 +270,35 @@ def test_halving_finds_the_grids_best_within_tolerance_on_at_most_40_percent_of_
     assert best_search <= best_grid * (1 + TOLERANCE), (best_search, best_grid)
     statuses = {row["status"] for row in search["rows"]}
     assert statuses == {"done", "pruned"}
+
+
+def test_a_diverged_trial_is_told_failed_and_listed_as_diverged(data_dir):
+    text = SEARCH.replace(
+        "lr = { log_uniform = [1e-4, 1e-1] }", "lr = { log_uniform = [1e3, 1e4] }"
+    )
+    searched = run_search(data_dir, "diverging", text.replace("trials = 4", "trials = 2"))
+    assert {row["status"] for row in searched["rows"]} == {"diverged"}
+    for trial in stored_study(searched["out"]).get_trials():
+        assert trial.state == optuna.trial.TrialState.FAIL
+        assert trial.user_attrs["status"] == "diverged"
+        run = json.loads(
+            (searched["out"] / "trials" / f"t{trial.number:03d}" / "run.json").read_text()
+        )
+        assert run["diverged"]["epoch"] >= 1
+
+
+def test_a_tpe_search_repeats_itself_too(data_dir):
+    text = SEARCH.replace('sampler = "random"', 'sampler = "tpe"')
+    first = run_search(data_dir, "tpe-first", text)
+    second = run_search(data_dir, "tpe-second", text)
+    assert untimed(first["rows"]) == untimed(second["rows"]) and len(first["rows"]) == 4
+
+
+def test_another_spec_in_the_same_sweep_folder_is_refused(data_dir, searched, capsys):
+    other = write_spec(data_dir, SEARCH.replace("seed = 3", "seed = 9"), name="other-here.toml")
+    capsys.readouterr()
+    assert main(["sweep", str(other), "--out", str(searched["out"])]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"error: {searched['out']}: holds another sweep (its spec or data differ); start a new "
+        "--out"
+    )

@@ -194,3 +194,33 @@ def test_a_choice_of_words_is_checked_against_the_settings_choices(tmp_path):
     assert refusal(tmp_path, uniform, head) == (
         "[search] kl_reduction: uniform draws float, but kl_reduction is a str setting"
     )
+
+
+def test_each_pruner_is_optunas_counting_epochs_from_one():
+    from experiments.sweep.search import make_pruner, make_sampler
+
+    def pruner(name):
+        return make_pruner({"pruner": name}, epochs=9)
+
+    halving = pruner("halving")
+    assert isinstance(halving, optuna.pruners.SuccessiveHalvingPruner)
+    assert halving._min_resource == 1
+    hyperband = pruner("hyperband")
+    assert isinstance(hyperband, optuna.pruners.HyperbandPruner)
+    assert (hyperband._min_resource, hyperband._max_resource) == (1, 9)
+    assert isinstance(pruner("median"), optuna.pruners.MedianPruner)
+    assert isinstance(pruner("none"), optuna.pruners.NopPruner)
+    tpe = make_sampler({"sampler": "tpe"}, seed=4)
+    assert isinstance(tpe, optuna.samplers.TPESampler) and tpe._constant_liar
+    assert isinstance(make_sampler({"sampler": "random"}, seed=4), optuna.samplers.RandomSampler)
+
+
+def test_the_largest_trial_takes_each_searched_numbers_top(tmp_path):
+    spec = spec_of(
+        tmp_path,
+        "trials = 2\n[search]\nhidden_dim = { choice = [64, 16, 32] }\n"
+        "num_layers = { int = [2, 5] }\nclamp_logit_scale = { choice = [false, true] }\n",
+    )
+    largest = largest_settings(spec)
+    assert (largest["hidden_dim"], largest["num_layers"]) == (64, 5)
+    assert largest["clamp_logit_scale"] is False  # Not a size: its first choice.

@@ -339,3 +339,41 @@ def test_a_stop_at_a_checkpoint_epoch_keeps_that_checkpoint(tmp_path):
         )
     assert stored(tmp_path / "t0")["stopped"] == {"epoch": 2, "why": "enough"}
     assert load_checkpoint(checkpoint_path(tmp_path / "t0"), initial_state())[1]["epoch"] == 2
+
+
+def test_only_process_0_judges_and_every_process_hears_its_verdict(tmp_path, capsys):
+    heard, judged = [], []
+
+    def told(word, fallback):
+        heard.append((word, fallback))
+        return fallback if len(heard) == 2 else None  # Process 0 stops the lane at epoch 2.
+
+    def judge(name, epoch, line):
+        judged.append(epoch)
+        return "pruned"
+
+    other = Processes(main=False, several=True, told=told)
+    with contextlib.ExitStack() as stack:
+        lanes, states = open_lanes(stack, tmp_path, [4])
+        runner = StandInRunner(states, [[1.0] * 4])
+        train_lanes(runner, lanes, label="run", judge=judge, processes=other)
+    assert judged == [] and heard == [
+        (None, "epoch 1: stopped early"),
+        (None, "epoch 2: stopped early"),
+    ]
+    assert lanes[0].stopped and len(runner.advanced) == 2
+    assert "stopped" not in stored(tmp_path / "t0")  # Only process 0 writes the run.
+    assert "t0: stopped after epoch 2: epoch 2: stopped early" in capsys.readouterr().err
+
+
+def test_process_0_of_several_tells_the_others_its_own_verdict(tmp_path):
+    heard = []
+    main = Processes(
+        main=True, several=True, told=lambda word, fallback: heard.append(word) or word
+    )
+    with contextlib.ExitStack() as stack:
+        lanes, states = open_lanes(stack, tmp_path, [3])
+        train_lanes(StandInRunner(states, [[1.0] * 3]), lanes, label="run", processes=main,
+                    judge=lambda name, epoch, line: "enough" if epoch == 2 else None)  # fmt: skip
+    assert heard == [None, "enough"]
+    assert stored(tmp_path / "t0")["stopped"] == {"epoch": 2, "why": "enough"}

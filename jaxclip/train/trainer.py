@@ -105,6 +105,8 @@ def train_lanes(
                     lane.run.finish()
         for epoch in range(first + 1, last + 1):
             active = [lane.is_active(epoch) for lane in lanes]
+            if not any(active):  # Every lane finished, diverged or stopped: none comes back.
+                break
             started = clock()
             with jax.transfer_guard(runner.transfers):
                 metrics, states = runner.advance(epoch, active)
