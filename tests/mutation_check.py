@@ -196,8 +196,8 @@ TRAINING_MUTATIONS = (
     Mutation(
         "sweep results: status against the base epochs",
         "experiments/sweep/run.py",
-        'row["epochs_done"], settings["epochs"])',
-        'row["epochs_done"], spec["base"]["epochs"])',
+        'row["epochs_done"], settings["epochs"], told',
+        'row["epochs_done"], spec["base"]["epochs"], told',
         ("tests/test_sweep.py",),
     ),
     Mutation(

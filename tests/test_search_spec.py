@@ -224,3 +224,59 @@ def test_the_largest_trial_takes_each_searched_numbers_top(tmp_path):
     largest = largest_settings(spec)
     assert (largest["hidden_dim"], largest["num_layers"]) == (64, 5)
     assert largest["clamp_logit_scale"] is False  # Not a size: its first choice.
+
+
+GRID = (
+    "belongs to a search ([search] with sampler random or tpe); a grid trains every point of "
+    "its axes"
+)
+MORE_BAD = {
+    "trials = 4\n[search]\nlr = 0.5\n": "[search] lr must be one of { uniform = [low, high] }, "
+    "{ log_uniform = [low, high] }, { int = [low, high] }, { choice = the values }",
+    "trials = 4\n[search]\nlr = { uniform = 0.1 }\n": (
+        "[search] lr: uniform takes [low, high], got 0.1"
+    ),
+    "trials = 4\n[search]\nlr = { uniform = [0.1, 0.1] }\n": (
+        "[search] lr: uniform needs low < high, got [0.1, 0.1]"
+    ),
+    "trials = true\n[search]\nlr = { uniform = [0.1, 0.2] }\n": (
+        "trials must be a positive integer, got True"
+    ),
+    "trials = 4\nbatch = 0\n[search]\nlr = { uniform = [0.1, 0.2] }\n": (
+        "batch must be a positive integer, got 0"
+    ),
+    "batch = 4\n[grid]\nlr = [1e-3]\n": f"batch {GRID}",
+    'pruner = "median"\n[grid]\nlr = [1e-3]\n': f"pruner {GRID}",
+    "trials = 4\n[search]\nlr = { uniform = [1e-4, 1e-2] }\n[zip]\nseed = [0, 1]\n": (
+        "a spec searches ([search]) or lists [zip], not both"
+    ),
+}
+
+
+@pytest.mark.parametrize(("text", "message"), MORE_BAD.items())
+def test_more_bad_searches_are_one_line(tmp_path, text, message):
+    assert refusal(tmp_path, text) == message
+
+
+def test_a_budget_of_one_and_a_batch_of_the_whole_budget_are_fine(tmp_path):
+    one = spec_of(tmp_path, "trials = 1\n[search]\nlr = { uniform = [1e-4, 1e-3] }\n")
+    assert (one["search"]["trials"], one["search"]["batch"]) == (1, 1)
+    whole = spec_of(tmp_path, "trials = 5\nbatch = 5\n[search]\nlr = { uniform = [1e-4, 1e-3] }\n")
+    assert whole["search"]["batch"] == 5
+
+
+def test_hyperband_runs_up_to_the_epochs_even_of_a_one_epoch_search():
+    from experiments.sweep.search import make_pruner
+
+    assert make_pruner({"pruner": "hyperband"}, epochs=1)._max_resource == 1
+
+
+@pytest.mark.parametrize("sampler", ["random", "tpe"])
+def test_the_spec_seed_seeds_the_sampler(sampler):
+    from experiments.sweep.search import make_sampler
+
+    def first_draws(seed):
+        study = optuna.create_study(sampler=make_sampler({"sampler": sampler}, seed=seed))
+        return [study.ask().suggest_float("x", 0.0, 1.0) for _ in range(3)]
+
+    assert first_draws(4) == first_draws(4) != first_draws(5)

@@ -58,14 +58,17 @@ def spec_of(budget: int, batch: int, space=None) -> dict:
 
 
 class Stopwatch:
-    """A clock the test moves: ``now()`` is the start of the last trial plus ``offset``."""
+    """A clock the test moves: ``now()`` is the start of trial ``number`` (default: the last
+    trial started) plus ``offset`` seconds."""
 
-    def __init__(self, study, offset: float):
-        self.study, self.offset = study, offset
+    def __init__(self, study, offset: float, number: int | None = None):
+        self.study, self.offset, self.number = study, offset, number
 
     def __call__(self):
-        last = max(t.datetime_start for t in self.study.get_trials() if t.datetime_start)
-        return last + datetime.timedelta(seconds=self.offset)
+        started = [t for t in self.study.get_trials() if t.datetime_start]
+        if self.number is not None:
+            started = [t for t in started if t.number == self.number]
+        return max(t.datetime_start for t in started) + datetime.timedelta(seconds=self.offset)
 
 
 def test_the_storage_option_names_the_store(tmp_path):
@@ -130,9 +133,9 @@ def test_a_running_trial_whose_claim_is_free_is_taken_over_once_its_time_is_up(t
     holder = Claims(tmp_path)
     assert holder.take(alive.number)  # A live process's claim.
     claims = Claims(tmp_path)
-    assert orphans(study, claims, Stopwatch(study, 9.0), takeover=10) == []
+    assert orphans(study, claims, Stopwatch(study, 9.0, dead.number), takeover=10) == []
     assert held_elsewhere(study, claims) == 2
-    (taken,) = orphans(study, claims, Stopwatch(study, 10.0), takeover=10)
+    (taken,) = orphans(study, claims, Stopwatch(study, 10.0, dead.number), takeover=10)
     assert taken.number == dead.number and dead.number in claims.held
     assert held_elsewhere(study, claims) == 1
     again = Claims(tmp_path)  # Another process looking now finds it claimed.
@@ -268,3 +271,54 @@ def test_each_run_directory_tells_its_trial_its_result(tmp_path):
 def test_the_study_minimises_validation_loss_or_training_loss_without_a_validation_set():
     assert study_metric({"val": "val.npz"}) == "val_loss"
     assert study_metric({"val": None}) == "train_loss"
+
+
+def test_an_unopenable_storage_says_why_in_one_line(tmp_path):
+    with pytest.raises(UserInputError) as refused:
+        open_storage("nonsense://", tmp_path)
+    assert str(refused.value) == (
+        "--storage nonsense://: cannot be opened (NoSuchModuleError: Can't load plugin: "
+        "sqlalchemy.dialects:nonsense)"
+    )
+    missing = tmp_path / "no" / "study.log"
+    with pytest.raises(UserInputError) as refused:
+        open_storage(str(missing), tmp_path)
+    assert str(refused.value) == f"--storage {missing}: its folder does not exist"
+
+
+def test_the_heartbeat_is_a_whole_number_of_seconds_a_sixth_of_the_takeover(tmp_path):
+    assert open_storage(None, tmp_path, takeover=9).get_heartbeat_interval() == 1
+
+
+def test_a_study_keeps_its_sampler_and_pruner_and_reads_its_identity_in_any_key_order(tmp_path):
+    storage = journal(tmp_path)
+    sampler, pruner = optuna.samplers.RandomSampler(seed=1), optuna.pruners.NopPruner()
+    study = open_study(storage, "s", {"b": 1, "a": 2}, sampler, pruner)
+    assert study.sampler is sampler and study.pruner is pruner
+    assert study.direction == optuna.study.StudyDirection.MINIMIZE
+    assert open_study(storage, "s", {"a": 2, "b": 1}, sampler, pruner)._study_id == study._study_id
+
+
+def test_finished_trials_are_neither_taken_over_nor_waited_for(tmp_path):
+    study = study_on(journal(tmp_path))
+    beyond, done, dead = study.ask(), study.ask(), study.ask()
+    beyond.set_user_attr(BEYOND_BUDGET, True)
+    study.tell(done, 1.0)
+    claims = Claims(tmp_path)
+    assert held_elsewhere(study, claims) == 1  # The dead one: nobody waits past the budget.
+    taken = orphans(study, claims, Stopwatch(study, 100.0), takeover=1)
+    assert [t.number for t in taken] == [dead.number]  # Past a beyond-budget one, not stopped.
+
+
+def test_releasing_a_claim_not_held_is_nothing(tmp_path):
+    Claims(tmp_path).release(7)
+
+
+def test_a_live_process_keeps_its_trials_fresh(tmp_path):
+    storage = open_storage(None, tmp_path, takeover=3)  # A heartbeat a second, 3 s of grace.
+    study = study_on(storage)
+    with Heartbeat(storage) as heartbeat:
+        heartbeat.hold(study.ask())
+        time.sleep(4.5)  # Stale without the thread's heartbeats; fresh with them.
+        fail_stale_trials(study)
+    assert study.get_trials()[0].state == TrialState.RUNNING

@@ -34,8 +34,10 @@ BENCHES = (
      ["clip", "--device", "cpu", "--batch-size", "32", "--steps", "2", "--rounds", "1"]),
     ("prior", 80, ["prior", "--device", "cuda", "--rounds", "3"],
      ["prior", "--device", "cpu", "--steps", "1", "--rounds", "1"]),
-    ("sweep", 140, ["sweep", "--rounds", "3"],
-     ["sweep", "--batch-size", "32", "--steps", "1", "--rounds", "1", "--size", "small"]),
+    # The search row (whole commands, a few minutes) is the CPU's table: it would not fit.
+    ("sweep", 140, ["sweep", "--rounds", "3", "--search", "off"],
+     ["sweep", "--batch-size", "32", "--steps", "1", "--rounds", "1", "--size", "small",
+      "--search", "off"]),
     ("dataset", 80, ["dataset", "--device", "cuda", "--size", "full", "--seconds", "4"],
      ["dataset", "--device", "cpu", "--size", "small", "--seconds", "3", "--rounds", "1"]),
 )  # fmt: skip

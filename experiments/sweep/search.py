@@ -9,7 +9,7 @@ a spec cannot search where a run could not be trained.
 from pathlib import Path
 
 from jaxclip.errors import UserInputError
-from jaxclip.train.settings import Choices, SettingError, SettingsTable
+from jaxclip.train.settings import SettingError, SettingsTable
 
 SAMPLERS = ("random", "tpe", "grid")
 PRUNERS = ("halving", "hyperband", "median", "none")
@@ -100,8 +100,6 @@ def _distribution(name: str, spec, table: SettingsTable, raw: dict, path: Path) 
             f"{where}: {kind} draws {'/'.join(t.__name__ for t in types)}, but {name} is a "
             f"{setting.type.__name__} setting"
         )
-    if kind != "choice" and isinstance(setting.check, Choices):
-        raise UserInputError(f"{where}: {name} takes only {setting.check.describe()}; use choice")
     if not isinstance(values, list) or not values or (kind != "choice" and len(values) != 2):
         raise UserInputError(f"{where}: {kind} takes {what}, got {values!r}")
     try:

@@ -23,6 +23,7 @@ numbered before it, and it is told failed at once (``beyond_budget``), never tra
 import contextlib
 import json
 import threading
+import time
 import warnings
 from pathlib import Path
 
@@ -33,6 +34,7 @@ EMBEDDED_STORE = "study.db"
 CLAIMS = "claims"
 DEFAULT_TAKEOVER_SECONDS = 60
 BEATS_PER_TAKEOVER = 6  # Heartbeats a live process records within one takeover period.
+CREATE_ATTEMPTS = 3
 BEYOND_BUDGET = "beyond_budget"
 IDENTITY = "steve_audio_sweep"  # The study's user attribute: the sweep it belongs to.
 
@@ -40,6 +42,7 @@ IDENTITY = "steve_audio_sweep"  # The study's user attribute: the sweep it belon
 def open_storage(option: str | None, out: Path, takeover: int = DEFAULT_TAKEOVER_SECONDS):
     """The Optuna storage ``--storage`` names (see the module's notes), or one line."""
     import optuna
+    import sqlalchemy
     from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
     from optuna.storages.journal import JournalFileBackend, JournalStorage
 
@@ -52,13 +55,23 @@ def open_storage(option: str | None, out: Path, takeover: int = DEFAULT_TAKEOVER
                 return JournalStorage(JournalFileBackend(option))
             url = option or f"sqlite:///{Path(out).resolve() / EMBEDDED_STORE}"
             engine = {"connect_args": {"timeout": 60}} if url.startswith("sqlite") else {}
-            return RDBStorage(
-                url,
-                engine_kwargs=engine,
-                heartbeat_interval=max(1, takeover // BEATS_PER_TAKEOVER),
-                grace_period=takeover,
-                heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=None),
-            )
+            for attempt in range(CREATE_ATTEMPTS):
+                try:
+                    return RDBStorage(
+                        url,
+                        engine_kwargs=engine,
+                        heartbeat_interval=max(1, takeover // BEATS_PER_TAKEOVER),
+                        grace_period=takeover,
+                        heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(
+                            max_retry=None
+                        ),
+                    )
+                except (sqlalchemy.exc.OperationalError, sqlalchemy.exc.IntegrityError):
+                    # Processes that start together race to create a new store's tables;
+                    # the loser finds them made a moment later. Any other cause persists.
+                    if attempt == CREATE_ATTEMPTS - 1:
+                        raise
+                    time.sleep(1.0)
         except UserInputError:
             raise
         except Exception as error:  # The drivers' own errors: one line, whatever they are.
@@ -85,7 +98,9 @@ def open_study(storage, name: str, identity: dict, sampler, pruner):
     mine = json.dumps(identity, sort_keys=True)
     if IDENTITY not in study.user_attrs:
         study.set_user_attr(IDENTITY, mine)
-    if study.user_attrs.get(IDENTITY, mine) != mine and _stored(study) != mine:
+    # Read back from the storage: of two processes creating the study at once, the last
+    # write stands, and the other process sees it here.
+    if study.user_attrs[IDENTITY] != mine:
         raise UserInputError(
             f"--study {name}: this storage's study of that name holds another sweep (its spec "
             "or data differ); name another --study"
@@ -102,13 +117,6 @@ def load_existing_study(storage, name: str):
         return optuna.load_study(study_name=name, storage=storage)
     except KeyError:
         raise UserInputError(f"--study {name}: no study of that name in this storage") from None
-
-
-def _stored(study) -> str | None:
-    """The study's identity as its storage holds it now (another process may have set it
-    between our read and our write)."""
-    fresh = study._storage.get_study_user_attrs(study._study_id)
-    return fresh.get(IDENTITY)
 
 
 def frozen_of(trial):
