@@ -322,3 +322,16 @@ def test_a_live_process_keeps_its_trials_fresh(tmp_path):
         time.sleep(4.5)  # Stale without the thread's heartbeats; fresh with them.
         fail_stale_trials(study)
     assert study.get_trials()[0].state == TrialState.RUNNING
+
+
+def test_a_dropped_trial_gets_no_more_heartbeats(tmp_path):
+    storage = open_storage(None, tmp_path, takeover=3)  # A heartbeat a second, 3 s of grace.
+    study = study_on(storage)
+    with Heartbeat(storage) as heartbeat:
+        trial = study.ask()
+        heartbeat.hold(trial)
+        heartbeat.drop(trial)
+        assert heartbeat.trial_ids == set()
+        time.sleep(4.5)  # Its one heartbeat, at hold, goes stale.
+        fail_stale_trials(study)
+    assert study.get_trials()[0].state == TrialState.FAIL
