@@ -23,7 +23,15 @@ from experiments.sweep.spec import (
     trial_name,
     with_base_setting,
 )
-from experiments.sweep.study import EMBEDDED_STORE
+from experiments.sweep.study import (
+    EMBEDDED_STORE,
+    first_tries,
+    is_beyond_budget,
+    load_existing_study,
+    open_storage,
+    open_study,
+    root_number,
+)
 from jaxclip.data.pairs import fingerprint
 from jaxclip.errors import UserInputError
 from jaxclip.fileio import (
@@ -186,8 +194,6 @@ def sweep_results(args) -> int:
     spec = load_spec(out / "spec.toml", max_trials=math.inf)
     study = None
     if spec.get("search"):
-        from experiments.sweep.study import load_existing_study, open_storage
-
         if not args.storage and not (out / EMBEDDED_STORE).is_file():
             raise UserInputError(f"{out}: its study is not in it; pass the sweep's --storage")
         study = load_existing_study(
@@ -201,7 +207,6 @@ def _search(args, spec: dict, spec_path: Path, data, identity: dict) -> int:
     """A search (``experiments/sweep/searching.py``): its checks, its folder, its study."""
     from experiments.sweep.search import largest_settings, make_pruner, make_sampler
     from experiments.sweep.searching import run_search
-    from experiments.sweep.study import open_storage, open_study
 
     search, (train, val) = spec["search"], data
     if args.max_parallel and search["batch"] > args.max_parallel:
@@ -240,22 +245,14 @@ def _search(args, spec: dict, spec_path: Path, data, identity: dict) -> int:
 
 def study_trials(study, spec: dict) -> dict:
     """Every first try of the study within its budget, by trial name: its settings."""
-    from experiments.sweep.study import first_tries, is_beyond_budget
-
     latest = {}  # A retried trial's settings are its latest copy's (the same values).
     for trial in sorted(study.get_trials(deepcopy=False), key=lambda t: t.number):
-        latest[root_of(trial)] = trial
+        latest[root_number(trial)] = trial
     return {
         trial_name(t.number): {**spec["base"], **latest[t.number].params}
         for t in first_tries(study)
         if not is_beyond_budget(t)
     }
-
-
-def root_of(trial) -> int:
-    from experiments.sweep.study import root_number
-
-    return root_number(trial)
 
 
 def study_statuses(study) -> dict:
@@ -266,7 +263,7 @@ def study_statuses(study) -> dict:
              TrialState.FAIL: "failed"}  # fmt: skip
     latest = {}
     for trial in sorted(study.get_trials(deepcopy=False), key=lambda t: t.number):
-        latest[trial_name(root_of(trial))] = words.get(trial.state)
+        latest[trial_name(root_number(trial))] = words.get(trial.state)
     return latest
 
 
