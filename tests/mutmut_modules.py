@@ -23,7 +23,8 @@ ROOT = Path(__file__).resolve().parents[1]
 WORK = ROOT / "mutants-runs"
 EQUIVALENT = ROOT / "tests" / "mutmut_equivalent.txt"
 # Mutants only a test in another process catches (several devices or processes): mutmut, which
-# runs a mutant against the tests that executed it in-process, never picks those tests.
+# runs a mutant against the tests that executed it in-process, never picks those tests. Each
+# line names the test, which is run on the mutant to check the claim.
 ELSEWHERE = ROOT / "tests" / "mutmut_caught_elsewhere.txt"
 # A mutant whose tests fail, hang or crash. "suspicious" is mutmut's word for a test run that
 # ended with an exit code it does not know: a test module that cannot even be imported under
@@ -38,8 +39,8 @@ def module_tests() -> dict[str, list[str]]:
 
 
 def equivalent_mutants(path: Path = EQUIVALENT) -> dict[str, str]:
-    """{mutant name: why} from a reviewed file (``EQUIVALENT``: why it is equivalent;
-    ``ELSEWHERE``: which test catches it), ``NAME  # WHY`` a line."""
+    """{mutant name: what follows it} from a reviewed file, ``NAME  # WHY`` a line
+    (``EQUIVALENT``: why it is equivalent; ``ELSEWHERE``: ``NAME  TEST  # WHY``)."""
     if not path.is_file():
         return {}
     listed = {}
@@ -89,6 +90,30 @@ def results(folder: Path) -> dict[str, str]:
     }
 
 
+def catching_tests(path: Path = ELSEWHERE) -> dict[str, str]:
+    """{mutant name: the pytest node id that catches it} from ``ELSEWHERE``."""
+    listed = {}
+    for line in path.read_text().splitlines() if path.is_file() else []:
+        if line.strip() and not line.startswith("#"):
+            name, test = line.partition("#")[0].split()
+            listed[name] = test
+    return listed
+
+
+def caught_apart(folder: Path, name: str, test: str) -> bool:
+    """Whether ``test`` fails with mutant ``name`` switched on. mutmut's trampolines read the
+    mutant from the environment, which the test's own subprocesses inherit, so they run it
+    too."""
+    env = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2", "MUTANT_UNDER_TEST": name}
+    run = subprocess.run(
+        [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-q", "-x", test],
+        cwd=folder / "mutants",
+        env=env,
+        capture_output=True,
+    )
+    return run.returncode not in (0, 5)  # 5: no such test, which catches nothing.
+
+
 def run_module(module: str, tests: list[str], children: int) -> tuple[int, list[str]]:
     folder = scratch_copy(module, tests)
     started = time.perf_counter()
@@ -101,10 +126,14 @@ def run_module(module: str, tests: list[str], children: int) -> tuple[int, list[
     )
     seconds = time.perf_counter() - started
     statuses = results(folder)
-    equivalent, elsewhere = equivalent_mutants(), equivalent_mutants(ELSEWHERE)
+    equivalent, elsewhere = equivalent_mutants(), catching_tests()
     caught = [name for name, status in statuses.items() if status in CAUGHT]
     listed = [name for name in statuses if name in equivalent and name not in caught]
-    apart = [name for name in statuses if name in elsewhere and name not in caught]
+    apart = [
+        name
+        for name in statuses
+        if name in elsewhere and name not in caught and caught_apart(folder, name, elsewhere[name])
+    ]
     surviving = sorted(set(statuses) - set(caught) - set(listed) - set(apart))
     print(
         f"{module}: {len(statuses)} mutants, {len(caught)} caught, {len(listed)} equivalent, "
@@ -113,7 +142,8 @@ def run_module(module: str, tests: list[str], children: int) -> tuple[int, list[
         flush=True,
     )
     for name in surviving:
-        print(f"  {statuses[name]:<12} {name}   (mutmut show {name}, in {folder})")
+        note = f"; {elsewhere[name]} passes with it" if name in elsewhere else ""
+        print(f"  {statuses[name]:<12} {name}   (mutmut show {name}, in {folder}{note})")
     return len(surviving), surviving
 
 

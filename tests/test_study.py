@@ -4,12 +4,16 @@ identity, first tries and their copies, claims, taking over a dead process's tri
 budget, and what each trial's run directory tells the study."""
 
 import datetime
+import itertools
 import json
 import time
+import types
 
 import optuna
 import pytest
+import sqlalchemy
 from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
+from optuna.storages._heartbeat import BaseHeartbeat
 from optuna.storages.journal import JournalStorage
 from optuna.trial import TrialState
 
@@ -335,3 +339,63 @@ def test_a_dropped_trial_gets_no_more_heartbeats(tmp_path):
         time.sleep(4.5)  # Its one heartbeat, at hold, goes stale.
         fail_stale_trials(study)
     assert study.get_trials()[0].state == TrialState.FAIL
+
+
+def test_a_store_that_cannot_be_opened_is_tried_three_times_a_second_apart(tmp_path):
+    # SQLAlchemy's own connection event sees each try and the driver's arguments: SQLite
+    # waits up to 60 s for another process's lock before it calls the database busy.
+    tries = []
+
+    def seen(dialect, record, cargs, cparams):
+        tries.append((time.monotonic(), cparams.get("timeout")))
+
+    missing = tmp_path / "no" / "study.db"
+    sqlalchemy.event.listen(sqlalchemy.engine.Engine, "do_connect", seen)
+    try:
+        with pytest.raises(UserInputError) as refused:
+            open_storage(f"sqlite:///{missing}", tmp_path)
+    finally:
+        sqlalchemy.event.remove(sqlalchemy.engine.Engine, "do_connect", seen)
+    assert str(refused.value) == (
+        f"--storage sqlite:///{missing}: cannot be opened (OperationalError: "
+        "(sqlite3.OperationalError) unable to open database file)"
+    )
+    assert [timeout for _, timeout in tries] == [60, 60, 60]
+    gaps = [later - earlier for (earlier, _), (later, _) in itertools.pairwise(tries)]
+    assert all(1.0 <= gap < 1.8 for gap in gaps), gaps
+
+
+def test_the_embedded_store_waits_a_minute_for_a_lock(tmp_path):
+    storage = open_storage(None, tmp_path)
+    with storage.engine.connect() as connection:
+        busy = connection.exec_driver_sql("PRAGMA busy_timeout").scalar_one()
+    assert busy == 60_000  # Milliseconds, as SQLite reports it.
+
+
+class FlakyStore(BaseHeartbeat):
+    """A database whose first heartbeat write fails, as a locked one's would."""
+
+    def __init__(self):
+        self.beats = []
+
+    def record_heartbeat(self, trial_id):
+        self.beats.append(trial_id)
+        if len(self.beats) == 2:  # The thread's first beat; the first is hold's own.
+            raise RuntimeError("database is locked")
+
+    def get_heartbeat_interval(self):
+        return 0.05
+
+    def _get_stale_trial_ids(self, study_id):
+        return []
+
+    def get_heartbeat_stale_trial_callback(self):
+        return None
+
+
+def test_a_failed_heartbeat_write_does_not_end_the_heartbeats(tmp_path):
+    store = FlakyStore()
+    with Heartbeat(store) as heartbeat:
+        heartbeat.hold(types.SimpleNamespace(_trial_id=7))  # What a held trial shows it.
+        time.sleep(0.5)
+    assert len(store.beats) >= 4 and set(store.beats) == {7}

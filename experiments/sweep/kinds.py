@@ -4,12 +4,15 @@ its host-loop spec and its epoch, comes from the kind."""
 
 import functools
 import math
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 
 from jaxclip.clip.run import ClipRun
 from jaxclip.data.pairs import AST_LOGITS_DIM, load_pairs
+from jaxclip.progress import progress
 from jaxclip.train.epoch import epoch_body
 from jaxclip.train.run import TRAINING_SET, preflight
 from jaxclip.train.settings import kind_of
@@ -20,12 +23,15 @@ from jaxclip.train.trials import (
     make_trial,
     place_group,
     stack_trials,
+    train_trials,
+    trial_dir,
 )
 from prior.data import load_prior_pairs
 from prior.training import PriorRun
 
 # The kinds a sweep trains, by the name a spec gives; each declares its settings.
 KINDS = {"clip": ClipRun, "prior": PriorRun}
+PREPARE_BAR_FROM = 100  # Trials in a program from which preparing them shows a bar.
 
 
 def kind_from_settings(kind: str, settings: dict):
@@ -57,6 +63,49 @@ def sweep_trial(
         val_fingerprint=val_fingerprint,
         tensorboard_dir=tensorboard_dir,
     )
+
+
+def check_groups(kind: str, groups: list, settings: dict, train, max_parallel, source) -> None:
+    """Refuses, before anything is written, a group whose program would not fit
+    (``check_group``), at ``max_parallel`` trials a program at most."""
+    chunk = max_parallel or max(len(names) for names in groups)
+    for names in groups:
+        first = kind_from_settings(kind, settings[names[0]])
+        check_group(first, train, min(len(names), chunk), source)
+
+
+def train_groups(kind: str, groups, settings, data, out, args, label, *, resume, judge=None):
+    """Trains each group of equal shapes (``group_trials``) as one program, ``--max-parallel``
+    trials a program at most, each trial in its run directory under ``out``. ``settings``: by
+    trial name; ``data``: the training set, the validation set and their fingerprints;
+    ``judge``: the host loop's (a search's pruner)."""
+    train, val, fingerprints = data
+    chunk_size = args.max_parallel or max(len(names) for names in groups)
+    for number, names in enumerate(groups, start=1):
+        where = f"{label} group {number}/{len(groups)}"
+        for start in range(0, len(names), chunk_size):
+            chunk = names[start : start + chunk_size]
+            trials = [
+                sweep_trial(
+                    kind,
+                    name,
+                    trial_dir(out, name),
+                    settings[name],
+                    train,
+                    val,
+                    *fingerprints,
+                    Path(args.tensorboard) / name if args.tensorboard else None,
+                )
+                for name in progress(
+                    chunk,
+                    desc=f"{where}: preparing",
+                    unit="trial",
+                    file=sys.stderr,
+                    leave=False,
+                    disable=len(chunk) < PREPARE_BAR_FROM,
+                )
+            ]
+            train_trials(trials, train, resume=resume, label=where, judge=judge)
 
 
 def group_body(kind: str, settings: dict):

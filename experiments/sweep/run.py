@@ -13,7 +13,13 @@ import math
 import sys
 from pathlib import Path
 
-from experiments.sweep.kinds import check_group, kind_from_settings, load_kind_data, sweep_trial
+from experiments.sweep.kinds import (
+    check_group,
+    check_groups,
+    kind_from_settings,
+    load_kind_data,
+    train_groups,
+)
 from experiments.sweep.plot import cell_text, plot_sweep
 from experiments.sweep.spec import (
     TABLES,
@@ -42,14 +48,12 @@ from jaxclip.fileio import (
     write_json_atomic,
     write_text_atomic,
 )
-from jaxclip.progress import progress
 from jaxclip.runlock import is_unlocked
 from jaxclip.train.rundir import RUN_FILE, divergence_of, read_metrics, stop_of
 from jaxclip.train.scalars import check_scalar_dir
-from jaxclip.train.trials import train_trials, trial_dir
+from jaxclip.train.trials import trial_dir
 
 SWEEP_FILE = "sweep.json"
-PREPARE_BAR_FROM = 100  # Trials in a group from which preparing them shows a bar.
 LOWER_IS_BETTER = ("val_loss", "train_loss", "val_loss_1200")
 HIGHER_IS_BETTER = ("val_a2v_r10", "val_v2a_r10", "val_a2v_r1")
 
@@ -122,14 +126,7 @@ def run_sweep(args) -> int:
     if spec.get("search"):
         return _search(args, spec, spec_path, (train, val), identity)
     groups = group_trials(spec)
-    chunk_size = args.max_parallel or max(len(names) for names in groups)
-    for names in groups:  # Every group is checked before anything is written.
-        check_group(
-            kind_from_settings(kind, spec["trials"][names[0]]),
-            train,
-            min(len(names), chunk_size),
-            spec["train"],
-        )
+    check_groups(kind, groups, spec["trials"], train, args.max_parallel, spec["train"])
     out = Path(args.out)
     prepare_sweep_dir(out, identity, spec_path.read_text(), args.resume)
     print(
@@ -137,33 +134,11 @@ def run_sweep(args) -> int:
         "one compiled program each",
         file=sys.stderr,
     )
-    for number, names in enumerate(groups, start=1):
-        for start in range(0, len(names), chunk_size):
-            chunk = names[start : start + chunk_size]
-            trials = [
-                sweep_trial(
-                    kind,
-                    name,
-                    trial_dir(out, name),
-                    spec["trials"][name],
-                    train,
-                    val,
-                    identity["train_fingerprint"],
-                    identity["val_fingerprint"],
-                    Path(args.tensorboard) / name if args.tensorboard else None,
-                )
-                for name in progress(
-                    chunk,
-                    desc=f"sweep group {number}/{len(groups)}: preparing",
-                    unit="trial",
-                    file=sys.stderr,
-                    leave=False,
-                    disable=len(chunk) < PREPARE_BAR_FROM,
-                )
-            ]
-            train_trials(
-                trials, train, resume=args.resume, label=f"sweep group {number}/{len(groups)}"
-            )
+    fingerprints = (identity["train_fingerprint"], identity["val_fingerprint"])
+    train_groups(
+        kind, groups, spec["trials"], (train, val, fingerprints), out, args, "sweep",
+        resume=args.resume,
+    )  # fmt: skip
     report_results(out, spec)
     return 0
 

@@ -14,7 +14,7 @@ import time
 import warnings
 from pathlib import Path
 
-from experiments.sweep.kinds import check_group, kind_from_settings, sweep_trial
+from experiments.sweep.kinds import check_groups, train_groups
 from experiments.sweep.search import space_of
 from experiments.sweep.spec import group_trials, trial_name
 from experiments.sweep.study import (
@@ -30,7 +30,7 @@ from experiments.sweep.study import (
 )
 from jaxclip.fileio import read_json
 from jaxclip.train.rundir import RUN_FILE, divergence_of, read_metrics, stop_of
-from jaxclip.train.trials import train_trials, trial_dir
+from jaxclip.train.trials import trial_dir
 
 POLL_SECONDS = 5  # How often a process with nothing to ask looks at the others' trials.
 
@@ -99,45 +99,36 @@ def _first_tries_before(study, number: int) -> int:
     return sum(1 for t in first_tries(study) if t.number < number)
 
 
-def train_batch(study, spec: dict, batch: list, data, out: Path, args, label: str) -> None:
-    """Trains ``batch`` (Optuna trials), each group of equal shapes as one program, and
-    tells each trial's result."""
-
-    train, val, fingerprints = data
-    by_name = {trial_name(root_number(t)): t for t in batch}
-    settings = {name: trial_settings(spec, t) for name, t in by_name.items()}
-    metric = study_metric(spec)
-    pruner = spec["search"]["pruner"]
+def pruning_judge(by_name: dict, metric: str, pruner: str):
+    """The host loop's judge for ``by_name``'s trials: it reports each lane's ``metric`` to its
+    trial after every epoch and says why the study's pruner stops it, or None. A value that is
+    not finite (a validation that overflowed while training did not) is not reported, as
+    ``tell`` reports none from a run directory: a trial holds the same values whether it was
+    judged live or told after a takeover."""
 
     def judge(name: str, epoch: int, line: dict) -> str | None:
-        trial = by_name[name]
-        value = line.get(metric)
-        if value is None or not math.isfinite(value):
+        trial, value = by_name[name], line[metric]
+        if not math.isfinite(value):
             return None
         trial.report(value, epoch)
         if trial.should_prune():
             return f"pruned by {pruner} after epoch {epoch} ({metric} {value:.4g})"
         return None
 
-    chunk = args.max_parallel or len(batch)
-    for number, names in enumerate(group_trials(spec, trials=settings), start=1):
-        first = kind_from_settings(spec["kind"], settings[names[0]])
-        check_group(first, train, min(len(names), chunk), spec["train"])
-        for start in range(0, len(names), chunk):
-            group = [
-                sweep_trial(
-                    spec["kind"],
-                    name,
-                    trial_dir(out, name),
-                    settings[name],
-                    train,
-                    val,
-                    *fingerprints,
-                    Path(args.tensorboard) / name if args.tensorboard else None,
-                )
-                for name in names[start : start + chunk]
-            ]
-            train_trials(group, train, resume=True, label=f"{label} group {number}", judge=judge)
+    return judge
+
+
+def train_batch(study, spec: dict, batch: list, data, out: Path, args, label: str) -> None:
+    """Trains ``batch`` (Optuna trials), each group of equal shapes as one program, and
+    tells each trial's result."""
+
+    by_name = {trial_name(root_number(t)): t for t in batch}
+    settings = {name: trial_settings(spec, t) for name, t in by_name.items()}
+    metric = study_metric(spec)
+    judge = pruning_judge(by_name, metric, spec["search"]["pruner"])
+    groups = group_trials(spec, trials=settings)
+    check_groups(spec["kind"], groups, settings, data[0], args.max_parallel, spec["train"])
+    train_groups(spec["kind"], groups, settings, data, out, args, label, resume=True, judge=judge)
     for name, trial in by_name.items():
         tell(study, trial, trial_dir(out, name), metric)
 

@@ -209,7 +209,8 @@ class Heartbeat:
     def _beat(self):
         while not self._stop.wait(self.storage.get_heartbeat_interval()):
             for trial_id in list(self.trial_ids):
-                with contextlib.suppress(Exception):  # A finished trial takes no heartbeat.
+                # A database's passing error (a lock, a dropped connection) must not end the beats.
+                with contextlib.suppress(Exception):
                     self.storage.record_heartbeat(trial_id)
 
     def hold(self, trial) -> None:
