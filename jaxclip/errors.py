@@ -27,6 +27,13 @@ def command(name: str) -> str:
     return f"\x1e{name}\x1e"
 
 
+def first_line(error: BaseException) -> str:
+    """The first line of ``error``'s message ("" for none): a driver's or runtime's message
+    may run to many lines, and a one-line error quotes only its start."""
+    lines = str(error).strip().splitlines()
+    return lines[0] if lines else ""
+
+
 class UserInputError(Exception):
     """Bad input from the user: a file, a setting or a run directory we cannot use.
 

@@ -58,9 +58,9 @@ def _strict_load(module, state, path) -> None:
     try:
         module.load_state_dict(state, strict=True)
     except RuntimeError as error:
-        raise UserInputError(
-            f"{path}: layout does not fit ({str(error).splitlines()[0]})"
-        ) from None
+        # torch's first line only names the module; the keys and shapes follow on the next.
+        detail = " ".join(str(error).split())
+        raise UserInputError(f"{path}: layout does not fit ({detail})") from None
 
 
 class AudioGoalEncoder:

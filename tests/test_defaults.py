@@ -71,6 +71,15 @@ def test_an_error_names_its_fields_and_the_cli_renders_them_as_flags():
     assert flag_of("device_data_budget") == "--device-data-budget"
 
 
+def test_a_one_line_error_quotes_the_first_line_of_a_drivers_message():
+    from jaxclip.errors import first_line
+
+    assert first_line(RuntimeError("\n  connection refused\n  is the server up?\n")) == (
+        "connection refused"
+    )
+    assert first_line(RuntimeError()) == "" and first_line(RuntimeError(" \n ")) == ""
+
+
 def test_an_error_names_a_command_and_the_cli_renders_it_as_typed():
     from experiments.cli.arguments import flag_of, typed_command
     from jaxclip.errors import UserInputError, command, option

@@ -90,6 +90,22 @@ def test_original_ast_with_unknown_key_is_refused(tmp_path):
         load_ast(path)
 
 
+def test_a_bridge_file_with_a_key_of_no_layer_names_it(tmp_path):
+    from policy_bridge.goal_encoder import load_audio_projection
+    from policy_bridge.models.torch_mapping import MappingNetwork
+
+    net = MappingNetwork(in_features=6, out_features=4, hidden_features=5, num_layers=2)
+    state = {f"audio_projection.{k}": v for k, v in net.state_dict().items()}
+    state["audio_projection.linear_1.scale"] = torch.zeros(1)
+    torch.save(state, tmp_path / "clip.pt")
+    with pytest.raises(UserInputError) as refused:
+        load_audio_projection(tmp_path / "clip.pt")
+    assert str(refused.value) == (
+        f"{tmp_path / 'clip.pt'}: layout does not fit (Error(s) in loading state_dict for "
+        'MappingNetwork: Unexpected key(s) in state_dict: "linear_1.scale".)'
+    )
+
+
 @pytest.fixture(scope="module")
 def bridge(pipeline, exported, tmp_path_factory):
     root = tmp_path_factory.mktemp("bridge")

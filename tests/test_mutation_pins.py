@@ -384,3 +384,17 @@ def test_every_planted_bug_of_make_mutate_still_finds_its_line():
     counts = {m.name: (ROOT / m.path).read_text().count(m.pattern) for m in ALL_MUTATIONS}
     assert {name: count for name, count in counts.items() if count != 1} == {}
     assert len(counts) == len(ALL_MUTATIONS)  # Every name says which bug it is.
+
+
+def test_every_mutant_caught_elsewhere_names_a_test_that_exists():
+    # tests/mutmut_modules.py runs each listed test on its mutant; a renamed test would be
+    # "no such test" there, and the mutant a survivor.
+    from tests.mutmut_modules import ELSEWHERE, ROOT, catching_tests
+
+    missing = []
+    for name, test in catching_tests(ELSEWHERE).items():
+        path, _, function = test.partition("::")
+        source = (ROOT / path).read_text() if (ROOT / path).is_file() else ""
+        if f"def {function.partition('[')[0]}(" not in source:
+            missing.append(f"{name}: {test}")
+    assert missing == []

@@ -3,7 +3,6 @@ verdict the test sets: the judge that reports each epoch's value and passes the 
 batch trained group by group and told from its run directories, and the wait on a trial that
 another holder keeps."""
 
-import math
 import re
 import threading
 import time
@@ -41,12 +40,11 @@ def journal_study(folder, prunes: bool = False, name: str = "s"):
     return storage, open_study(storage, name, {}, RandomSampler(seed=0), Verdict(prunes))
 
 
-def test_the_judge_reports_each_finite_value_and_passes_the_pruners_verdict_on(tmp_path):
+def test_the_judge_reports_each_value_and_passes_the_pruners_verdict_on(tmp_path):
     line = {"val_loss": 0.123456, "train_loss": 2.5}
     for prunes, why in ((False, None), (True, "pruned by median after epoch 2 (val_loss 0.1235)")):
         _, study = journal_study(tmp_path, prunes, name=f"prunes {prunes}")
         judge = pruning_judge({"t000": study.ask()}, "val_loss", "median")
-        assert judge("t000", 1, {"val_loss": math.nan, "train_loss": 2.5}) is None
         assert judge("t000", 2, line) == why
         assert study.trials[0].intermediate_values == {2: 0.123456}
     _, study = journal_study(tmp_path, name="no validation set")

@@ -5,6 +5,7 @@ trial's epoch out), which lanes an epoch runs, what a resume leaves alone, the c
 import dataclasses
 import functools
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -24,6 +25,7 @@ from jaxclip.train.trials import (
     is_finished,
     make_trial,
     train_trials,
+    trial_dir,
 )
 from tests.test_run_kind import PRIOR, rows
 
@@ -244,16 +246,18 @@ def test_retired_lanes_leave_the_program_once_half_of_it_is_idle(tmp_path):
     trials = trials_of(tmp_path, (1,) * short + (3,) * (count - short))
     runner = runner_of(AtOnce, trials)
     runner.compile()
+    first = runner.compiled
     runner.advance(1, [True] * count)
     for lane in range(short - 1):
         runner.retire(lane)
     runner.advance(2, [False] * short + [True] * (count - short))
     assert runner.members == list(range(count))  # More than half still go on: no re-forming.
+    assert runner.compiled is first
     runner.retire(short - 1)
     metrics, states = runner.advance(3, [False] * short + [True] * (count - short))
     going_on = list(range(short, count))
     assert runner.members == going_on and runner.stacked["epoch"].shape == (len(going_on),)
-    assert sorted(runner.programs) == [len(going_on), count]
+    assert runner.compiled is not first  # The smaller program, compiled for it.
     assert metrics[:short] == [None] * short and all(m is not None for m in metrics[short:])
     assert [int(s["epoch"]) for s in states] == [1] * short + [3] * len(going_on)
     for lane, epochs in ((0, 1), (count - 1, 3)):  # Lane 0 kept from its last epoch.
@@ -280,10 +284,16 @@ def test_a_side_by_side_group_formed_again_stays_bitwise_its_single_runs(tmp_pat
 
 def report_two_device_group() -> dict:
     """Run in a process with two CPU devices: three trials at once over both (one padded
-    lane), against the same group on one device; what each input's layout is."""
+    lane), then the last one alone once the others finish (the group formed again over both
+    devices), under the host loop's transfer guard; against the same group on one device;
+    what each input's layout is."""
     devices = jax.devices()[:2]
     make_body = functools.partial(epoch_body, PRIOR)
     data = {key: DATA[key] for key in ("audio", "video")}
+
+    def layout(tree):
+        return sorted({(len(leaf.sharding.device_set), str(getattr(leaf.sharding, "spec", "")))
+                       for leaf in jax.tree.leaves(tree)})  # fmt: skip
 
     def trained(on):
         trials = [
@@ -293,37 +303,37 @@ def report_two_device_group() -> dict:
                 f"t{i}",  # Never opened: the runner is driven by hand.
                 DATA,
                 None,
-                epochs=2,
+                epochs=epochs,
                 checkpoint_every=1,
             )  # fmt: skip
-            for i in range(3)
+            for i, epochs in enumerate((2, 2, 3))
         ]
         runner = AtOnce(make_body, [t.kind.init_state() for t in trials], trials, data, on)
         runner.compile()
-        for epoch in (1, 2):
-            _, states = runner.advance(epoch, [True] * 3)
-        return runner, states
+        seen = []
+        with jax.transfer_guard(runner.transfers):
+            for epoch in (1, 2, 3):
+                if epoch == 3:
+                    runner.retire(0)
+                    runner.retire(1)
+                _, states = runner.advance(epoch, [True, True, True][: 3 if epoch < 3 else 2])
+                seen.append({"limits": runner.limits.tolist(), "stacked": layout(runner.stacked),
+                             "hyper": layout(runner.hyper)})  # fmt: skip
+        return runner, states, seen
 
-    two, states = trained(devices)
-    _, reference = trained(devices[:1])
+    two, states, seen = trained(devices)
+    _, reference, _ = trained(devices[:1])
     error = max(
         float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
         for got, want in zip(states, reference, strict=True)
         for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True)
     )
-
-    def layout(tree):
-        return sorted({(len(leaf.sharding.device_set), str(leaf.sharding.spec))
-                       for leaf in jax.tree.leaves(tree)})  # fmt: skip
-
     return {
         "error": error,
-        "lanes": int(two.limits.shape[0]),
-        "limits": two.limits.tolist(),
-        "stacked": layout(two.stacked),
-        "hyper": layout(two.hyper),
-        "data": layout(two.data),
         "epochs": [int(s["epoch"]) for s in states],
+        "members": two.members,
+        "seen": seen,
+        "data": layout(two.data),
     }
 
 
@@ -334,10 +344,12 @@ def test_a_group_at_once_over_two_devices_splits_its_trials_and_trains_as_one_de
     two = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
     report, _ = run_python(code + "print(json.dumps(r()))", env_extra=two)
     assert report["error"] <= 1e-6, report
-    assert (report["lanes"], report["limits"], report["epochs"]) == (4, [2, 2, 2, 0], [2, 2, 2])
-    split, everywhere = [2, "P('trials',)"], [2, "P()"]
-    assert report["stacked"] == [split] and report["hyper"] == [split], report
-    assert report["data"] == [everywhere], report
+    assert (report["epochs"], report["members"]) == ([2, 2, 3], [2]), report
+    split, everywhere = [[2, "P('trials',)"]], [[2, "P()"]]
+    three = {"limits": [2, 2, 3, 0], "stacked": split, "hyper": split}  # One padded lane.
+    alone = {"limits": [3, 0], "stacked": split, "hyper": split}  # Formed again, padded.
+    assert report["seen"] == [three, three, alone], report
+    assert report["data"] == everywhere, report
 
 
 def test_a_lone_heavy_trial_trains_in_turn_as_its_single_run(tmp_path):
@@ -362,3 +374,26 @@ def test_a_trial_records_what_its_single_run_records(tmp_path):
     assert (given.run.record["data_fingerprint"], given.run.record["val_fingerprint"]) == ("T", "V")
     lone = make_trial("n", PRIOR, tmp_path / "n", DATA, None, epochs=1, checkpoint_every=1)
     assert lone.run.record["val_fingerprint"] == validation_fingerprint(None)
+
+
+@pytest.mark.parametrize("heavy", [False, True])
+def test_a_lane_its_judge_stops_records_why_and_the_others_train_on(tmp_path, heavy):
+    trials = heavy_trials(tmp_path, (3, 3)) if heavy else trials_of(tmp_path, (3, 3))
+    asked = []
+
+    def judge(name, epoch, line):
+        asked.append((name, epoch, line["train_loss"]))
+        return "told to" if name == "t0" else None
+
+    train_trials(trials, DATA, resume=False, label="judged", judge=judge)
+    first, second = (json.loads((t.run.path / RUN_FILE).read_text()) for t in trials)
+    assert first["stopped"] == {"epoch": 1, "why": "told to"} and not first["finished"]
+    assert second["finished"] and "stopped" not in second
+    losses = {t.name: [r["train_loss"] for r in read_metrics(t.run.path)] for t in trials}
+    # Asked after each good epoch short of the last, with that epoch's line.
+    assert asked == [("t0", 1, losses["t0"][0]), ("t1", 1, losses["t1"][0]),
+                     ("t1", 2, losses["t1"][1])]  # fmt: skip
+
+
+def test_a_trials_run_directory_lies_under_the_sweeps_trials_folder():
+    assert trial_dir("sweeps/a", "t007") == Path("sweeps/a/trials/t007")

@@ -8,7 +8,6 @@ directory, which a taken-over trial trains on from its last checkpoint.
 """
 
 import datetime
-import math
 import sys
 import time
 import warnings
@@ -101,15 +100,12 @@ def _first_tries_before(study, number: int) -> int:
 
 def pruning_judge(by_name: dict, metric: str, pruner: str):
     """The host loop's judge for ``by_name``'s trials: it reports each lane's ``metric`` to its
-    trial after every epoch and says why the study's pruner stops it, or None. A value that is
-    not finite (a validation that overflowed while training did not) is not reported, as
-    ``tell`` reports none from a run directory: a trial holds the same values whether it was
-    judged live or told after a takeover."""
+    trial after every epoch and says why the study's pruner stops it, or None. The loop asks
+    after good epochs only (a loss that is not finite diverges the lane first), so each value
+    is a number."""
 
     def judge(name: str, epoch: int, line: dict) -> str | None:
         trial, value = by_name[name], line[metric]
-        if not math.isfinite(value):
-            return None
         trial.report(value, epoch)
         if trial.should_prune():
             return f"pruned by {pruner} after epoch {epoch} ({metric} {value:.4g})"
@@ -134,7 +130,8 @@ def train_batch(study, spec: dict, batch: list, data, out: Path, args, label: st
 
 
 def tell(study, trial, run_dir: Path, metric: str) -> str:
-    """Tells ``trial``'s result as its run directory records it; returns its status."""
+    """Tells ``trial``'s result as its run directory records it; returns its status.
+    ``metrics.jsonl`` holds good epochs only, whose losses are all numbers."""
     import optuna
 
     TrialState = optuna.trial.TrialState
@@ -142,9 +139,8 @@ def tell(study, trial, run_dir: Path, metric: str) -> str:
     (stored,) = [t for t in study.get_trials(deepcopy=False) if t.number == trial.number]
     reported = stored.intermediate_values
     for record in records:
-        value = record.get(metric)
-        if record["epoch"] not in reported and value is not None and math.isfinite(value):
-            trial.report(value, record["epoch"])
+        if record["epoch"] not in reported:
+            trial.report(record[metric], record["epoch"])
     run = read_json(run_dir / RUN_FILE)
     if divergence_of(run):
         trial.set_user_attr("status", "diverged")
@@ -154,9 +150,8 @@ def tell(study, trial, run_dir: Path, metric: str) -> str:
         trial.set_user_attr("status", "pruned")
         study.tell(trial, state=TrialState.PRUNED)
         return "pruned"
-    values = [r[metric] for r in records if math.isfinite(r.get(metric, math.nan))]
     trial.set_user_attr("status", "done")
-    study.tell(trial, min(values))
+    study.tell(trial, min(r[metric] for r in records))
     return "done"
 
 

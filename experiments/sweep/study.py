@@ -27,7 +27,7 @@ import time
 import warnings
 from pathlib import Path
 
-from jaxclip.errors import UserInputError
+from jaxclip.errors import UserInputError, first_line
 from jaxclip.runlock import lock_run_dir
 
 EMBEDDED_STORE = "study.db"
@@ -75,9 +75,9 @@ def open_storage(option: str | None, out: Path, takeover: int = DEFAULT_TAKEOVER
         except UserInputError:
             raise
         except Exception as error:  # The drivers' own errors: one line, whatever they are.
-            first = str(error).strip().splitlines()[0] if str(error).strip() else ""
             raise UserInputError(
-                f"--storage {option}: cannot be opened ({type(error).__name__}: {first})"
+                f"--storage {option}: cannot be opened "
+                f"({type(error).__name__}: {first_line(error)})"
             ) from None
 
 

@@ -16,7 +16,7 @@ import time
 import jax
 import numpy as np
 
-from jaxclip.errors import UserInputError, option
+from jaxclip.errors import UserInputError, first_line, option
 
 # Environments in which ``jax.distributed.initialize()`` finds its cluster by itself.
 CLUSTER_HINTS = ("SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE", "JAX_COORDINATOR_ADDRESS")
@@ -221,7 +221,7 @@ def _initialize(timeout: int, **where) -> None:
     try:
         jax.distributed.initialize(initialization_timeout=timeout, **where)
     except Exception as error:  # The runtime raises plain RuntimeErrors and XlaRuntimeErrors.
-        detail = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        detail = first_line(error) or type(error).__name__
         target = where.get("coordinator_address", "the cluster's coordinator")
         raise UserInputError(
             f"could not start the multi-process runtime with {target} within {timeout} s "

@@ -243,7 +243,7 @@ class AtOnce(GroupRunner):
         self.replicated = (
             devices[0] if self.mesh is None else NamedSharding(self.mesh, PartitionSpec())
         )
-        self.states, self.retired, self.programs = list(states), set(), {}
+        self.states, self.retired = list(states), set()
         self.data = place_group(None, None, None, data, self.mesh)[3]
         self._form(list(range(len(trials))))
 
@@ -264,11 +264,6 @@ class AtOnce(GroupRunner):
         self.body = group_epoch_fn(self.make_body, side_by_side=side_by_side, mesh=self.mesh)
         self.example = (self.stacked, self.hyper, self.limits)
         self.split = lane_splitter(len(members))
-        self.compiled = self.programs.get(len(members))
-
-    def compile(self) -> None:
-        super().compile()
-        self.programs[len(self.members)] = self.compiled
 
     def retire(self, lane: int) -> None:
         self.retired.add(lane)
@@ -278,9 +273,8 @@ class AtOnce(GroupRunner):
         its epoch). Retired lanes leave the program first."""
         going_on = [i for i in self.members if i not in self.retired]
         if going_on and len(going_on) <= len(self.members) // 2:
-            self._form(going_on)
-            if self.compiled is None:
-                self.compile()
+            self._form(going_on)  # Smaller each time: never a size compiled before.
+            self.compile()
         epoch = jax.device_put(np.int32(epoch), self.replicated)
         self.stacked, metrics = self.compiled(
             self.stacked, self.hyper, self.limits, epoch, self.data
