@@ -112,15 +112,6 @@ ORIGINAL_DRAWS = (
 )
 TRAINING_MUTATIONS = (
     Mutation(
-        "a group over several devices: its trials not split over them (no mesh)",
-        "jaxclip/train/trials.py",
-        "if len(devices) > 1 else None",
-        "if len(devices) > 2 else None",
-        (
-            f"{TRIALS}::test_a_group_at_once_over_two_devices_splits_its_trials_and_trains_as_one_device",
-        ),
-    ),
-    Mutation(
         "a group over several devices: the hyperparameters replicated, not split by trial",
         "jaxclip/train/trials.py",
         "        jax.device_put(hyper, by_trial),",

@@ -10,6 +10,7 @@ the functions that changed since.
 """
 
 import argparse
+import concurrent.futures
 import os
 import re
 import shutil
@@ -129,11 +130,10 @@ def run_module(module: str, tests: list[str], children: int) -> tuple[int, list[
     equivalent, elsewhere = equivalent_mutants(), catching_tests()
     caught = [name for name, status in statuses.items() if status in CAUGHT]
     listed = [name for name in statuses if name in equivalent and name not in caught]
-    apart = [
-        name
-        for name in statuses
-        if name in elsewhere and name not in caught and caught_apart(folder, name, elsewhere[name])
-    ]
+    claimed = [name for name in statuses if name in elsewhere and name not in caught]
+    with concurrent.futures.ThreadPoolExecutor(children) as pool:  # Each test a subprocess.
+        verdicts = pool.map(lambda name: caught_apart(folder, name, elsewhere[name]), claimed)
+        apart = [name for name, verdict in zip(claimed, verdicts, strict=True) if verdict]
     surviving = sorted(set(statuses) - set(caught) - set(listed) - set(apart))
     print(
         f"{module}: {len(statuses)} mutants, {len(caught)} caught, {len(listed)} equivalent, "

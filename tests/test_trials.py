@@ -23,6 +23,7 @@ from jaxclip.train.trials import (
     group_devices,
     hyper_arrays,
     is_finished,
+    lane_padding,
     make_trial,
     train_trials,
     trial_dir,
@@ -128,6 +129,21 @@ def test_group_devices_takes_one_device_a_trial_at_most():
     assert group_devices(devices, 2) == ["d0", "d1"]
     assert group_devices(devices, 5) == devices
     assert group_devices(devices, 0) == ["d0"]
+
+
+@pytest.mark.parametrize("layout", [InTurn, AtOnce])
+def test_an_epoch_takes_over_the_buffers_of_the_states_it_advances(tmp_path, layout):
+    # The group's states are donated: its memory holds one copy of them, not two.
+    runner = runner_of(layout, trials_of(tmp_path))
+    runner.compile()
+    before = [lane[0] for lane in runner.lanes] if layout is InTurn else [runner.stacked]
+    runner.advance(1, [True, True])
+    assert all(leaf.is_deleted() for leaf in jax.tree.leaves(before))
+
+
+def test_a_group_is_padded_to_a_whole_number_of_lanes_per_device():
+    assert [lane_padding(trials, 4) for trials in (1, 3, 4, 5, 8)] == [3, 1, 0, 3, 0]
+    assert lane_padding(3, 2) == 1 and lane_padding(7, 1) == 0
 
 
 def test_hyper_arrays_stack_each_trials_values():

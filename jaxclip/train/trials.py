@@ -104,7 +104,7 @@ TRIAL_AXIS = "trials"
 
 
 def group_epoch_fn(
-    make_body: Callable[[dict], Callable], *, side_by_side: bool = False, mesh: Mesh | None = None
+    make_body: Callable[[dict], Callable], *, side_by_side: bool, mesh: Mesh | None = None
 ):
     """``(states, hyper, limits, epoch, data) -> (states, metrics)`` over stacked trials.
 
@@ -152,6 +152,11 @@ def group_devices(devices, trials: int) -> list:
     """The devices a group of ``trials`` uses: one per trial at most, since a padded lane costs
     a whole trial's work."""
     return list(devices)[: max(1, min(len(devices), trials))]
+
+
+def lane_padding(trials: int, devices: int) -> int:
+    """The never-active lanes that make ``trials`` a whole number of lanes per device."""
+    return -trials % devices
 
 
 def _lane(tree, index: int):
@@ -250,7 +255,7 @@ class AtOnce(GroupRunner):
     def _form(self, members: list[int]) -> None:
         """The group's program and inputs for the lanes ``members`` at their latest states."""
         self.members = members
-        padding = -len(members) % len(self.devices)
+        padding = lane_padding(len(members), len(self.devices))
         lanes = members + [members[0]] * padding  # Padded lanes never advance: their limit is 0.
         limits = np.asarray([self.trials[i].epochs for i in members] + [0] * padding, np.int32)
         states = [self.states[i] for i in lanes]
