@@ -4,9 +4,11 @@ batch trained group by group and told from its run directories, and the wait on 
 another holder keeps."""
 
 import re
+import sqlite3
 import threading
 import time
 import types
+import warnings
 
 import optuna
 import pytest
@@ -18,6 +20,7 @@ from experiments.sweep.kinds import load_kind_data
 from experiments.sweep.searching import ask_batch, pruning_judge, run_search, train_batch
 from experiments.sweep.spec import load_spec
 from experiments.sweep.study import Claims, Heartbeat, open_storage, open_study
+from jaxclip.errors import UserInputError
 from jaxclip.fileio import read_json
 from jaxclip.train.rundir import RUN_FILE, read_metrics
 from tests.test_search import TINY
@@ -127,19 +130,20 @@ def test_a_process_with_nothing_to_ask_waits_on_the_trial_another_holds(data_dir
     held, other = study.ask(), Claims(tmp_path)  # Another process's trial, claimed.
     assert other.take(held.number)
 
-    def finish_it():
-        time.sleep(4.0)
+    def finish_it():  # Two seconds after this process has trained its own two trials.
+        while sum(t.state == TrialState.COMPLETE for t in study.get_trials()) < 2:
+            time.sleep(0.1)
+        time.sleep(2.0)
         study.tell(held, 1.0)
         other.release(held.number)
 
     finisher = threading.Thread(target=finish_it)
-    started = time.monotonic()
     finisher.start()
     batches = run_search(study, storage, spec, data, tmp_path, options(takeover_after=1))
-    waited = time.monotonic() - started
+    told = study.get_trials()[0].state  # Read as run_search returns.
     finisher.join()
     printed = capsys.readouterr().err.splitlines()
-    assert batches == 2 and waited >= 4.0
+    assert batches == 2 and told == TrialState.COMPLETE  # It waited for the other's trial.
     assert "search batch 1: t001" in printed and "search batch 2: t002" in printed
     waiting = "search: waiting on 1 trials that other processes hold (one whose process dies is "
     assert printed.count(waiting + "taken over)") == 1  # Said once however often it looks.
@@ -164,3 +168,66 @@ def test_a_waiting_process_looks_again_after_its_takeover_time_or_five_seconds(
     # Told at 0.5 s, the trial ends the wait at the next look.
     every = min(takeover, 5)
     assert every <= time.monotonic() - started < every + 1.5
+
+
+LR = "[search]\nlr = { log_uniform = [1e-4, 1e-2] }\n"
+
+
+def asked(data_dir, tmp_path, text: str, base: str = TINY):
+    spec, data = write_search(data_dir, text, base)
+    storage, study = journal_study(tmp_path)
+    batch = ask_batch(study, spec, Claims(tmp_path), Heartbeat(storage), takeover=60)
+    return spec, data, study, batch
+
+
+def test_a_batch_its_training_set_cannot_fill_is_refused_before_any_trial_is_written(
+    data_dir, tmp_path
+):
+    base = TINY.replace("batch_size = 64", "batch_size = 400")  # 300 training rows.
+    spec, data, study, batch = asked(data_dir, tmp_path, "epochs = 1\ntrials = 1\n" + LR, base)
+    with pytest.raises(UserInputError, match="^train.npz: ") as refused:
+        train_batch(study, spec, batch, data, tmp_path, options(), "b")
+    assert "400" in str(refused.value) and not (tmp_path / "trials").exists()
+    # 200 rows a batch fill the training set (300) once, whatever the validation set holds.
+    fits = tmp_path / "fits"
+    fits.mkdir()
+    base = TINY.replace("batch_size = 64", "batch_size = 200")
+    spec, data, study, batch = asked(data_dir, fits, "epochs = 1\ntrials = 1\n" + LR, base)
+    train_batch(study, spec, batch, data, fits, options(), "b")
+    assert len(data[1]["audio"]) < 200 and study.trials[0].state == TrialState.COMPLETE
+
+
+def test_a_batch_asked_again_finds_its_trials_trained_and_tells_their_results(
+    data_dir, tmp_path, capsys
+):
+    spec, data, first, batch = asked(data_dir, tmp_path, "epochs = 1\ntrials = 2\nbatch = 2\n" + LR)
+    train_batch(first, spec, batch, data, tmp_path, options(), "first")
+    capsys.readouterr()
+    again = open_study(open_storage(str(tmp_path / "again.log"), tmp_path), "again", {},
+                       RandomSampler(seed=0), Verdict(False))  # fmt: skip
+    for trial in first.trials:
+        again.enqueue_trial(trial.params)
+    batch = ask_batch(again, spec, Claims(tmp_path), Heartbeat(None), takeover=60)
+    train_batch(again, spec, batch, data, tmp_path, options(), "again")
+    assert "again group" not in capsys.readouterr().err  # Nothing left to train.
+    assert [t.value for t in again.trials] == [t.value for t in first.trials]
+
+
+def test_a_diverged_trial_is_told_failed_without_a_value(data_dir, tmp_path):
+    text = "epochs = 2\ntrials = 1\n[search]\nlr = { log_uniform = [1e3, 1e4] }\n"
+    spec, data, study, batch = asked(data_dir, tmp_path, text)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)  # Optuna warns of a trial told nothing.
+        train_batch(study, spec, batch, data, tmp_path, options(), "diverging")
+    (trial,) = study.trials
+    assert trial.state == TrialState.FAIL and trial.user_attrs["status"] == "diverged"
+
+
+def test_a_search_on_a_database_records_the_heartbeat_of_each_trial_it_holds(data_dir, tmp_path):
+    spec, data = write_search(data_dir, "epochs = 1\ntrials = 2\nbatch = 1\n" + LR)
+    storage = open_storage(None, tmp_path, takeover=60)  # The embedded SQLite store.
+    study = open_study(storage, "s", {}, RandomSampler(seed=0), Verdict(False))
+    assert run_search(study, storage, spec, data, tmp_path, options()) == 2
+    with sqlite3.connect(tmp_path / "study.db") as db:  # Read as the database holds it.
+        beating = {row[0] for row in db.execute("SELECT trial_id FROM trial_heartbeats")}
+    assert beating == {t._trial_id for t in study.trials}

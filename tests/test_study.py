@@ -231,6 +231,7 @@ def test_each_distribution_draws_and_a_stored_trial_gets_its_values_back(tmp_pat
     assert settings["num_layers"] in (2, 3, 4) and settings["hidden_dim"] in (16, 32)
     assert isinstance(settings["num_layers"], int) and isinstance(settings["lr"], float)
     assert trial.distributions["lr"].log and not trial.distributions["weight_decay"].log
+    assert trial.params == {name: settings[name] for name in space}  # Stored by their names.
     taken_over = optuna.trial.Trial(study, trial._trial_id)
     assert trial_settings(spec, taken_over) == settings
     study.enqueue_trial({"lr": 1e-3, "weight_decay": 0.05, "num_layers": 3, "hidden_dim": 32})
