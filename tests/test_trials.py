@@ -5,6 +5,7 @@ trial's epoch out), which lanes an epoch runs, what a resume leaves alone, the c
 import dataclasses
 import functools
 import json
+import re
 from pathlib import Path
 
 import jax
@@ -344,8 +345,12 @@ def report_two_device_group() -> dict:
         for got, want in zip(states, reference, strict=True)
         for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True)
     )
+    # Each device writes out its own trials: the program moves no lane between devices.
+    collectives = re.findall(r"all-gather|all-reduce|all-to-all|collective-permute",
+                             two.compiled.as_text())  # fmt: skip
     return {
         "error": error,
+        "collectives": sorted(set(collectives)),
         "epochs": [int(s["epoch"]) for s in states],
         "members": two.members,
         "seen": seen,
@@ -359,7 +364,7 @@ def test_a_group_at_once_over_two_devices_splits_its_trials_and_trains_as_one_de
     code = "import json; from tests.test_trials import report_two_device_group as r; "
     two = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
     report, _ = run_python(code + "print(json.dumps(r()))", env_extra=two)
-    assert report["error"] <= 1e-6, report
+    assert report["error"] <= 1e-6 and report["collectives"] == [], report
     assert (report["epochs"], report["members"]) == ([2, 2, 3], [2]), report
     split, everywhere = [[2, "P('trials',)"]], [[2, "P()"]]
     three = {"limits": [2, 2, 3, 0], "stacked": split, "hyper": split}  # One padded lane.
