@@ -6,6 +6,7 @@ import dataclasses
 import functools
 import json
 import re
+import types
 from pathlib import Path
 
 import jax
@@ -156,6 +157,8 @@ def test_hyper_arrays_stack_each_trials_values():
     assert {key: value.dtype for key, value in stacked.items()} == {
         key: jnp.asarray(value).dtype for key, value in PRIOR.hyper_of().items()
     }
+    counted = hyper_arrays([types.SimpleNamespace(hyper_of=lambda: {"steps": 3, "lr": 0.5})] * 2)
+    assert (counted["steps"].dtype, counted["lr"].dtype) == (np.int32, np.float32)
 
 
 def test_a_trial_is_finished_when_its_run_says_so_or_it_diverged(tmp_path):
