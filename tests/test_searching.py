@@ -223,11 +223,16 @@ def test_a_diverged_trial_is_told_failed_without_a_value(data_dir, tmp_path):
     assert trial.state == TrialState.FAIL and trial.user_attrs["status"] == "diverged"
 
 
-def test_a_search_on_a_database_records_the_heartbeat_of_each_trial_it_holds(data_dir, tmp_path):
-    spec, data = write_search(data_dir, "epochs = 1\ntrials = 2\nbatch = 1\n" + LR)
+def test_a_search_on_a_database_records_the_heartbeat_of_each_trial_it_holds(
+    data_dir, tmp_path, capsys
+):
+    spec, data = write_search(data_dir, "epochs = 1\ntrials = 2\nbatch = 2\n" + LR)
     storage = open_storage(None, tmp_path, takeover=60)  # The embedded SQLite store.
     study = open_study(storage, "s", {}, RandomSampler(seed=0), Verdict(False))
-    assert run_search(study, storage, spec, data, tmp_path, options()) == 2
+    assert run_search(study, storage, spec, data, tmp_path, options()) == 1
+    printed = capsys.readouterr().err
+    assert "search batch 1: t000, t001\n" in printed  # The batch, then its one group.
+    assert "search batch 1 group 1/1: compiled one epoch of 2 trials" in printed
     with sqlite3.connect(tmp_path / "study.db") as db:  # Read as the database holds it.
         beating = {row[0] for row in db.execute("SELECT trial_id FROM trial_heartbeats")}
     assert beating == {t._trial_id for t in study.trials}
