@@ -65,10 +65,15 @@ def sweep_trial(
     )
 
 
+def program_size(groups: list, max_parallel) -> int:
+    """Trials a program holds at most: ``--max-parallel``, or else the largest group whole."""
+    return max_parallel or max(len(names) for names in groups)
+
+
 def check_groups(kind: str, groups: list, settings: dict, train, max_parallel, source) -> None:
     """Refuses, before anything is written, a group whose program would not fit
     (``check_group``), at ``max_parallel`` trials a program at most."""
-    chunk = max_parallel or max(len(names) for names in groups)
+    chunk = program_size(groups, max_parallel)
     for names in groups:
         first = kind_from_settings(kind, settings[names[0]])
         check_group(first, train, min(len(names), chunk), source)
@@ -80,7 +85,7 @@ def train_groups(kind: str, groups, settings, data, out, args, label, *, resume,
     trial name; ``data``: the training set, the validation set and their fingerprints;
     ``judge``: the host loop's (a search's pruner)."""
     train, val, fingerprints = data
-    chunk_size = args.max_parallel or max(len(names) for names in groups)
+    chunk_size = program_size(groups, args.max_parallel)
     for number, names in enumerate(groups, start=1):
         where = f"{label} group {number}/{len(groups)}"
         for start in range(0, len(names), chunk_size):
