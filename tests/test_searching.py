@@ -3,6 +3,7 @@ verdict the test sets: the judge that reports each epoch's value and passes the 
 batch trained group by group and told from its run directories, and the wait on a trial that
 another holder keeps."""
 
+import datetime
 import re
 import sqlite3
 import threading
@@ -19,7 +20,7 @@ from optuna.trial import TrialState
 from experiments.sweep.kinds import load_kind_data
 from experiments.sweep.searching import ask_batch, pruning_judge, run_search, train_batch
 from experiments.sweep.spec import load_spec
-from experiments.sweep.study import Claims, Heartbeat, open_storage, open_study
+from experiments.sweep.study import BEYOND_BUDGET, Claims, Heartbeat, open_storage, open_study
 from jaxclip.errors import UserInputError
 from jaxclip.fileio import read_json
 from jaxclip.train.rundir import RUN_FILE, read_metrics
@@ -178,6 +179,37 @@ def asked(data_dir, tmp_path, text: str, base: str = TINY):
     storage, study = journal_study(tmp_path)
     batch = ask_batch(study, spec, Claims(tmp_path), Heartbeat(storage), takeover=60)
     return spec, data, study, batch
+
+
+def test_orphans_beyond_a_batch_are_let_go_for_another_process_to_take(tmp_path):
+    storage, study = journal_study(tmp_path)
+    for _ in range(2):
+        study.ask()  # Asked by a process that died holding them.
+    claims = Claims(tmp_path)
+    later = lambda: datetime.datetime.now() + datetime.timedelta(minutes=5)  # noqa: E731
+    spec = {"search": {"trials": 2, "batch": 1}}
+    (taken,) = ask_batch(study, spec, claims, Heartbeat(storage), 60, now=later)
+    assert sorted(claims.held) == [taken.number]
+
+
+def test_a_batch_on_a_database_asks_and_refuses_past_the_budget_without_optunas_warnings(
+    tmp_path,
+):
+    storage = open_storage(None, tmp_path, takeover=60)  # The embedded store, with heartbeats.
+    study = open_study(storage, "s", {}, RandomSampler(seed=0), None)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        for _ in range(2):  # Another process's two trials: the budget is spent.
+            study.ask()
+    study.enqueue_trial({})  # A trial waiting to be asked, as if two processes raced.
+    with warnings.catch_warnings():
+        # Optuna warns of an ask outside Study.optimize on a store with heartbeats, and of a
+        # trial told neither a value nor a state.
+        warnings.simplefilter("error", UserWarning)
+        spec = {"search": {"trials": 2, "batch": 2}}
+        assert ask_batch(study, spec, Claims(tmp_path), Heartbeat(storage), 60) == []
+    last = study.trials[-1]
+    assert last.state == TrialState.FAIL and last.user_attrs == {BEYOND_BUDGET: True}
 
 
 def test_a_batch_its_training_set_cannot_fill_is_refused_before_any_trial_is_written(
