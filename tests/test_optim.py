@@ -4,10 +4,12 @@ import numpy as np
 import torch
 
 from jaxclip.nn.optim import (
+    OptimConfig,
     adamw,
     add_decayed_weights,
     after_every_gradient,
     apply_updates,
+    make_optimizer,
     scale_by_adam,
 )
 
@@ -38,15 +40,18 @@ def gradient_sequence(params, steps, seed=1, scale=1.0):
     ]
 
 
-def run_parity(dtype, torch_dtype, lr, gradient_scale=1.0):
-    """Our AdamW and torch's over 100 steps on the same gradients; the worst relative error."""
+def run_parity(dtype, torch_dtype, lr, gradient_scale=1.0, optimizer=None, **torch_settings):
+    """Our AdamW (``optimizer``, default ``adamw(lr)``) and torch's (``torch_settings`` beside
+    ``lr``, default weight decay 0.01) over 100 steps on the same gradients; the worst relative
+    error."""
     params = jax.tree.map(lambda p: jnp.asarray(p, dtype), small_params())
     torch_params = [
         torch.nn.Parameter(torch.tensor(np.asarray(p), dtype=torch_dtype))
         for p in jax.tree.leaves(params)
     ]
-    torch_optimizer = torch.optim.AdamW(torch_params, lr=lr, weight_decay=0.01)
-    optimizer = adamw(lr)
+    settings = {"weight_decay": 0.01, **torch_settings}
+    torch_optimizer = torch.optim.AdamW(torch_params, lr=lr, **settings)
+    optimizer = optimizer or adamw(lr)
     state = optimizer.init(params)
     update = jax.jit(optimizer.update)
     for grads in gradient_sequence(params, 100, scale=gradient_scale):
@@ -81,6 +86,34 @@ def test_adamw_matches_torch_where_gradients_are_as_small_as_eps():
     # square root (sqrt(v_hat + eps) ~ 1e-4) would shrink every step ten thousand times.
     with jax.enable_x64(True):
         assert run_parity(jnp.float64, torch.float64, lr=1e-2, gradient_scale=1e-8) <= 1e-6
+
+
+def test_a_configs_optimizer_is_torchs_adamw_with_a_programs_lr_and_decay_in_its_place():
+    config = OptimConfig(learning_rate=0.05, b1=0.8, b2=0.99, eps=1e-3, weight_decay=0.1)
+    settings = {"betas": (0.8, 0.99), "eps": 1e-3}  # eps 1e-3 weighs on gradients of about 1.
+    with jax.enable_x64(True):
+        cases = [
+            (None, 0.05, 0.1),
+            ({"lr": 0.2}, 0.2, 0.1),
+            ({"weight_decay": 0.3}, 0.05, 0.3),
+            (
+                {"lr": jnp.float64(0.2), "weight_decay": jnp.float64(0.3)},
+                0.2,
+                0.3,
+            ),  # As a program gets them.
+        ]
+        for hyper, lr, decay in cases:
+            optimizer = make_optimizer(config, hyper)
+            error = run_parity(
+                jnp.float64,
+                torch.float64,
+                lr,
+                1.0,
+                optimizer,
+                weight_decay=decay,
+                **settings,
+            )
+            assert error <= 1e-6, hyper
 
 
 def test_first_adam_step_closed_form():
@@ -150,6 +183,13 @@ def test_after_every_gradient_keeps_every_value_bit_for_bit():
     for name, leaf in grads.items():
         # Bits, not values: -0.0 must stay -0.0.
         assert np.asarray(ordered[name]).tobytes() == np.asarray(leaf).tobytes(), name
+
+
+def test_after_every_gradient_keeps_each_leafs_dtype():
+    grads = {"half": jnp.asarray([1.5, -2.0], jnp.bfloat16), "full": jnp.asarray([3.0])}
+    ordered = jax.jit(after_every_gradient)(grads)
+    assert {k: v.dtype for k, v in ordered.items()} == {"half": jnp.bfloat16, "full": jnp.float32}
+    assert np.asarray(ordered["half"], np.float32).tolist() == [1.5, -2.0]
 
 
 def test_after_every_gradient_spreads_a_nan():
