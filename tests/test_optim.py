@@ -1,6 +1,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 import torch
 
 from jaxclip.nn.optim import (
@@ -9,8 +10,11 @@ from jaxclip.nn.optim import (
     add_decayed_weights,
     after_every_gradient,
     apply_updates,
+    chain,
+    constant_schedule,
     make_optimizer,
     scale_by_adam,
+    scale_by_learning_rate,
 )
 
 
@@ -114,6 +118,67 @@ def test_a_configs_optimizer_is_torchs_adamw_with_a_programs_lr_and_decay_in_its
                 **settings,
             )
             assert error <= 1e-6, hyper
+
+
+def test_scale_by_adams_defaults_are_torchs_adam():
+    with jax.enable_x64(True):
+        adam = chain(scale_by_adam(), scale_by_learning_rate(1e-2))  # torch: betas .9, .999.
+        assert run_parity(jnp.float64, torch.float64, 1e-2, 1.0, adam, weight_decay=0.0) <= 1e-6
+
+
+def test_adams_betas_may_be_arrays_inside_a_program():
+    params = {"w": jnp.array([1.0, -2.0])}
+    grads = [{"w": jnp.array([0.5, 0.25])}, {"w": jnp.array([-1.0, 2.0])}]
+
+    def two_steps(b1, b2):
+        transform = scale_by_adam(b1, b2)
+        state = transform.init(params)
+        for g in grads:
+            updates, state = transform.update(g, state)
+        return updates["w"]
+
+    traced = jax.jit(two_steps)(jnp.float32(0.8), jnp.float32(0.9))
+    np.testing.assert_allclose(traced, two_steps(0.8, 0.9), rtol=1e-5)  # float32 logs of b.
+
+
+def test_a_schedule_is_read_at_each_update_and_a_constant_is_a_float32_array():
+    params = {"w": jnp.ones(2)}
+    transform = scale_by_learning_rate(lambda step: 0.5 * (step + 1))
+    state = transform.init(params)
+    assert state.count.dtype == jnp.int32 and int(state.count) == 0
+    seen = []
+    for _ in range(3):
+        updates, state = transform.update({"w": jnp.array([2.0, -4.0])}, state)
+        seen.append(np.asarray(updates["w"]).tolist())
+    assert seen == [[-1.0, 2.0], [-2.0, 4.0], [-3.0, 6.0]]  # lr 0.5, 1.0, 1.5.
+    assert int(state.count) == 3
+    rate = constant_schedule(0.25)(7)
+    assert (float(rate), rate.dtype, rate.weak_type) == (0.25, jnp.float32, False)
+
+
+def test_a_chain_refuses_a_state_of_another_length():
+    params = {"w": jnp.ones(2)}
+    optimizer = adamw(1e-3)
+    state = optimizer.init(params)
+    with pytest.raises(ValueError):
+        optimizer.update({"w": jnp.ones(2)}, state[:2], params)
+
+
+def test_adamws_mask_keeps_its_leaves_from_decay():
+    params = {"decayed": jnp.array([2.0]), "kept": jnp.array([2.0])}
+    zero = jax.tree.map(jnp.zeros_like, params)  # Adam's direction is 0 / (0 + eps) = 0.
+    optimizer = adamw(0.5, weight_decay=0.1, mask={"decayed": True, "kept": False})
+    updates, _ = optimizer.update(zero, optimizer.init(params), params)
+    decayed = -float(np.float32(0.1))  # -lr * wd * p = -0.5 * 0.1 * 2, in float32.
+    assert {k: float(v[0]) for k, v in updates.items()} == {"decayed": decayed, "kept": 0}
+
+
+def test_an_update_keeps_each_parameters_dtype():
+    params = {"half": jnp.array([1.0], jnp.bfloat16), "full": jnp.array([1.0])}
+    updates = {"half": jnp.array([0.5]), "full": jnp.array([0.25])}  # float32 both.
+    updated = apply_updates(params, updates)
+    assert {k: v.dtype for k, v in updated.items()} == {"half": jnp.bfloat16, "full": jnp.float32}
+    assert {k: float(v[0]) for k, v in updated.items()} == {"half": 1.5, "full": 1.25}
 
 
 def test_first_adam_step_closed_form():
