@@ -200,6 +200,8 @@ def test_update_keeps_state_structure():
     _, new_state = optimizer.update(quadratic_grads(params, 0), state, params)
     assert jax.tree.structure(state) == jax.tree.structure(new_state)
     assert int(new_state[0].count) == 1
+    # A whole-number step count, as a scan carries it from step to step.
+    assert state[0].count.dtype == new_state[0].count.dtype == jnp.int32
 
 
 def test_decay_mask_skips_masked_leaves():
@@ -209,6 +211,14 @@ def test_decay_mask_skips_masked_leaves():
     updates, _ = transform.update(zero, transform.init(params), params)
     np.testing.assert_allclose(updates["decayed"], 0.5)
     np.testing.assert_allclose(updates["kept"], 0.0)
+
+
+def test_a_decay_mask_may_be_a_function_of_the_parameters():
+    params = {"decayed": jnp.array([2.0]), "kept": jnp.array([3.0])}
+    zero = jax.tree.map(jnp.zeros_like, params)
+    transform = add_decayed_weights(0.5, mask=lambda p: {"decayed": True, "kept": p is None})
+    updates, _ = transform.update(zero, transform.init(params), params)
+    assert {k: float(v[0]) for k, v in updates.items()} == {"decayed": 1.0, "kept": 0.0}
 
 
 def test_scale_by_adam_alone_is_sign_like_on_first_step():
