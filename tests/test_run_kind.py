@@ -7,6 +7,7 @@ import dataclasses
 import inspect
 import json
 import math
+import types
 
 import jax
 import jax.numpy as jnp
@@ -451,3 +452,21 @@ def test_the_library_entry_refuses_what_the_command_line_refuses(tmp_path):
     assert preflight(original, rows(3, 5, 6), jax.local_devices()[:1]) == ()
     with pytest.raises(UserInputError, match="0 samples; training needs at least 1"):
         preflight(original, rows(0, 5, 6), jax.local_devices()[:1], source="x.npz")
+
+
+def test_preflight_asks_each_kind_for_its_own_partial_rows_and_counts_one_copy(tmp_path):
+    from jaxclip.train.run import preflight
+
+    original = dataclasses.replace(CLIP.train_config, recipe="original")
+    clip = dataclasses.replace(CLIP, train_config=original)
+    with pytest.raises(UserInputError) as refused:  # The CLIP kind's loss needs 2 rows.
+        preflight(clip, rows(1, 527, 512), jax.local_devices()[:1], source="x.npz")
+    assert str(refused.value) == "x.npz: 1 samples; training needs at least 2"
+    # A device that holds one step of the prior exactly, as the memory check counts it.
+    limit = sum(PRIOR.step_estimate().values())
+    device = types.SimpleNamespace(
+        platform="gpu", process_index=0, memory_stats=lambda: {"bytes_limit": limit}
+    )
+    assert preflight(PRIOR, rows(8, 5, 6), [device]) == ()
+    with pytest.raises(UserInputError, match="for 2 trials"):
+        preflight(PRIOR, rows(8, 5, 6), [device], copies=2)
