@@ -144,6 +144,8 @@ def test_only_process_zero_writes_and_shows_progress(runs):
     (_, main_err), (_, other_err) = outputs
     assert "train-clip" in main_err and "epoch" in main_err
     assert "epoch/s" not in other_err and "compiled the epoch" not in other_err
+    note = "stays on the host and is streamed"  # A run's notes, shown by process 0 alone.
+    assert note in main_err and note not in other_err
 
 
 def test_resume_works_with_another_process_count(runs):

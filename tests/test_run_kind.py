@@ -384,6 +384,7 @@ def test_train_run_takes_its_placement_and_shows_the_kinds_warnings(tmp_path, ca
     small_prior_run(tmp_path, device_data_budget=400)
     err = capsys.readouterr().err
     assert "stays on the host and is streamed to the device in chunks of 1 steps" in err
+    assert "train-prior: compiled " in err  # The loop's label: the command that trains.
     # ...and one below two batches (352 B) is refused, naming the field.
     with pytest.raises(UserInputError) as refused:
         small_prior_run(tmp_path / "b", device_data_budget=300, data_on="host")
