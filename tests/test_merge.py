@@ -313,13 +313,35 @@ def test_a_shard_file_is_copied_where_it_cannot_be_linked(tmp_path, monkeypatch)
         assert copy.read_bytes() == original.read_bytes()
 
 
+def test_a_new_out_another_process_makes_meanwhile_is_left_to_it(tmp_path, monkeypatch):
+    folders = write_build(tmp_path, 1, videos=2)
+    out, link = tmp_path / "out", os.link
+
+    def racing_link(source, target):  # Another process fills OUT while the shards are placed.
+        out.mkdir(exist_ok=True)
+        (out / "theirs").write_text("x")
+        link(source, target)
+
+    monkeypatch.setattr(os, "link", racing_link)
+    with pytest.raises(UserInputError) as refused:
+        merge_datasets(folders, out)
+    assert refused.value.render(flag_of) == (
+        f"{out}: another process created it meanwhile; use a new --out"
+    )
+    assert refused.value.__suppress_context__
+    assert [p.name for p in out.iterdir()] == ["theirs"]  # Theirs, as they made it.
+    left = sorted(p.name for p in tmp_path.iterdir())
+    assert left == sorted([*(f.name for f in folders), "out"])  # No staging folder beside it.
+
+
 def test_a_merge_in_place_writes_only_the_joined_manifest(tmp_path):
     folders = write_build(tmp_path, 1, videos=2)
     before = sorted(p.name for p in folders[0].rglob("*"))
-    merge_datasets(folders, folders[0])
+    manifest = merge_datasets(folders, folders[0])
     assert sorted(p.name for p in folders[0].rglob("*")) == sorted(
         [*before, ".lock", "manifest.json"]
     )
+    assert json.loads((folders[0] / "manifest.json").read_text()) == manifest
 
 
 def test_what_the_merge_refuses_to_write(tmp_path):
