@@ -282,6 +282,25 @@ def test_a_dead_worker_is_an_error_not_a_wait():
     assert log == ["terminate", "join"]
 
 
+def test_the_poll_interval_asked_for_is_the_one_each_videos_wait_uses():
+    asked = []
+
+    class SkippingQueue:
+        def get(self, timeout):
+            asked.append(timeout)
+            return ("skipped", 0, "too short")
+
+    alive = types.SimpleNamespace(is_alive=lambda: True, terminate=lambda: None, join=lambda: None)
+
+    def start(jobs, chosen, count):
+        return [SkippingQueue()], [alive]
+
+    videos = decode.decoded_videos([(0, Path("/v/0.mkv"))], settings(), 1, start, 0.25)
+    ((episode, error, frames),) = list(videos)
+    assert (episode, str(error), list(frames), asked) == (0, "too short", [], [0.25])
+    assert isinstance(error, MediaError)
+
+
 def test_a_worker_watches_its_parent_from_a_daemon_thread(video):
     watched = []
 
