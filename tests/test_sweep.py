@@ -265,52 +265,54 @@ def test_a_group_uses_at_most_one_device_per_trial():
     assert len(group_devices(devices, 1)) == 1
 
 
+CLIP_HEAD = 'kind = "clip"\ntrain = "train.npz"\n'  # What every spec below starts with.
 BAD_SPECS = {
     "unknown key": (
-        'kind = "clip"\ntrain = "train.npz"\nlearning_rate = 1\n[grid]\nlr = [1e-3]',
+        CLIP_HEAD + "learning_rate = 1\n[grid]\nlr = [1e-3]",
         "unknown key 'learning_rate'",
     ),
     "not sweepable": (
-        'kind = "clip"\ntrain = "train.npz"\n[grid]\nrecipe = ["default"]',
+        CLIP_HEAD + '[grid]\nrecipe = ["default"]',
         "recipe is not sweepable",
     ),
-    "empty grid": ('kind = "clip"\ntrain = "train.npz"\n', "the grid is empty"),
-    "empty axis": ('kind = "clip"\ntrain = "train.npz"\n[grid]\nlr = []', "non-empty list"),
-    "wrong type": ('kind = "clip"\ntrain = "train.npz"\n[grid]\nseed = [0.5]', "seed must be int"),
+    "empty grid": (CLIP_HEAD, "the grid is empty"),
+    "empty axis": (CLIP_HEAD + "[grid]\nlr = []", "non-empty list"),
+    "wrong type": (CLIP_HEAD + "[grid]\nseed = [0.5]", "seed must be int"),
     "grid and zip": (
-        'kind = "clip"\ntrain = "train.npz"\n[grid]\nlr = [1e-3]\n[zip]\nlr = [1e-3]',
+        CLIP_HEAD + "[grid]\nlr = [1e-3]\n[zip]\nlr = [1e-3]",
         "in both [grid] and [zip]",
     ),
     "base and axis": (
-        'kind = "clip"\ntrain = "train.npz"\nlr = 1e-2\n[grid]\nlr = [1e-3, 2e-3]',
+        CLIP_HEAD + "lr = 1e-2\n[grid]\nlr = [1e-3, 2e-3]",
         "lr is both a base setting (lr = 0.01) and an axis of [grid]; keep one",
     ),
     "zip lengths": (
-        'kind = "clip"\ntrain = "train.npz"\n[zip]\nlr = [1e-3, 2e-3]\nseed = [0]',
+        CLIP_HEAD + "[zip]\nlr = [1e-3, 2e-3]\nseed = [0]",
         "different lengths",
     ),
     "bad data": ('kind = "clip"\ntrain = "missing.npz"\n[grid]\nlr = [1e-3]', "file not found"),
     "bad kind": ('kind = "text"\ntrain = "train.npz"\n[grid]\nlr = [1e-3]', "kind must be"),
     "not toml": ("kind = = clip", "not valid TOML"),
     "repeated trial": (
-        'kind = "clip"\ntrain = "train.npz"\n[grid]\nlr = [1e-3, 0.001]\nseed = [0]',
+        CLIP_HEAD + "[grid]\nlr = [1e-3, 0.001]\nseed = [0]",
         "trials t000 and t001 have the same settings (lr 0.001, seed 0)",
     ),
     "too many trials": (
-        'kind = "clip"\ntrain = "train.npz"\n[grid]\n'
+        CLIP_HEAD
+        + "[grid]\n"
         + "\n".join(f"{axis} = {list(range(1, 101))}" for axis in ("seed", "epochs", "num_layers")),
         "the spec makes 1,000,000 trials, more than the limit of 10,000",
     ),
     "seed out of range": (
-        'kind = "clip"\ntrain = "train.npz"\n[grid]\nseed = [0, 18446744073709551616]',
+        CLIP_HEAD + "[grid]\nseed = [0, 18446744073709551616]",
         "[grid] seed must be an integer seed in [0, 9223372036854775807], got 18446744073709551616",
     ),
     "negative seed": (
-        'kind = "clip"\ntrain = "train.npz"\nseed = -1\n[grid]\nlr = [1e-3]',
+        CLIP_HEAD + "seed = -1\n[grid]\nlr = [1e-3]",
         "seed must be an integer seed in [0, 9223372036854775807], got -1",
     ),
     "other kind's setting": (
-        'kind = "clip"\ntrain = "train.npz"\n[grid]\nbeta = [1.0]',
+        CLIP_HEAD + "[grid]\nbeta = [1.0]",
         "beta is not sweepable (not a clip setting)",
     ),
 }
