@@ -96,15 +96,12 @@ def test_a_configs_optimizer_is_torchs_adamw_with_a_programs_lr_and_decay_in_its
     config = OptimConfig(learning_rate=0.05, b1=0.8, b2=0.99, eps=1e-3, weight_decay=0.1)
     settings = {"betas": (0.8, 0.99), "eps": 1e-3}  # eps 1e-3 weighs on gradients of about 1.
     with jax.enable_x64(True):
+        as_inputs = {"lr": jnp.float64(0.2), "weight_decay": jnp.float64(0.3)}  # A program's.
         cases = [
             (None, 0.05, 0.1),
             ({"lr": 0.2}, 0.2, 0.1),
             ({"weight_decay": 0.3}, 0.05, 0.3),
-            (
-                {"lr": jnp.float64(0.2), "weight_decay": jnp.float64(0.3)},
-                0.2,
-                0.3,
-            ),  # As a program gets them.
+            (as_inputs, 0.2, 0.3),
         ]
         for hyper, lr, decay in cases:
             optimizer = make_optimizer(config, hyper)
@@ -160,7 +157,7 @@ def test_a_chain_refuses_a_state_of_another_length():
     params = {"w": jnp.ones(2)}
     optimizer = adamw(1e-3)
     state = optimizer.init(params)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="shorter"):
         optimizer.update({"w": jnp.ones(2)}, state[:2], params)
 
 

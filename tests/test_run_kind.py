@@ -455,7 +455,7 @@ def test_the_library_entry_refuses_what_the_command_line_refuses(tmp_path):
         preflight(original, rows(0, 5, 6), jax.local_devices()[:1], source="x.npz")
 
 
-def test_preflight_asks_each_kind_for_its_own_partial_rows_and_counts_one_copy(tmp_path):
+def test_preflight_asks_each_kind_for_its_own_partial_rows_and_counts_one_copy():
     from jaxclip.train.run import preflight
 
     original = dataclasses.replace(CLIP.train_config, recipe="original")
